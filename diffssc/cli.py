@@ -1,0 +1,141 @@
+"""The `diffssc` console script.
+
+Torch-free: each command imports its implementation only when it runs, so the runtime
+commands work on the base install (numpy + onnxruntime) and the training/export commands
+name the extra to install when torch or onnx is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Callable, Sequence
+
+# command -> (module, function, extra that provides its dependencies or None)
+_TARGETS: dict[str, tuple[str, str, str | None]] = {
+    "data synth": ("diffssc_runtime.synth.cli", "synth_main", None),
+    "data gt": ("diffssc_runtime.groundtruth", "gt_main", None),
+    "train": ("diffssc.train", "train_main", "train"),
+    "export": ("diffssc_export.onnx_export", "export_main", "export"),
+    "verify": ("diffssc_export.verify", "verify_main", "export"),
+    "complete": ("diffssc_runtime.complete", "complete_main", None),
+    "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
+    "bench": ("diffssc_runtime.bench", "bench_main", None),
+    "info": ("diffssc_runtime.sessions", "info_main", None),
+}
+
+
+class CliError(Exception):
+    """An error the user can fix; printed without a traceback, exit code 2."""
+
+
+def _resolve(name: str) -> Callable[[argparse.Namespace], int | None]:
+    module, func, extra = _TARGETS[name]
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        missing = (exc.name or "").split(".")[0]
+        if missing in {"torch", "onnx", "onnxscript", "safetensors", "tqdm", "spconv"} and extra:
+            raise CliError(
+                f"`diffssc {name}` needs the '{extra}' extra ({missing} is not installed): "
+                f"pip install 'diffssc[{extra}]'  (or, from a checkout: pip install '.[{extra}]')"
+            ) from exc
+        raise
+    return getattr(mod, func)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    data = sub.add_parser("data", help="synthetic data and ground truth in SemanticKITTI layout")
+    dsub = data.add_subparsers(dest="data_command", required=True)
+    s = dsub.add_parser("synth", help="procedural street sequences, simulated HDL-64E, SemanticKITTI layout")
+    s.add_argument("--out", required=True, help="dataset root to write (sequences/SS/...)")
+    s.add_argument("--sequences", type=int, default=1, help="number of sequences")
+    s.add_argument("--frames", type=int, default=100, help="frames per sequence")
+    s.add_argument("--seed", type=int, default=0, help="seed of the first sequence")
+    s.add_argument("--first-sequence", type=int, default=0, help="id of the first sequence folder")
+    s.add_argument("--beams", type=int, default=64)
+    s.add_argument("--azimuth-steps", type=int, default=2000)
+    s.add_argument("--no-gt", action="store_true", help="skip ground-truth generation")
+    s.set_defaults(target="data synth")
+    g = dsub.add_parser("gt", help="ground truth by aggregating labelled sweeps (paper: panoramic settings)")
+    g.add_argument("--root", required=True, help="dataset root holding sequences/SS")
+    g.add_argument("--sequence", required=True, help="sequence id, e.g. 00")
+    g.add_argument("--volume", choices=["pano", "kitti", "both"], default="both")
+    g.add_argument("--every", type=int, default=5, help="write SSC voxel files for every Nth frame")
+    g.set_defaults(target="data gt")
+
+    t = sub.add_parser("train", help="train one net (resumable)")
+    t.add_argument("net", choices=["segmenter", "diffusion", "refiner"])
+    t.add_argument("--config", required=True, help="config name (tiny, cpu, paper) or JSON file")
+    t.add_argument("--data", required=True, help="dataset root (SemanticKITTI layout)")
+    t.add_argument("--out", required=True, help="run folder: checkpoints, config, metrics.jsonl")
+    t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    t.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    t.set_defaults(target="train")
+
+    e = sub.add_parser("export", help="export the four ONNX graphs + manifest")
+    e.add_argument("--checkpoints", required=True, help="folder with segmenter/ diffusion/ refiner/ runs")
+    e.add_argument("--out", required=True, help="model folder to write")
+    e.set_defaults(target="export")
+
+    v = sub.add_parser("verify", help="export-and-verify: per-graph and full-loop parity torch vs ORT")
+    v.add_argument("model_dir")
+    v.add_argument("--checkpoints", required=True)
+    v.add_argument("--json", action="store_true")
+    v.set_defaults(target="verify")
+
+    c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG")
+    c.add_argument("scan", help="velodyne .bin / .ply / .npz file, or a folder of them")
+    c.add_argument("--model", required=True, help="exported model folder")
+    c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
+    c.add_argument("--sampler", choices=["ddpm", "ddim", "dpmsolver++"], default=None)
+    c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    c.add_argument("--labels", default=None, help="external per-point labels/logits instead of the segmenter")
+    c.add_argument("--out", required=True)
+    c.set_defaults(target="complete")
+
+    ev = sub.add_parser("evaluate", help="SSC IoU, precision, recall, per-class IoU, mIoU, Chamfer")
+    ev.add_argument("--pred", required=True)
+    ev.add_argument("--gt", required=True)
+    ev.add_argument("--volume", choices=["pano", "kitti"], default="kitti")
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(target="evaluate")
+
+    b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
+    b.add_argument("what", choices=["sparse", "step", "pipeline"])
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--repeats", type=int, default=None)
+    b.add_argument("--model", default=None, help="model folder (step/pipeline)")
+    b.set_defaults(target="bench")
+
+    i = sub.add_parser("info", help="print a model folder's manifest")
+    i.add_argument("model_dir")
+    i.set_defaults(target="info")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        rc = _resolve(args.target)(args)
+    except CliError as exc:
+        print(f"diffssc: error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # typed user-facing errors from the runtime
+        from diffssc_runtime.errors import DiffsscError
+
+        if isinstance(exc, DiffsscError):
+            print(f"diffssc: error: {exc}", file=sys.stderr)
+            return 2
+        raise
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

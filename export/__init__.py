@@ -1,0 +1,1 @@
+"""torch -> ONNX export of the DiffSSC graphs, manifest, and export-and-verify."""
