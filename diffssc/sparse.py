@@ -1,0 +1,229 @@
+"""Sparse convolution in plain PyTorch over precomputed index tensors (export-friendly).
+
+The index tensors come from ``diffssc_runtime.pyramid.build_pyramid`` (numpy); these modules
+only gather, multiply, reduce and take prefix sums, so the exported ONNX graph is made of
+Gather / MatMul / ReduceSum / CumSum / Concat and runs in onnxruntime without custom ops and
+without any scatter. ``index_add`` / ``index_put(accumulate=True)`` are never used: they export
+to ScatterND(add), which onnxruntime sums wrongly with repeated indices on 2+ threads
+(DESIGN.md, measured pitfall).
+
+Functional code first (STYLE.md #4), thin modules after. Weights are stored as
+``[K, C_in, C_out]`` with offsets ordered as in ``diffssc_runtime.geometry``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from diffssc_runtime.geometry import CHUNK, ConvPlan
+
+Maps = dict[str, Tensor]
+
+
+def _bounds(blocks: Tensor) -> list[int]:
+    """Block boundaries as Python ints (data-dependent sizes under torch.export)."""
+    values = blocks.tolist()
+    for v in values:
+        torch._check(v >= 0)
+    return values
+
+
+def sparse_conv(
+    x: Tensor,  # [N_in, C_in]
+    weight: Tensor,  # [K, C_in, C_out]
+    gather: Tensor,  # [S] padded pair slots -> input row
+    chunks: Tensor,  # [S / CHUNK] kernel offset per chunk
+    pairs: Tensor,  # [P] pair slots grouped by output row, in block order
+    blocks: Tensor,  # [K + 1] block boundaries in `pairs`
+    unperm: Tensor,  # [N_out] block position of each output row
+) -> Tensor:
+    """Sparse convolution ``out[o] = sum_(i, k) W_k x[i]`` over the pairs of a ``ConvPlan``.
+
+    gather -> one batched GEMM (a chunk of ``CHUNK`` pairs per kernel offset) -> per pair-count
+    block, gather the contributions and ReduceSum -> restore row order. No scatter at all, so
+    the result is deterministic on any thread count (``diffssc_runtime.geometry.ConvPlan``).
+    """
+    cin, cout = weight.shape[1], weight.shape[2]
+    xg = x.index_select(0, gather).reshape(-1, CHUNK, cin)  # [S / CHUNK, CHUNK, C_in]
+    contrib = torch.bmm(xg, weight.index_select(0, chunks)).reshape(-1, cout)  # [S, C_out]
+    bounds = _bounds(blocks)
+    parts = []
+    for c in range(1, len(bounds)):
+        a, b = bounds[c - 1], bounds[c]
+        torch._check(b >= a)
+        torch._check(b <= pairs.shape[0])
+        torch._check((b - a) % c == 0)
+        rows = contrib.index_select(0, pairs[a:b]).reshape(-1, c, cout)  # [n_c, c, C_out]
+        parts.append(rows.sum(dim=1))  # [n_c, C_out]
+    return torch.cat(parts, dim=0).index_select(0, unperm)  # [N_out, C_out]
+
+
+def conv_with_plan(x: Tensor, weight: Tensor, maps: Maps, prefix: str) -> Tensor:
+    """``sparse_conv`` with the plan tensors ``{prefix}_{gather,chunks,pairs,blocks,unperm}``."""
+    return sparse_conv(x, weight, *(maps[f"{prefix}_{part}"] for part in ConvPlan.PARTS))
+
+
+def voxel_mean(
+    feats: Tensor,  # [N, C]
+    order: Tensor,  # [N] points sorted by voxel
+    offsets: Tensor,  # [M + 1] CSR boundaries
+) -> Tensor:
+    """Point -> voxel mean pooling as a segment sum: CumSum over voxel-sorted points, then
+    differences at the CSR boundaries. The prefix sum runs in float64 so the differences keep
+    float32 precision even over 10^5 points; no scatter is involved."""
+    sorted_feats = feats.index_select(0, order).to(torch.float64)  # [N, C]
+    csum = torch.cumsum(sorted_feats, dim=0)  # [N, C]
+    csum = torch.cat([csum.new_zeros((1, csum.shape[1])), csum], dim=0)  # [N + 1, C]
+    sums = csum.index_select(0, offsets[1:]) - csum.index_select(0, offsets[:-1])  # [M, C]
+    counts = (offsets[1:] - offsets[:-1]).to(torch.float64).clamp(min=1.0)  # [M]
+    return (sums / counts.unsqueeze(1)).to(feats.dtype)  # [M, C]
+
+
+def voxel_to_points(voxel_feats: Tensor, point_to_voxel: Tensor) -> Tensor:
+    """Voxel -> point slicing: ``[M, C]`` -> ``[N, C]``."""
+    return voxel_feats.index_select(0, point_to_voxel)
+
+
+def _init_weight(k: int, cin: int, cout: int) -> nn.Parameter:
+    w = torch.empty(k, cin, cout)
+    bound = 1.0 / math.sqrt(k * cin)
+    nn.init.uniform_(w, -bound, bound)
+    return nn.Parameter(w)
+
+
+class SubMConv3d(nn.Module):
+    """3x3x3 submanifold conv at one stride: active sites in = active sites out."""
+
+    def __init__(self, cin: int, cout: int, stride_name: str) -> None:
+        super().__init__()
+        self.cin, self.cout, self.key = cin, cout, f"subm_{stride_name}"
+        self.weight = _init_weight(27, cin, cout)  # [27, C_in, C_out]
+
+    def forward(self, x: Tensor, maps: Maps) -> Tensor:
+        return conv_with_plan(x, self.weight, maps, self.key)
+
+
+class StridedConv3d(nn.Module):
+    """2x2x2 stride-2 conv (encoder downsampling) from ``fine`` to ``coarse`` stride."""
+
+    def __init__(self, cin: int, cout: int, fine: int, coarse: int) -> None:
+        super().__init__()
+        self.key = f"down_s{fine}s{coarse}"
+        self.weight = _init_weight(8, cin, cout)  # [8, C_in, C_out]
+
+    def forward(self, x: Tensor, maps: Maps) -> Tensor:
+        return conv_with_plan(x, self.weight, maps, self.key)
+
+
+class TransposedConv3d(nn.Module):
+    """2x2x2 stride-2 transposed conv (decoder upsampling) ``coarse -> fine``; its plan
+    ``up_sCsF`` is built from the encoder's down map with input and output swapped."""
+
+    def __init__(self, cin: int, cout: int, coarse: int, fine: int) -> None:
+        super().__init__()
+        self.key = f"up_s{coarse}s{fine}"
+        self.weight = _init_weight(8, cin, cout)  # [8, C_in, C_out]
+
+    def forward(self, x: Tensor, maps: Maps) -> Tensor:
+        return conv_with_plan(x, self.weight, maps, self.key)
+
+
+class NormAct(nn.Module):
+    """Per-voxel LayerNorm over channels + SiLU. Row-local (no batch statistics), so results do
+    not depend on the batch composition: DDP shards and single-process batches agree."""
+
+    def __init__(self, c: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(c)
+        self.act = nn.SiLU()
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.act(self.norm(x))
+
+
+class ResBlock(nn.Module):
+    """conv-norm-act-conv-norm + skip (linear when widths differ), then activation."""
+
+    def __init__(self, cin: int, cout: int, stride_name: str) -> None:
+        super().__init__()
+        self.conv1 = SubMConv3d(cin, cout, stride_name)
+        self.na1 = NormAct(cout)
+        self.conv2 = SubMConv3d(cout, cout, stride_name)
+        self.norm2 = nn.LayerNorm(cout)
+        self.skip = nn.Identity() if cin == cout else nn.Linear(cin, cout, bias=False)
+        self.act = nn.SiLU()
+
+    def forward(self, x: Tensor, maps: Maps) -> Tensor:
+        h = self.na1(self.conv1(x, maps))  # [M, C_out]
+        h = self.norm2(self.conv2(h, maps))  # [M, C_out]
+        return self.act(h + self.skip(x))
+
+
+class SparseUNet(nn.Module):
+    """A MinkUNet-shaped sparse UNet over a pyramid of ``len(widths_enc)`` levels.
+
+    stem (ResBlock at s1) -> per level: stride-2 conv + ResBlock -> per level back up:
+    transposed conv, concatenate the skip, ResBlock. ``widths`` = encoder widths from s1 down
+    (e.g. [32, 32, 64, 128, 256]) and decoder widths back up (e.g. [256, 128, 96, 96]), as in
+    LiDiff's MinkUNet. An optional ``modulate(stage_index, feats)`` hook lets a
+    caller (the denoiser's fusion layers) transform the features before each stage after the stem
+    (``stage_inputs`` lists them).
+    """
+
+    def __init__(self, cin: int, enc: list[int], dec: list[int]) -> None:
+        super().__init__()
+        if len(dec) != len(enc) - 1:
+            raise ValueError(f"need len(dec) == len(enc) - 1, got enc={enc} dec={dec}")
+        self.enc_widths, self.dec_widths = list(enc), list(dec)
+        self.levels = len(enc)
+        strides = [1 << i for i in range(self.levels)]
+        self.strides = strides
+        self.stem = ResBlock(cin, enc[0], "s1")
+        self.down = nn.ModuleList()
+        self.enc = nn.ModuleList()
+        for i in range(1, self.levels):
+            self.down.append(StridedConv3d(enc[i - 1], enc[i], strides[i - 1], strides[i]))
+            self.enc.append(ResBlock(enc[i], enc[i], f"s{strides[i]}"))
+        self.up = nn.ModuleList()
+        self.dec = nn.ModuleList()
+        prev = enc[-1]
+        for j, width in enumerate(dec):
+            lvl = self.levels - 2 - j  # target level index
+            self.up.append(TransposedConv3d(prev, width, strides[lvl + 1], strides[lvl]))
+            self.dec.append(ResBlock(width + enc[lvl], width, f"s{strides[lvl]}"))
+            prev = width
+        self.out_channels = prev
+
+    def stage_inputs(self) -> list[tuple[str, int, int]]:
+        """(stage name, level stride, input width) of each stage, in execution order."""
+        names = []
+        for i in range(1, self.levels):
+            names.append((f"enc_s{self.strides[i]}", self.strides[i], self.enc_widths[i - 1]))
+        prev = self.enc_widths[-1]
+        for j, width in enumerate(self.dec_widths):
+            lvl = self.levels - 2 - j
+            names.append((f"dec_s{self.strides[lvl + 1]}s{self.strides[lvl]}", self.strides[lvl + 1], prev))
+            prev = width
+        return names
+
+    def forward(self, x: Tensor, maps: Maps, modulate=None) -> Tensor:  # noqa: ANN001
+        """``x``: ``[M_s1, C_in]`` voxel features at stride 1 -> ``[M_s1, C_out]``."""
+        mod = modulate or (lambda i, f: f)
+        h = self.stem(x, maps)  # [M_s1, enc0]
+        skips = [h]
+        stage = -1
+        for i in range(1, self.levels):
+            stage += 1
+            h = mod(stage, h)
+            h = self.enc[i - 1](self.down[i - 1](h, maps), maps)  # [M_si, enc_i]
+            skips.append(h)
+        for j in range(len(self.dec_widths)):
+            stage += 1
+            lvl = self.levels - 2 - j
+            h = mod(stage, h)
+            h = self.up[j](h, maps)  # [M_lvl, dec_j]
+            h = self.dec[j](torch.cat([h, skips[lvl]], dim=1), maps)  # [M_lvl, dec_j]
+        return h

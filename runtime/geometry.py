@@ -1,0 +1,433 @@
+"""Voxel geometry and kernel maps in numpy: the data-dependent half of the sparse core.
+
+Everything data-dependent (hashing, neighbour search, voxelization) happens here and enters
+the ONNX graphs as integer index tensors (DESIGN.md, "The export-friendly sparse core"). The
+graphs then only Gather, MatMul, Add, ScatterND (unique indices, no reduction) and CumSum.
+
+Conventions
+-----------
+* Voxel coordinates are int64 ``[M, 3]`` (x, y, z), ``floor(p / voxel_size)``; negative
+  coordinates are fine.
+* A voxel set is always stored in ascending *key* order (``encode_keys``), so every
+  voxelization is deterministic and independent of the input point order.
+* Kernel maps are **output-centric pair lists grouped by kernel offset**: for offset ``k``
+  the slice ``splits[k]:splits[k+1]`` of ``in_idx`` / ``out_idx`` lists the (input row,
+  output row) pairs. Within one offset every output row appears at most once, so the graph can
+  accumulate offset by offset with a gather-add-scatter that has unique indices.
+* "No neighbour" is expressed by absence from the pair list; dense views (``dense_neighbors``)
+  use the sentinel ``num_in`` (one past the last row), which graphs map to a zero row.
+* Submanifold maps leave out the centre offset: it is the identity and the conv applies its
+  centre weight to all rows directly (``has_identity``).
+
+Offsets of a 3x3x3 kernel are ordered as ``itertools.product((-1, 0, 1), repeat=3)``
+(index ``k = 9 (dx+1) + 3 (dy+1) + (dz+1)``, centre ``k = 13``); those of a 2x2x2 stride-2
+kernel as ``itertools.product((0, 1), repeat=3)`` (``k = 4 ox + 2 oy + oz``), matching the
+weight layout ``[K, C_in, C_out]`` of the torch modules.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+
+KEY_BITS = 21
+_KEY_OFFSET = 1 << (KEY_BITS - 1)  # coordinates are stored offset-binary per axis
+#: Largest |coordinate| accepted; leaves a margin so neighbour keys never overflow an axis.
+MAX_ABS_COORD = _KEY_OFFSET - 4
+
+OFFSETS_3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)), dtype=np.int64)  # [27, 3]
+OFFSETS_2 = np.array(list(itertools.product((0, 1), repeat=3)), dtype=np.int64)  # [8, 3]
+CENTER_3 = 13
+
+
+def _check_coords(coords: np.ndarray, what: str = "coordinates") -> np.ndarray:
+    coords = np.asarray(coords)
+    if coords.ndim != 2 or coords.shape[1] != 3:
+        raise InputError(f"{what} must have shape [M, 3], got {coords.shape}")
+    if coords.shape[0] == 0:
+        raise InputError(f"{what}: empty input (0 points); a scan needs at least one point")
+    if not np.issubdtype(coords.dtype, np.integer):
+        raise InputError(f"{what} must be integer voxel coordinates, got {coords.dtype}")
+    coords = coords.astype(np.int64, copy=False)
+    if np.abs(coords).max() > MAX_ABS_COORD:
+        raise InputError(
+            f"{what}: voxel coordinate {int(np.abs(coords).max())} exceeds the supported range "
+            f"+-{MAX_ABS_COORD}; points are too far away for this voxel size "
+            "(crop the scan or use a larger voxel size)"
+        )
+    return coords
+
+
+def encode_keys(coords: np.ndarray) -> np.ndarray:
+    """Pack integer voxel coordinates ``[M, 3]`` into sortable int64 keys ``[M]``.
+
+    The packing is linear per axis (``key(c + d) = key(c) + key_delta(d)`` while each axis
+    stays in range), which the neighbour search relies on.
+    """
+    c = _check_coords(coords) + _KEY_OFFSET  # [M, 3], all >= 0
+    return (c[:, 0] << (2 * KEY_BITS)) | (c[:, 1] << KEY_BITS) | c[:, 2]  # [M]
+
+
+def decode_keys(keys: np.ndarray) -> np.ndarray:
+    """Inverse of ``encode_keys``: int64 keys ``[M]`` -> coordinates ``[M, 3]``."""
+    keys = np.asarray(keys, dtype=np.int64)
+    mask = (1 << KEY_BITS) - 1
+    out = np.stack([(keys >> (2 * KEY_BITS)) & mask, (keys >> KEY_BITS) & mask, keys & mask], axis=1)
+    return out - _KEY_OFFSET  # [M, 3]
+
+
+def key_delta(offset: np.ndarray) -> int:
+    """Key difference of a coordinate offset ``(dx, dy, dz)``."""
+    dx, dy, dz = (int(v) for v in offset)
+    return (dx << (2 * KEY_BITS)) + (dy << KEY_BITS) + dz
+
+
+@dataclass(frozen=True)
+class Voxelization:
+    """Points grouped into voxels, voxels in ascending key order.
+
+    Attributes:
+        coords: ``[M, 3]`` int64 voxel coordinates.
+        keys: ``[M]`` int64 sorted keys of ``coords``.
+        point_to_voxel: ``[N]`` int64 voxel row of every point (the voxel->point slicing map).
+        order: ``[N]`` int64 point indices sorted by voxel (stable: ties keep input order).
+        offsets: ``[M + 1]`` int64 CSR boundaries: points of voxel ``v`` are
+            ``order[offsets[v]:offsets[v + 1]]``.
+    """
+
+    coords: np.ndarray
+    keys: np.ndarray
+    point_to_voxel: np.ndarray
+    order: np.ndarray
+    offsets: np.ndarray
+
+    @property
+    def num_voxels(self) -> int:
+        return int(self.coords.shape[0])
+
+    @property
+    def counts(self) -> np.ndarray:
+        """``[M]`` int64 points per voxel."""
+        return np.diff(self.offsets)
+
+
+def quantize(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """``floor(points / voxel_size)`` as int64 ``[N, 3]``; rejects empty or non-finite input."""
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] < 3:
+        raise InputError(f"points must have shape [N, >=3], got {points.shape}")
+    if points.shape[0] == 0:
+        raise InputError("empty point cloud (0 points): nothing to voxelize")
+    if voxel_size <= 0:
+        raise InputError(f"voxel_size must be > 0, got {voxel_size}")
+    xyz = points[:, :3].astype(np.float64)  # [N, 3]
+    bad = ~np.isfinite(xyz).all(axis=1)
+    if bad.any():
+        raise InputError(f"{int(bad.sum())} points have NaN/Inf coordinates; drop them before voxelizing")
+    scaled = np.floor(xyz / voxel_size)  # [N, 3]
+    if np.abs(scaled).max() > MAX_ABS_COORD:
+        raise InputError(
+            f"points up to {float(np.abs(xyz).max()):.3g} m exceed the voxel grid range "
+            f"(+-{MAX_ABS_COORD} voxels of {voxel_size} m); crop the scan first"
+        )
+    return scaled.astype(np.int64)
+
+
+def voxelize_coords(coords: np.ndarray) -> Voxelization:
+    """Group integer coordinates ``[N, 3]`` (duplicates allowed) into unique sorted voxels."""
+    keys = encode_keys(coords)  # [N]
+    order = np.argsort(keys, kind="stable")  # [N]
+    sorted_keys = keys[order]
+    is_new = np.empty(sorted_keys.shape[0], dtype=bool)
+    is_new[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=is_new[1:])
+    starts = np.flatnonzero(is_new)  # [M]
+    uniq = sorted_keys[starts]  # [M]
+    voxel_of_sorted = np.cumsum(is_new) - 1  # [N]
+    point_to_voxel = np.empty_like(voxel_of_sorted)
+    point_to_voxel[order] = voxel_of_sorted
+    offsets = np.append(starts, sorted_keys.shape[0]).astype(np.int64)  # [M + 1]
+    return Voxelization(decode_keys(uniq), uniq, point_to_voxel, order.astype(np.int64), offsets)
+
+
+def voxelize(points: np.ndarray, voxel_size: float) -> Voxelization:
+    """Voxelize points ``[N, >=3]`` at ``voxel_size`` metres (deterministic, key-sorted)."""
+    return voxelize_coords(quantize(points, voxel_size))
+
+
+def lookup(table_keys: np.ndarray, query_keys: np.ndarray) -> np.ndarray:
+    """Row of each query key in the sorted ``table_keys``, or ``len(table_keys)`` if absent."""
+    n = table_keys.shape[0]
+    pos = np.searchsorted(table_keys, query_keys)  # [Q]
+    pos_c = np.minimum(pos, n - 1)
+    return np.where(table_keys[pos_c] == query_keys, pos_c, n)
+
+
+@dataclass(frozen=True)
+class KernelMap:
+    """Output-centric (input row, output row) pairs grouped by kernel offset.
+
+    Attributes:
+        in_idx: ``[P]`` int64 input rows.
+        out_idx: ``[P]`` int64 output rows; unique within each offset group.
+        splits: ``[K + 1]`` int64 group boundaries (offset ``k`` = ``splits[k]:splits[k+1]``).
+        num_in: rows of the input feature matrix.
+        num_out: rows of the output feature matrix.
+        has_identity: submanifold maps omit the centre offset; the conv applies it to all rows.
+    """
+
+    in_idx: np.ndarray
+    out_idx: np.ndarray
+    splits: np.ndarray
+    num_in: int
+    num_out: int
+    has_identity: bool = False
+
+    @property
+    def num_offsets(self) -> int:
+        return int(self.splits.shape[0] - 1)
+
+    def transposed(self) -> "KernelMap":
+        """The same pairs with input and output swapped (transposed conv reuses encoder maps)."""
+        return KernelMap(self.out_idx, self.in_idx, self.splits, self.num_out, self.num_in, self.has_identity)
+
+    def tiled(self, times: int) -> "KernelMap":
+        """The map of ``times`` stacked copies of the same voxel set (copy ``b`` of a tensor of
+        ``R`` rows occupies rows ``b R .. (b + 1) R - 1``); offset groups stay contiguous."""
+        if times == 1:
+            return self
+        ins, outs = [], []
+        for k in range(self.num_offsets):
+            a, b = self.splits[k], self.splits[k + 1]
+            ins.append(np.concatenate([self.in_idx[a:b] + c * self.num_in for c in range(times)]))
+            outs.append(np.concatenate([self.out_idx[a:b] + c * self.num_out for c in range(times)]))
+        return _from_groups(ins, outs, times * self.num_in, times * self.num_out, self.has_identity)
+
+    def dense_neighbors(self) -> np.ndarray:
+        """``[num_out, K]`` input row per (output, offset), sentinel ``num_in`` where absent."""
+        nbr = np.full((self.num_out, self.num_offsets), self.num_in, dtype=np.int64)
+        for k in range(self.num_offsets):
+            a, b = self.splits[k], self.splits[k + 1]
+            nbr[self.out_idx[a:b], k] = self.in_idx[a:b]
+        return nbr
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        """The three index tensors a graph takes."""
+        return {"in": self.in_idx, "out": self.out_idx, "splits": self.splits}
+
+
+def _from_groups(ins: list[np.ndarray], outs: list[np.ndarray], num_in: int, num_out: int, identity: bool) -> KernelMap:
+    sizes = np.array([len(g) for g in ins], dtype=np.int64)
+    splits = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    cat = lambda gs: np.concatenate(gs).astype(np.int64) if gs else np.zeros(0, np.int64)  # noqa: E731
+    return KernelMap(cat(ins), cat(outs), splits, num_in, num_out, identity)
+
+
+def submanifold_map(keys: np.ndarray) -> KernelMap:
+    """3x3x3 submanifold kernel map of a sorted voxel set (its ``keys``; centre omitted).
+
+    For output voxel ``o`` and offset ``d`` the input is the voxel at ``o + d`` if active.
+    Cost: one ``searchsorted`` per (dx, dy) column for the half-space of offsets with
+    ``(dx, dy) > (0, 0)``; z-neighbours are found among the next sorted positions (keys of one
+    column are contiguous in z), and the opposite offsets are the same pairs swapped.
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    m = keys.shape[0]
+    if m == 0:
+        raise InputError("kernel map of an empty voxel set")
+    rows = np.arange(m, dtype=np.int64)
+    ins: list[np.ndarray | None] = [None] * 27
+    outs: list[np.ndarray | None] = [None] * 27
+    padded = np.append(keys, np.full(3, np.iinfo(np.int64).max))  # [M + 3], guards for the +j probes
+    for dx, dy in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1)):
+        col = key_delta(np.array([dx, dy, 0]))
+        if dx == 0 and dy == 0:
+            # Same column: o + (0,0,1) is the next key if active.
+            below = rows[padded[1 : m + 1] == keys + 1]
+            pairs = {1: (below + 1, below)}
+        else:
+            base = keys + col - 1  # key of (o + (dx, dy, -1))
+            pos = np.searchsorted(keys, base)  # first candidate row
+            pairs = {}
+            for dz in (-1, 0, 1):
+                target = base + (dz + 1)
+                hit = np.full(m, m, dtype=np.int64)
+                for j in range(3):
+                    cand = pos + j
+                    ok = padded[cand] == target  # keys are unique: at most one j hits
+                    hit[ok] = cand[ok]
+                sel = hit < m
+                pairs[dz] = (hit[sel], rows[sel])
+        for dz, (inp, out) in pairs.items():
+            k = 9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)
+            ins[k], outs[k] = inp, out
+            kn = 26 - k  # the opposite offset: same pairs, roles swapped
+            ins[kn], outs[kn] = out, inp
+    order = [k for k in range(27) if k != CENTER_3]
+    return _from_groups([ins[k] for k in order], [outs[k] for k in order], m, m, True)  # type: ignore[misc]
+
+
+@dataclass(frozen=True)
+class Downsample:
+    """A stride-2 level: the coarse voxel set and the 2x2x2 stride-2 conv map fine -> coarse.
+
+    Attributes:
+        coords: ``[M_c, 3]`` coarse coordinates (``fine >> 1``), key-sorted.
+        keys: ``[M_c]`` their keys.
+        parent: ``[M_f]`` coarse row of each fine voxel.
+        kmap: ``KernelMap`` with 8 offsets (``OFFSETS_2``), in = fine rows, out = coarse rows.
+            ``kmap.transposed()`` is the transposed-conv (upsampling) map coarse -> fine.
+    """
+
+    coords: np.ndarray
+    keys: np.ndarray
+    parent: np.ndarray
+    kmap: KernelMap
+
+
+def downsample(coords: np.ndarray) -> Downsample:
+    """Stride-2 downsampling of a key-sorted voxel set ``[M_f, 3]`` (kernel 2, stride 2)."""
+    coords = _check_coords(coords, "fine voxel coordinates")
+    m_f = coords.shape[0]
+    coarse = voxelize_coords(coords >> 1)  # arithmetic shift = floor division by 2
+    child = coords & 1  # [M_f, 3] offset inside the parent
+    k_of = child[:, 0] * 4 + child[:, 1] * 2 + child[:, 2]  # [M_f]
+    fine_rows = np.arange(m_f, dtype=np.int64)
+    order = np.argsort(k_of, kind="stable")
+    counts = np.bincount(k_of, minlength=8)
+    splits = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    kmap = KernelMap(fine_rows[order], coarse.point_to_voxel[order], splits, m_f, coarse.num_voxels, False)
+    return Downsample(coarse.coords, coarse.keys, coarse.point_to_voxel, kmap)
+
+
+#: Rows per GEMM chunk in a ``ConvPlan`` (each chunk multiplies by one kernel offset).
+CHUNK = 1024
+
+
+@dataclass(frozen=True)
+class ConvPlan:
+    """How a graph evaluates one sparse conv with no scatter: gather -> GEMM -> gather-reduce.
+
+    1. ``X = x[gather]`` reshaped ``[num_chunks, CHUNK, C_in]``: the input rows of every
+       (input, output) pair, grouped by kernel offset and padded per offset to whole chunks.
+    2. ``Y = X @ W[chunk_offset]`` (one batched MatMul) -> ``[num_chunks * CHUNK, C_out]``:
+       one contribution per pair.
+    3. Output rows are ordered by their number of pairs ``c``; block ``c`` gathers its pairs'
+       contributions ``Y[pairs[blocks[c-1]:blocks[c]]]`` as ``[n_c, c, C_out]`` and sums over
+       the middle axis (ReduceSum).
+    4. The concatenated blocks are put back into row order by ``unperm``.
+
+    Attributes (all int64):
+        gather: ``[num_chunks * CHUNK]`` input row of each padded pair slot.
+        chunk_offset: ``[num_chunks]`` kernel offset of each chunk.
+        pairs: ``[P]`` slot of each real pair, grouped by output row in block order.
+        blocks: ``[K + 1]`` boundaries in ``pairs`` of the blocks ``c = 1..K``.
+        unperm: ``[num_out]`` position of each output row in the concatenated blocks.
+    """
+
+    gather: np.ndarray
+    chunk_offset: np.ndarray
+    pairs: np.ndarray
+    blocks: np.ndarray
+    unperm: np.ndarray
+
+    PARTS = ("gather", "chunks", "pairs", "blocks", "unperm")
+
+    def as_arrays(self) -> dict[str, np.ndarray]:
+        return dict(zip(self.PARTS, (self.gather, self.chunk_offset, self.pairs, self.blocks, self.unperm)))
+
+
+def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int = CHUNK) -> ConvPlan:
+    """Plan of ``kmap`` for a conv whose weight has ``len(offsets_total)`` kernel offsets.
+
+    Args:
+        kmap: the pairs; group ``g`` uses kernel offset ``offsets[g]``. A submanifold map's
+            implicit identity is added as the centre offset (``CENTER_3``).
+        offsets: kernel offset of each group of ``kmap``.
+        chunk: rows per GEMM chunk.
+    """
+    groups_in = [kmap.in_idx[kmap.splits[g] : kmap.splits[g + 1]] for g in range(kmap.num_offsets)]
+    groups_out = [kmap.out_idx[kmap.splits[g] : kmap.splits[g + 1]] for g in range(kmap.num_offsets)]
+    offs = list(offsets)
+    if kmap.has_identity:
+        ident = np.arange(kmap.num_out, dtype=np.int64)
+        groups_in.append(ident)
+        groups_out.append(ident)
+        offs.append(CENTER_3)
+    num_k = (max(offs) + 1) if offs else 1
+    m = kmap.num_out
+    count = np.zeros(m, dtype=np.int64)
+    for o in groups_out:
+        count[o] += 1  # unique within a group
+    if m and count.min() == 0:
+        raise InputError("conv plan: an output row has no input pair (every active site needs one)")
+    rowperm = np.argsort(count, kind="stable")  # rows by pair count, ascending
+    unperm = np.empty(m, dtype=np.int64)
+    unperm[rowperm] = np.arange(m, dtype=np.int64)
+    start = np.zeros(m, dtype=np.int64)
+    start[rowperm] = np.concatenate([[0], np.cumsum(count[rowperm])[:-1]]) if m else start
+    fill = np.zeros(m, dtype=np.int64)
+    total = int(count.sum())
+    pairs = np.empty(total, dtype=np.int64)
+    gathers, chunk_offset = [], []
+    slot0 = 0
+    for k, gin, gout in zip(offs, groups_in, groups_out):
+        n = gin.shape[0]
+        if n == 0:
+            continue
+        nch = -(-n // chunk)
+        pad = nch * chunk - n
+        gathers.append(gin)
+        if pad:
+            gathers.append(np.zeros(pad, dtype=np.int64))  # padding slots: never read back
+        chunk_offset.append(np.full(nch, k, dtype=np.int64))
+        pairs[start[gout] + fill[gout]] = slot0 + np.arange(n, dtype=np.int64)
+        fill[gout] += 1
+        slot0 += nch * chunk
+    blocks_c = np.bincount(count, minlength=num_k + 1)[1 : num_k + 1] * np.arange(1, num_k + 1)
+    blocks = np.concatenate([[0], np.cumsum(blocks_c)]).astype(np.int64)
+    cat = lambda xs: np.concatenate(xs).astype(np.int64) if xs else np.zeros(0, np.int64)  # noqa: E731
+    return ConvPlan(cat(gathers), cat(chunk_offset), pairs, blocks, unperm)
+
+
+def voxel_centers(coords: np.ndarray, voxel_size: float) -> np.ndarray:
+    """Metric centres ``[M, 3]`` float64 of voxel coordinates."""
+    return (np.asarray(coords, dtype=np.float64) + 0.5) * voxel_size
+
+
+class NearestIndex:
+    """Exact nearest-neighbour queries against a fixed point set (e.g. the condition voxels).
+
+    Built once per scan, queried every sampler step (points move, the condition does not).
+    Uses ``scipy.spatial.cKDTree`` (exact, compiled); ties are resolved by the tree.
+    """
+
+    def __init__(self, targets: np.ndarray) -> None:
+        from scipy.spatial import cKDTree
+
+        targets = np.asarray(targets, dtype=np.float64)
+        if targets.ndim != 2 or targets.shape[0] == 0:
+            raise InputError(f"nearest-neighbour targets must be a non-empty [M, D] array, got {targets.shape}")
+        if not np.isfinite(targets).all():
+            raise InputError("nearest-neighbour targets contain NaN/Inf")
+        self.num_targets = targets.shape[0]
+        self._tree = cKDTree(targets, balanced_tree=False, compact_nodes=False)
+
+    def query(self, queries: np.ndarray, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query."""
+        queries = np.asarray(queries, dtype=np.float64)
+        if queries.shape[0] == 0:
+            return np.zeros(0, np.int64), np.zeros(0)
+        dist, idx = self._tree.query(queries, k=1, workers=workers)
+        return idx.astype(np.int64), dist
+
+
+def closest_voxels(query_coords: np.ndarray, target_coords: np.ndarray) -> np.ndarray:
+    """For each query voxel ``[Q, 3]`` the row of the closest target voxel ``[M, 3]`` (same grid)."""
+    q = _check_coords(query_coords, "query voxel coordinates")
+    t = _check_coords(target_coords, "target voxel coordinates")
+    return NearestIndex(t.astype(np.float64)).query(q.astype(np.float64))[0]

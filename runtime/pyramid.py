@@ -1,0 +1,126 @@
+"""The index tensors of a sparse UNet: voxelization, per-level conv plans, down/up plans.
+
+One function, ``build_pyramid``, computes every index tensor a sparse-UNet graph needs from
+the point positions; the torch training code and the onnxruntime pipeline both call it, so the
+two sides can never disagree about a kernel map. Names follow the stride of each level
+(STYLE.md #5): ``subm_s4_*`` is the submanifold conv at stride 4, ``down_s4s8_*`` the stride-2
+conv from stride 4 to 8 and ``up_s8s4_*`` the decoder's transposed conv back, planned from the
+transpose of the same kernel map. Each conv takes the five ``ConvPlan`` tensors
+(``gather``, ``chunks``, ``pairs``, ``blocks``, ``unperm``).
+
+Several scans are batched by shifting each scan's voxels along x by ``BATCH_STRIDE`` voxels,
+far enough that no kernel ever reaches across scans at any level. Classifier-free guidance
+runs identical copies: ``copies=2`` tiles the kernel maps of one build instead of searching
+neighbours twice.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import ConvPlan, KernelMap, conv_plan, downsample, quantize, submanifold_map, voxelize_coords
+
+#: x-shift between batched scans, in base voxels (a multiple of every level's stride).
+BATCH_STRIDE = 1 << 13
+SUBM_GROUP_OFFSETS = [k for k in range(27) if k != 13]
+DOWN_GROUP_OFFSETS = list(range(8))
+
+
+def level_strides(levels: int) -> list[int]:
+    """Strides of a pyramid with ``levels`` levels: [1, 2, 4, ...]."""
+    return [1 << i for i in range(levels)]
+
+
+def conv_names(levels: int) -> list[str]:
+    """Prefixes of every conv plan of a ``levels``-level UNet, in a fixed order."""
+    strides = level_strides(levels)
+    names = [f"subm_s{s}" for s in strides]
+    for fine, coarse in zip(strides[:-1], strides[1:]):
+        names += [f"down_s{fine}s{coarse}", f"up_s{coarse}s{fine}"]
+    return names
+
+
+def pyramid_names(levels: int) -> list[str]:
+    """Names of every graph input tensor ``build_pyramid`` returns, in a fixed order."""
+    names = ["p2v_order", "p2v_offsets", "p2v_index"]
+    for prefix in conv_names(levels):
+        names += [f"{prefix}_{part}" for part in ConvPlan.PARTS]
+    return names
+
+
+@dataclass(frozen=True)
+class Pyramid:
+    """Index tensors of one (possibly batched or tiled) cloud.
+
+    Attributes:
+        tensors: graph inputs by name (``pyramid_names``), int64.
+        coords: voxel coordinates ``[M_s, 3]`` per level (of one copy), stride 1 first.
+        voxel_size: base voxel edge in metres.
+    """
+
+    tensors: dict[str, np.ndarray]
+    coords: list[np.ndarray]
+    voxel_size: float
+
+    @property
+    def num_voxels(self) -> list[int]:
+        return [int(c.shape[0]) for c in self.coords]
+
+
+def _put(out: dict[str, np.ndarray], prefix: str, plan: ConvPlan) -> None:
+    for part, arr in plan.as_arrays().items():
+        out[f"{prefix}_{part}"] = arr
+
+
+def build_pyramid(
+    points: np.ndarray,
+    voxel_size: float,
+    levels: int,
+    batch: np.ndarray | None = None,
+    copies: int = 1,
+) -> Pyramid:
+    """All index tensors of a ``levels``-level sparse UNet over ``points``.
+
+    Args:
+        points: ``[N, >=3]`` float positions in metres (only xyz is used).
+        voxel_size: base voxel edge in metres (stride 1).
+        levels: number of resolutions (stride 1, 2, ..., 2**(levels-1)).
+        batch: optional ``[N]`` int scan index for batched clouds.
+        copies: tile the result for ``copies`` identical stacked copies of the cloud (point
+            ``i`` of copy ``b`` is row ``b N + i``), reusing one neighbour search.
+    """
+    if levels < 1:
+        raise InputError(f"levels must be >= 1, got {levels}")
+    if copies < 1:
+        raise InputError(f"copies must be >= 1, got {copies}")
+    coords = quantize(points, voxel_size)  # [N, 3]
+    if batch is not None:
+        batch = np.asarray(batch, dtype=np.int64)
+        if batch.shape != (coords.shape[0],):
+            raise InputError(f"batch must have shape [{coords.shape[0]}], got {batch.shape}")
+        coords = coords.copy()
+        coords[:, 0] += batch * BATCH_STRIDE
+    vox = voxelize_coords(coords)
+    n, m = coords.shape[0], vox.num_voxels
+    out: dict[str, np.ndarray] = {
+        "p2v_order": np.concatenate([vox.order + b * n for b in range(copies)]),
+        "p2v_offsets": np.concatenate([vox.offsets[:-1] + b * n for b in range(copies)] + [[copies * n]]),
+        "p2v_index": np.concatenate([vox.point_to_voxel + b * m for b in range(copies)]),
+    }
+    strides = level_strides(levels)
+    level_coords, level_keys = vox.coords, vox.keys
+    all_coords = []
+    for i, s in enumerate(strides):
+        all_coords.append(level_coords)
+        subm: KernelMap = submanifold_map(level_keys).tiled(copies)
+        _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS))
+        if i + 1 < len(strides):
+            down = downsample(level_coords)
+            dmap = down.kmap.tiled(copies)
+            _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS))
+            _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS))
+            level_coords, level_keys = down.coords, down.keys
+    return Pyramid({k: out[k] for k in pyramid_names(levels)}, all_coords, float(voxel_size))
