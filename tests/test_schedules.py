@@ -1,0 +1,101 @@
+"""Schedules: each matches its formula (independent scalar expressions), abar is monotone,
+config round-trips, and the module imports without torch."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.schedules import SCHEDULE_NAMES, NoiseSchedule, ScheduleConfig
+
+T, B0, BT = 1000, 3.5e-5, 0.007
+
+
+def _reference_betas(name: str) -> list[float]:
+    """Scalar, loop-based re-statement of each formula (no vectorised code shared)."""
+    out = []
+    for i in range(T):
+        if name == "linear":
+            out.append(B0 + (BT - B0) * i / (T - 1))
+        elif name == "cosine":  # Eq. (cosine) at the paper's t = i + 1
+            t = i + 1
+            out.append(B0 + 0.5 * (1 + math.cos(t / T * math.pi)) * (BT - B0))
+        elif name == "sigmoid":
+            u = -6.0 + 12.0 * i / (T - 1)
+            out.append(B0 + (BT - B0) / (1.0 + math.exp(-u)))
+        elif name == "cosine_nichol":
+            f = lambda u: math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+            out.append(min(1 - f((i + 1) / T) / f(i / T), 0.999))
+    return out
+
+
+@pytest.mark.parametrize("name", SCHEDULE_NAMES)
+def test_schedule_matches_formula(name: str) -> None:
+    s = NoiseSchedule(ScheduleConfig(name))
+    np.testing.assert_allclose(s.betas, _reference_betas(name), rtol=1e-12, atol=1e-15)
+    abar = np.cumprod(1 - np.array(_reference_betas(name)))
+    np.testing.assert_allclose(s.alphas_cumprod, abar, rtol=1e-12)
+    np.testing.assert_allclose(s.sigmas, np.sqrt(1 - abar), rtol=1e-12)
+    for arr in (s.betas, s.alphas, s.alphas_cumprod, s.sigmas):
+        assert arr.dtype == np.float64 and arr.shape == (T,)
+    assert np.all(np.diff(s.alphas_cumprod) < 0), "abar must be strictly decreasing"
+    assert np.all(s.betas > 0) and np.all(s.betas < 1)
+
+
+def test_cosine_as_written_decreases() -> None:
+    s = NoiseSchedule(ScheduleConfig("cosine"))
+    assert np.all(np.diff(s.betas) <= 0) and s.betas[0] > s.betas[-1]
+    assert s.betas[-1] == pytest.approx(B0, rel=1e-12)  # t = T -> beta_0
+    assert s.betas[0] == pytest.approx(BT, rel=1e-4)  # t = 1 -> ~beta_T
+    nichol = NoiseSchedule(ScheduleConfig("cosine_nichol"))
+    assert np.all(np.diff(nichol.betas) >= 0)  # the Nichol cosine increases
+
+
+def test_endpoints_linear_sigmoid() -> None:
+    lin = NoiseSchedule(ScheduleConfig("linear"))
+    assert lin.betas[0] == B0 and lin.betas[-1] == pytest.approx(BT, rel=1e-15)
+    sig = NoiseSchedule(ScheduleConfig("sigmoid"))
+    assert np.all(np.diff(sig.betas) > 0)
+
+
+@pytest.mark.parametrize("name", SCHEDULE_NAMES)
+def test_config_round_trip(name: str) -> None:
+    cfg = ScheduleConfig(name, num_train_timesteps=50, beta_start=1e-4, beta_end=0.02)
+    d = json.loads(json.dumps(cfg.to_dict()))
+    back = ScheduleConfig.from_dict(d)
+    assert back == cfg
+    np.testing.assert_array_equal(NoiseSchedule(back).sigmas, NoiseSchedule(cfg).sigmas)
+    np.testing.assert_array_equal(NoiseSchedule.from_dict(d).betas, NoiseSchedule(cfg).betas)
+
+
+def test_bad_config() -> None:
+    with pytest.raises(InputError, match="unknown noise schedule 'cosin'"):
+        ScheduleConfig("cosin")
+    with pytest.raises(InputError, match="num_train_timesteps"):
+        ScheduleConfig("linear", num_train_timesteps=0)
+    with pytest.raises(InputError, match="beta_end"):
+        ScheduleConfig("linear", beta_end=1.5)
+    with pytest.raises(InputError, match="unknown ScheduleConfig keys"):
+        ScheduleConfig.from_dict({"name": "linear", "T": 3})
+    with pytest.raises(InputError, match="out of range"):
+        NoiseSchedule().sigma(1000)
+
+
+def test_runtime_imports_without_torch() -> None:
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import diffssc_runtime.schedules, diffssc_runtime.samplers\n"
+        "assert 'torch' not in sys.modules or sys.modules['torch'] is None\n"
+        "s = diffssc_runtime.schedules.NoiseSchedule()\n"
+        "smp = diffssc_runtime.samplers.make_sampler(s, diffssc_runtime.samplers.SamplerConfig())\n"
+        "print('ok', smp.num_steps)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "ok 50"
