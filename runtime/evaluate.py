@@ -1,0 +1,169 @@
+"""`diffssc evaluate --pred DIR --gt DIR [--volume pano|kitti] [--json]`.
+
+Ground truth (`--gt`): a dataset root whose `sequences/SS/voxels/` (V_kitti) or
+`sequences/SS/voxels_pano/` (V_pano) hold `FFFFFF.label` (uint16 raw ids) + `FFFFFF.invalid`.
+
+Predictions (`--pred`), looked up per ground-truth frame SS/FFFFFF in this order:
+  1. `PRED/sequences/SS/predictions/FFFFFF.label` (`predictions_pano/` for --volume pano):
+     the semantic-kitti-api submission layout, uint16 raw ids on the volume's grid;
+  2. point predictions `PRED/sequences/SS/predictions/FFFFFF.{npz,ply}`,
+     `PRED/sequences/SS/FFFFFF.{npz,ply}`, or flat `PRED/FFFFFF.{npz,ply}` (flat files only when
+     the ground truth has a single sequence): points [N, 3] float32 in the scan's LiDAR frame and
+     labels [N] learning classes 0..19 (NPZ keys `points`, `labels`; PLY vertex x, y, z, label),
+     voxelized into the volume (majority class per voxel).
+Frames without a prediction are skipped (listed on stderr); no match at all is an error.
+
+Scores: semantic-kitti-api evaluate_completion.py (see metrics.py), accumulated over all frames in
+one confusion matrix. IoU, precision, recall, mIoU and per-class IoU are PERCENTAGES (0-100) in
+both the table and the JSON. Chamfer distance (metres, mean over frames) compares point
+predictions with `GT/sequences/SS/gt_points/FFFFFF.npz`, both cropped to the volume; it is null
+when predictions are voxels or no gt_points exist.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import classes, formats, metrics
+from .errors import InputError
+from .formats import Volume
+
+
+@dataclass(frozen=True)
+class GTFrame:
+    """One ground-truth frame: sequence id, frame id, label file path."""
+
+    sequence: str
+    frame: str
+    label_path: Path
+
+
+def find_gt_frames(gt_root: Path, volume: Volume) -> list[GTFrame]:
+    """All `sequences/SS/<voxel dir>/FFFFFF.label` under the dataset root, sorted."""
+    seq_root = gt_root / "sequences"
+    if not seq_root.is_dir():
+        raise InputError(f"--gt {gt_root}: no sequences/ folder (expected a dataset root with "
+                         f"sequences/SS/{formats.VOXEL_DIRS[volume.name]}/FFFFFF.label)")
+    vdir = formats.VOXEL_DIRS[volume.name]
+    frames = [GTFrame(p.parent.parent.name, p.stem, p)
+              for p in sorted(seq_root.glob(f"*/{vdir}/*.label"))]
+    if not frames:
+        raise InputError(f"--gt {gt_root}: no sequences/SS/{vdir}/*.label files (run "
+                         f"`diffssc data gt --root {gt_root} --sequence SS --volume {volume.name}`)")
+    return frames
+
+
+def find_prediction(pred_root: Path, f: GTFrame, volume: Volume, flat_ok: bool) -> Path | None:
+    """The prediction file of a GT frame (see module doc for the search order), or None."""
+    pdir = "predictions" if volume.name == "kitti" else f"predictions_{volume.name}"
+    seq = pred_root / "sequences" / f.sequence
+    candidates = [seq / pdir / f"{f.frame}.label"]
+    for ext in ("npz", "ply"):
+        candidates += [seq / pdir / f"{f.frame}.{ext}", seq / f"{f.frame}.{ext}"]
+    if flat_ok:
+        candidates += [pred_root / f"{f.frame}.npz", pred_root / f"{f.frame}.ply"]
+    return next((c for c in candidates if c.is_file()), None)
+
+
+def load_point_prediction(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(points [N, 3] float32, labels [N] int64 learning classes) from `.npz` or `.ply`."""
+    if path.suffix == ".npz":
+        d = formats.read_npz(path, required=("points", "labels"))
+        pts, lab = np.asarray(d["points"], np.float32), np.asarray(d["labels"]).reshape(-1)
+    else:
+        d = formats.read_ply(path)
+        if "label" not in d:
+            raise InputError(f"{path}: PLY prediction needs a per-vertex 'label' property")
+        pts, lab = d["points"], d["label"]
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) != len(lab):
+        raise InputError(f"{path}: need points [N, 3] and labels [N], got {pts.shape} / {lab.shape}")
+    formats.check_finite(pts, path)
+    return pts, lab.astype(np.int64)
+
+
+def _crop(points: np.ndarray, volume: Volume) -> np.ndarray:
+    _, inside = volume.voxel_indices(points)
+    return points[inside]
+
+
+def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kitti"
+             ) -> dict[str, object]:
+    """Score predictions against ground truth; returns the JSON-ready result dict."""
+    volume = formats.get_volume(volume_name)
+    pred_root, gt_root = Path(pred_root), Path(gt_root)
+    if not pred_root.is_dir():
+        raise InputError(f"--pred {pred_root}: not a folder")
+    gt_frames = find_gt_frames(gt_root, volume)
+    flat_ok = len({f.sequence for f in gt_frames}) == 1
+    conf = np.zeros((classes.NUM_CLASSES, classes.NUM_CLASSES), np.int64)
+    chamfers: list[float] = []
+    missing: list[str] = []
+    n = 0
+    for f in gt_frames:
+        ppath = find_prediction(pred_root, f, volume, flat_ok)
+        if ppath is None:
+            missing.append(f"{f.sequence}/{f.frame}")
+            continue
+        target = classes.ssc_map(formats.read_voxel_label(f.label_path, volume))
+        invalid = formats.read_voxel_bits(f.label_path.with_suffix(".invalid"), volume)
+        if ppath.suffix == ".label":
+            pred = metrics.raw_to_ssc_prediction(formats.read_voxel_label(ppath, volume))
+        else:
+            pts, lab = load_point_prediction(ppath)
+            pred = metrics.voxelize_prediction(pts, lab, volume)
+            gt_pts_path = gt_root / "sequences" / f.sequence / "gt_points" / f"{f.frame}.npz"
+            if gt_pts_path.is_file():
+                gt_pts = _crop(formats.read_npz(gt_pts_path, ("points",))["points"], volume)
+                p_pts = _crop(pts, volume)
+                if len(gt_pts) and len(p_pts):
+                    chamfers.append(metrics.chamfer_distance(p_pts, gt_pts))
+        conf += metrics.confusion_matrix(pred, target, invalid)
+        n += 1
+    if n == 0:
+        raise InputError(f"--pred {pred_root}: no prediction matches any of the {len(gt_frames)} "
+                         f"ground-truth frames (expected e.g. {pred_root}/sequences/"
+                         f"{gt_frames[0].sequence}/predictions/{gt_frames[0].frame}.label or "
+                         f".npz; see docs/data.md)")
+    if missing:
+        print(f"diffssc evaluate: {len(missing)} ground-truth frames have no prediction and were "
+              f"skipped: {', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}",
+              file=sys.stderr)
+    s = metrics.ssc_scores(conf)
+    pct = 100.0
+    return {
+        "iou": s.iou * pct, "miou": s.miou * pct, "precision": s.precision * pct,
+        "recall": s.recall * pct,
+        "per_class": {k: v * pct for k, v in s.per_class().items()},
+        "chamfer": float(np.mean(chamfers)) if chamfers else None,
+        "frames": n, "volume": volume.name,
+    }
+
+
+def format_table(result: dict[str, object]) -> str:
+    """Human-readable per-class table (percentages)."""
+    lines = [f"SSC evaluation, volume {result['volume']}, {result['frames']} frames (percent)",
+             f"{'class':<16}{'IoU':>8}"]
+    for name, v in result["per_class"].items():  # type: ignore[union-attr]
+        lines.append(f"{name:<16}{v:8.2f}")
+    lines += ["-" * 24, f"{'mIoU':<16}{result['miou']:8.2f}", f"{'IoU (completion)':<16}"
+              f"{result['iou']:8.2f}", f"{'precision':<16}{result['precision']:8.2f}",
+              f"{'recall':<16}{result['recall']:8.2f}"]
+    cd = result["chamfer"]
+    lines.append(f"{'Chamfer (m)':<16}{'n/a' if cd is None else f'{cd:8.4f}':>8}")
+    return "\n".join(lines)
+
+
+def evaluate_main(args: argparse.Namespace) -> int:
+    """Entry point of `diffssc evaluate`."""
+    result = evaluate(args.pred, args.gt, args.volume)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(format_table(result))
+    return 0

@@ -1,0 +1,181 @@
+"""SSC scores exactly as semantic-kitti-api `evaluate_completion.py`, plus Chamfer distance.
+
+Scoring (DESIGN.md "Data and evaluation facts"; semantic-kitti-api evaluate_completion.py and
+auxiliary/np_ioueval.py):
+
+- Both grids are mapped raw -> SSC classes (`classes.ssc_map`: 0 empty, 1..19, 255 ignore).
+- A voxel is scored only where the target is not 255 and not invalid (`get_eval_mask`).
+- Confusion matrix `conf[pred, target]` (rows = prediction, cols = ground truth), 20 x 20.
+- per-class IoU_c = tp / (tp + fp + fn + 1e-15) (np_ioueval.getIoU with ignore = []): a class
+  absent from both prediction and target has IoU 0 and still counts in the mean.
+- mIoU = mean of IoU_1..IoU_19 (class_jaccard[1:].mean()).
+- completion IoU = conf[1:, 1:].sum() / (conf.sum() - conf[0, 0]);
+  precision = conf[1:, 1:].sum() / (conf[1:, :].sum() + eps);
+  recall = conf[1:, 1:].sum() / (conf[:, 1:].sum() + eps), eps = float32 machine epsilon.
+  Where the API would divide 0 by 0 (completion IoU with nothing but empty voxels) we return 0.
+
+One deviation, forced: the API also maps the *prediction* through the scoring map, so a
+predicted raw 1/52/99 becomes 255 and crashes its 20 x 20 matrix; here a predicted 255 counts as
+empty (0).
+
+Functions return fractions in [0, 1]; `diffssc evaluate` reports percentages.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .classes import CLASS_NAMES, IGNORE_INDEX, NUM_CLASSES, learning_map
+from .errors import InputError
+from .formats import Volume, voxelize_labels
+
+_EPS = float(np.finfo(np.float32).eps)
+
+
+def confusion_matrix(pred: np.ndarray, target: np.ndarray, invalid: np.ndarray | None = None,
+                     num_classes: int = NUM_CLASSES) -> np.ndarray:
+    """Confusion matrix conf[pred, target] over scored voxels.
+
+    Args:
+        pred: [...] SSC classes (0..C-1; 255 counts as 0).
+        target: [...] SSC classes (0..C-1, 255 = ignore).
+        invalid: [...] bool/0-1, True = not scored (optional).
+    Returns:
+        [C, C] int64.
+    """
+    pred = np.asarray(pred).reshape(-1).astype(np.int64)  # [V]
+    target = np.asarray(target).reshape(-1).astype(np.int64)  # [V]
+    if pred.shape != target.shape:
+        raise InputError(f"prediction has {pred.size} voxels, ground truth {target.size}")
+    mask = target != IGNORE_INDEX
+    if invalid is not None:
+        mask &= ~np.asarray(invalid, dtype=bool).reshape(-1)
+    pred = np.where(pred == IGNORE_INDEX, 0, pred)[mask]
+    target = target[mask]
+    if pred.size and (pred.max() >= num_classes or pred.min() < 0):
+        raise InputError(f"predicted classes must be in [0, {num_classes - 1}]")
+    if target.size and (target.max() >= num_classes or target.min() < 0):
+        raise InputError(f"target classes must be in [0, {num_classes - 1}] or 255")
+    return np.bincount(pred * num_classes + target, minlength=num_classes ** 2).reshape(
+        num_classes, num_classes).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class SSCScores:
+    """Scores from a confusion matrix (fractions in [0, 1]).
+
+    Attributes:
+        iou: completion IoU (occupied vs empty).  precision, recall: of occupancy.
+        miou: mean IoU over classes 1..C-1.  per_class_iou: [C] (index 0 = empty).
+    """
+
+    iou: float
+    precision: float
+    recall: float
+    miou: float
+    per_class_iou: np.ndarray
+
+    def per_class(self, names: tuple[str, ...] = CLASS_NAMES) -> dict[str, float]:
+        """{class name: IoU} for classes 1..C-1."""
+        return {names[c]: float(self.per_class_iou[c]) for c in range(1, len(self.per_class_iou))}
+
+
+def ssc_scores(conf: np.ndarray) -> SSCScores:
+    """Completion IoU, precision, recall, per-class IoU and mIoU (evaluate_completion.py)."""
+    conf = np.asarray(conf, dtype=np.float64)  # [C, C] rows pred, cols target
+    tp = np.diag(conf)
+    fp = conf.sum(axis=1) - tp
+    fn = conf.sum(axis=0) - tp
+    per_class = tp / (tp + fp + fn + 1e-15)  # [C]
+    occ_tp = conf[1:, 1:].sum()
+    denom = conf.sum() - conf[0, 0]
+    return SSCScores(
+        iou=float(occ_tp / denom) if denom > 0 else 0.0,
+        precision=float(occ_tp / (conf[1:, :].sum() + _EPS)),
+        recall=float(occ_tp / (conf[:, 1:].sum() + _EPS)),
+        miou=float(per_class[1:].mean()),
+        per_class_iou=per_class,
+    )
+
+
+def voxelize_prediction(points: np.ndarray, labels: np.ndarray, volume: Volume) -> np.ndarray:
+    """Voxelize predicted points [N, 3] with learning classes [N] into `volume`.
+
+    Majority class per voxel (ties -> smallest class); points of class 0 only occupy a voxel
+    nobody else does, and such a voxel stays empty (0). Returns [X, Y, Z] uint8 SSC classes.
+    """
+    labels = np.asarray(labels).reshape(-1)
+    if labels.size and (labels.min() < 0 or labels.max() >= NUM_CLASSES):
+        raise InputError(f"point labels must be learning classes 0..{NUM_CLASSES - 1}, got "
+                         f"range [{labels.min()}, {labels.max()}]")
+    grid, _ = voxelize_labels(points, labels, volume, unlabeled=0)
+    return grid.astype(np.uint8)
+
+
+def raw_to_ssc_prediction(raw: np.ndarray) -> np.ndarray:
+    """Raw ids of a submission `.label` -> SSC classes, ignore classes counted as empty."""
+    return learning_map(raw)
+
+
+def _grid_keys(cells: np.ndarray, span: np.ndarray) -> np.ndarray:
+    return (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
+
+
+def nearest_distances(query: np.ndarray, ref: np.ndarray, cell: float = 0.1,
+                      max_pairs: int = 4_000_000) -> np.ndarray:
+    """Exact Euclidean distance from each query point [N, 3] to its nearest ref point [M, 3].
+
+    Voxel hash with growing cells: a neighbour found within distance h among the 27 cells of
+    size h around a query is provably the nearest; unresolved queries retry with h * 4, and a
+    chunked brute force finishes any rest. Returns [N] float64.
+    """
+    q = np.asarray(query, dtype=np.float64)[:, :3]
+    r = np.asarray(ref, dtype=np.float64)[:, :3]
+    if len(r) == 0:
+        raise InputError("nearest neighbours: the reference cloud is empty")
+    out = np.full(len(q), np.inf)
+    todo = np.arange(len(q))
+    lo = np.minimum(q.min(0), r.min(0)) if len(q) else r.min(0)
+    extent = float(np.max(np.maximum(q.max(0), r.max(0)) - lo)) if len(q) else 0.0
+    h = cell
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    while len(todo) and h <= 2 * extent + cell:
+        rc = np.floor((r - lo) / h).astype(np.int64) + 1  # [M, 3] (>= 1: neighbours stay >= 0)
+        span = rc.max(0) + 2
+        rkey = _grid_keys(rc, span)
+        order = np.argsort(rkey, kind="stable")
+        rkey_s, r_s = rkey[order], r[order]
+        qc = np.floor((q[todo] - lo) / h).astype(np.int64) + 1  # [T, 3]
+        best = np.full(len(todo), np.inf)
+        chunk = max(1, max_pairs // (27 * max(1, int(len(r) / max(1, len(np.unique(rkey_s)))))))
+        for a in range(0, len(todo), chunk):
+            qi = np.arange(a, min(a + chunk, len(todo)))
+            nk = _grid_keys((qc[qi, None, :] + offsets[None]).reshape(-1, 3), span)  # [t*27]
+            lo_i = np.searchsorted(rkey_s, nk, "left")
+            cnt = np.searchsorted(rkey_s, nk, "right") - lo_i
+            owner = np.repeat(np.repeat(qi, 27), cnt)  # [P] index into todo
+            start = np.repeat(lo_i - (np.cumsum(cnt) - cnt), cnt)
+            ridx = start + np.arange(int(cnt.sum()))
+            d2 = ((r_s[ridx] - q[todo[owner]]) ** 2).sum(1)  # [P]
+            np.minimum.at(best, owner, d2)
+        best = np.sqrt(best)
+        done = best <= h
+        out[todo[done]] = best[done]
+        todo = todo[~done]
+        h *= 4
+    for a in range(0, len(todo), 256):  # brute force for what is left
+        idx = todo[a:a + 256]
+        for b in range(0, len(r), 200_000):
+            d = np.sqrt(((q[idx, None, :] - r[None, b:b + 200_000]) ** 2).sum(-1)).min(1)
+            out[idx] = np.minimum(out[idx], d)
+    return out
+
+
+def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Symmetric Chamfer distance in metres (LiDiff convention):
+    0.5 * (mean_a min_b |a - b| + mean_b min_a |b - a|), exact nearest neighbours."""
+    if len(a) == 0 or len(b) == 0:
+        raise InputError("Chamfer distance needs two non-empty point clouds")
+    return 0.5 * (float(nearest_distances(a, b).mean()) + float(nearest_distances(b, a).mean()))

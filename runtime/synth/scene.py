@@ -1,0 +1,433 @@
+"""Deterministic procedural street scenes, represented analytically.
+
+A scene is a set of primitives in a world frame (x along the road, y to the left, z up, ground
+at z = 0): axis-aligned boxes (buildings, fences, vehicles, bikes, sign plates), vertical
+cylinders (poles, trunks, people, riders), axis-aligned ellipsoids (tree crowns, bushes) and
+labelled rectangles of the ground plane (road, lane marking, parking, sidewalk, terrain,
+other-ground). Every primitive carries a RAW SemanticKITTI id and an instance id, so the
+simulated LiDAR (lidar.py) can ray-cast them with true occlusion and write SemanticKITTI labels.
+
+Boxes may move (velocity in m/s; raw ids 252+ for moving classes); `Scene.at(t)` places them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, Mapping
+
+import numpy as np
+
+# raw SemanticKITTI ids used by the generator
+RAW = {
+    "car": 10, "bicycle": 11, "motorcycle": 15, "truck": 18, "other-vehicle": 20, "person": 30,
+    "bicyclist": 31, "road": 40, "parking": 44, "sidewalk": 48, "other-ground": 49,
+    "building": 50, "fence": 51, "lane-marking": 60, "vegetation": 70, "trunk": 71,
+    "terrain": 72, "pole": 80, "traffic-sign": 81, "moving-car": 252,
+}
+
+SYNTH_CLASSES: tuple[str, ...] = (
+    "road", "sidewalk", "parking", "terrain", "other-ground", "building", "fence", "vegetation",
+    "trunk", "pole", "traffic-sign", "car", "truck", "other-vehicle", "bicycle", "motorcycle",
+    "person", "bicyclist",
+)
+"""Learning-class names every 100-frame synthetic sequence contains."""
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Analytic primitives of one scene (world frame, metres).
+
+    Attributes:
+        box_lo, box_hi: [B, 3] box corners at t = 0.   box_vel: [B, 3] m/s.
+        box_raw, box_inst: [B] raw id / instance id.
+        cyl: [C, 5] (cx, cy, radius, z0, z1) vertical cylinders.   cyl_raw, cyl_inst: [C].
+        ell: [E, 6] (cx, cy, cz, rx, ry, rz) axis-aligned ellipsoids.   ell_raw, ell_inst: [E].
+        ground_rects: [G, 4] (x0, x1, y0, y1) labelled ground rectangles; later rows win.
+        ground_raw: [G] raw id per rectangle.   ground_default: raw id elsewhere on z = 0.
+    """
+
+    box_lo: np.ndarray
+    box_hi: np.ndarray
+    box_vel: np.ndarray
+    box_raw: np.ndarray
+    box_inst: np.ndarray
+    cyl: np.ndarray
+    cyl_raw: np.ndarray
+    cyl_inst: np.ndarray
+    ell: np.ndarray
+    ell_raw: np.ndarray
+    ell_inst: np.ndarray
+    ground_rects: np.ndarray
+    ground_raw: np.ndarray
+    ground_default: int = RAW["terrain"]
+
+    def at(self, t: float) -> "Scene":
+        """The scene at time t seconds (moving boxes displaced by velocity * t)."""
+        if not np.any(self.box_vel):
+            return self
+        shift = self.box_vel * t  # [B, 3]
+        return replace(self, box_lo=self.box_lo + shift, box_hi=self.box_hi + shift)
+
+    def ground_label(self, xy: np.ndarray) -> np.ndarray:
+        """Raw ground id at [N, 2] positions on z = 0 -> [N] uint16."""
+        out = np.full(len(xy), self.ground_default, np.uint16)  # [N]
+        for (x0, x1, y0, y1), raw in zip(self.ground_rects, self.ground_raw):
+            m = (xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1)
+            out[m] = raw
+        return out
+
+
+class SceneBuilder:
+    """Collects primitives, then `build()` returns an immutable Scene."""
+
+    def __init__(self, ground_default: int = RAW["terrain"]) -> None:
+        self._boxes: list[tuple[float, ...]] = []
+        self._cyls: list[tuple[float, ...]] = []
+        self._ells: list[tuple[float, ...]] = []
+        self._ground: list[tuple[float, ...]] = []
+        self._ground_default = ground_default
+        self._next_inst = 1
+
+    def new_instance(self) -> int:
+        """A fresh instance id (for 'thing' classes)."""
+        self._next_inst += 1
+        return self._next_inst - 1
+
+    def box(self, lo: tuple[float, float, float], hi: tuple[float, float, float], raw: int,
+            inst: int = 0, vel: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+        self._boxes.append((*lo, *hi, *vel, raw, inst))
+
+    def cylinder(self, cx: float, cy: float, r: float, z0: float, z1: float, raw: int,
+                 inst: int = 0) -> None:
+        self._cyls.append((cx, cy, r, z0, z1, raw, inst))
+
+    def ellipsoid(self, c: tuple[float, float, float], radii: tuple[float, float, float],
+                  raw: int, inst: int = 0) -> None:
+        self._ells.append((*c, *radii, raw, inst))
+
+    def ground(self, x0: float, x1: float, y0: float, y1: float, raw: int) -> None:
+        self._ground.append((x0, x1, y0, y1, raw))
+
+    def build(self) -> Scene:
+        b = np.array(self._boxes, np.float64).reshape(-1, 11)  # [B, 11]
+        c = np.array(self._cyls, np.float64).reshape(-1, 7)  # [C, 7]
+        e = np.array(self._ells, np.float64).reshape(-1, 8)  # [E, 8]
+        g = np.array(self._ground, np.float64).reshape(-1, 5)  # [G, 5]
+        return Scene(
+            box_lo=b[:, 0:3], box_hi=b[:, 3:6], box_vel=b[:, 6:9],
+            box_raw=b[:, 9].astype(np.uint16), box_inst=b[:, 10].astype(np.uint16),
+            cyl=c[:, :5], cyl_raw=c[:, 5].astype(np.uint16), cyl_inst=c[:, 6].astype(np.uint16),
+            ell=e[:, :6], ell_raw=e[:, 6].astype(np.uint16), ell_inst=e[:, 7].astype(np.uint16),
+            ground_rects=g[:, :4], ground_raw=g[:, 4].astype(np.uint16),
+            ground_default=self._ground_default,
+        )
+
+
+@dataclass(frozen=True)
+class EgoPath:
+    """Ego trajectory along the road: x = start_x + speed * t, y = lane_y + amp sin(2 pi x / period).
+
+    Attributes are metres, m/s; the sensor rides at `height` above the ground.
+    """
+
+    start_x: float
+    lane_y: float
+    speed: float
+    amp: float
+    period: float
+    height: float = 1.73
+
+    def poses(self, times: np.ndarray, seed: int = 0, tilt_deg: float = 0.3) -> np.ndarray:
+        """World-frame LiDAR poses [M, 4, 4] at `times` (yaw follows the path tangent, small
+        deterministic roll/pitch wobble of +-tilt_deg)."""
+        t = np.asarray(times, np.float64)  # [M]
+        x = self.start_x + self.speed * t
+        w = 2 * np.pi / self.period
+        y = self.lane_y + self.amp * np.sin(w * x)
+        yaw = np.arctan(self.amp * w * np.cos(w * x))  # [M]
+        rng = np.random.default_rng([seed, 7])
+        phase = rng.uniform(0, 2 * np.pi, 2)
+        roll = np.deg2rad(tilt_deg) * np.sin(0.9 * t + phase[0])
+        pitch = np.deg2rad(tilt_deg) * np.sin(0.7 * t + phase[1])
+        cy, sy, cr, sr, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+        m = len(t)
+        rz = np.zeros((m, 3, 3)); rz[:, 0, 0] = cy; rz[:, 0, 1] = -sy; rz[:, 1, 0] = sy; rz[:, 1, 1] = cy; rz[:, 2, 2] = 1
+        ry = np.zeros((m, 3, 3)); ry[:, 0, 0] = cp; ry[:, 0, 2] = sp; ry[:, 2, 0] = -sp; ry[:, 2, 2] = cp; ry[:, 1, 1] = 1
+        rx = np.zeros((m, 3, 3)); rx[:, 1, 1] = cr; rx[:, 1, 2] = -sr; rx[:, 2, 1] = sr; rx[:, 2, 2] = cr; rx[:, 0, 0] = 1
+        poses = np.tile(np.eye(4), (m, 1, 1))  # [M, 4, 4]
+        poses[:, :3, :3] = rz @ ry @ rx
+        poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3] = x, y, self.height
+        return poses
+
+
+@dataclass
+class SceneConfig:
+    """Procedural street parameters (ranges are sampled per seed).
+
+    Attributes:
+        seed: scene seed.   length: metres of road the ego drives (the scene adds `margin`
+        on both ends).   *_per_100m: mean object counts per 100 m and side.
+    """
+
+    seed: int = 0
+    length: float = 100.0
+    margin: float = 80.0
+    road_half_width: tuple[float, float] = (3.5, 5.0)
+    sidewalk_width: tuple[float, float] = (2.0, 4.0)
+    terrain_width: tuple[float, float] = (1.0, 6.0)
+    building_height: tuple[float, float] = (4.0, 16.0)
+    speed: tuple[float, float] = (7.0, 11.0)
+    trees_per_100m: float = 6.0
+    poles_per_100m: float = 4.0
+    parked_cars_per_100m: float = 5.0
+    people_per_100m: float = 3.0
+    moving_cars: int = 2
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "SceneConfig":
+        kw = {}
+        for f in fields(cls):
+            if f.name in d:
+                v = d[f.name]
+                kw[f.name] = tuple(v) if isinstance(v, list) else v
+        return cls(**kw)
+
+
+@dataclass
+class _Ctx:
+    b: SceneBuilder
+    rng: np.random.Generator
+    w: float  # road half width
+    park: float  # parking band width (both sides)
+    sw: float  # sidewalk width
+    terr: float  # terrain width
+    x0: float
+    x1: float
+    occupied: list[tuple[float, float, float, float]] = field(default_factory=list)
+
+    @property
+    def side_in(self) -> float:  # |y| where the sidewalk starts
+        return self.w + self.park
+
+    @property
+    def building_y(self) -> float:
+        return self.w + self.park + self.sw + self.terr
+
+    def free(self, x0: float, x1: float, y0: float, y1: float) -> bool:
+        """Reserve a footprint if it overlaps nothing placed so far."""
+        for a0, a1, b0, b1 in self.occupied:
+            if x0 < a1 and a0 < x1 and y0 < b1 and b0 < y1:
+                return False
+        self.occupied.append((x0, x1, y0, y1))
+        return True
+
+
+def _vehicle(ctx: _Ctx, kind: str, x: float, y: float, moving_vel: float = 0.0) -> bool:
+    """Place a vehicle centred at (x, y), long axis along x. Two boxes (body + cabin) for cars."""
+    r = ctx.rng
+    dims = {"car": (r.uniform(3.9, 4.7), r.uniform(1.7, 1.9), r.uniform(1.4, 1.6)),
+            "truck": (r.uniform(6.0, 9.0), r.uniform(2.3, 2.5), r.uniform(2.8, 3.5)),
+            "other-vehicle": (r.uniform(10.0, 12.5), 2.5, r.uniform(3.0, 3.3)),
+            "motorcycle": (r.uniform(1.9, 2.2), 0.7, r.uniform(1.1, 1.3)),
+            "bicycle": (r.uniform(1.6, 1.8), 0.45, r.uniform(0.95, 1.1))}[kind]
+    length, width, height = dims
+    if moving_vel == 0.0 and not ctx.free(x - length / 2 - 0.3, x + length / 2 + 0.3,
+                                          y - width / 2 - 0.2, y + width / 2 + 0.2):
+        return False
+    raw = RAW["moving-car"] if moving_vel else RAW[kind]
+    inst = ctx.b.new_instance()
+    vel = (moving_vel, 0.0, 0.0)
+    lo = (x - length / 2, y - width / 2)
+    hi = (x + length / 2, y + width / 2)
+    if kind == "car":
+        ctx.b.box((lo[0], lo[1], 0.25), (hi[0], hi[1], 0.95), raw, inst, vel)
+        cab0 = lo[0] + 0.2 * length
+        ctx.b.box((cab0, lo[1] + 0.1, 0.95), (cab0 + 0.55 * length, hi[1] - 0.1, height), raw, inst, vel)
+    elif kind == "truck":
+        cab = 2.0
+        ctx.b.box((hi[0] - cab, lo[1], 0.4), (hi[0], hi[1], height * 0.85), raw, inst, vel)
+        ctx.b.box((lo[0], lo[1], 0.8), (hi[0] - cab - 0.3, hi[1], height), raw, inst, vel)
+    else:
+        z0 = 0.3 if kind in ("other-vehicle", "motorcycle", "bicycle") else 0.25
+        ctx.b.box((lo[0], lo[1], z0), (hi[0], hi[1], height), raw, inst, vel)
+        if kind in ("motorcycle", "bicycle"):  # wheels touch the ground: a low thin box
+            ctx.b.box((lo[0], y - 0.05, 0.0), (hi[0], y + 0.05, z0), raw, inst, vel)
+    return True
+
+
+def _person(ctx: _Ctx, x: float, y: float) -> bool:
+    if not ctx.free(x - 0.4, x + 0.4, y - 0.4, y + 0.4):
+        return False
+    r = ctx.rng.uniform(0.22, 0.28)
+    ctx.b.cylinder(x, y, r, 0.0, ctx.rng.uniform(1.6, 1.85), RAW["person"], ctx.b.new_instance())
+    return True
+
+
+def _bicyclist(ctx: _Ctx, x: float, y: float) -> bool:
+    if not ctx.free(x - 1.1, x + 1.1, y - 0.5, y + 0.5):
+        return False
+    inst = ctx.b.new_instance()
+    ctx.b.box((x - 0.85, y - 0.2, 0.0), (x + 0.85, y + 0.2, 1.0), RAW["bicyclist"], inst)
+    ctx.b.cylinder(x - 0.1, y, 0.22, 1.0, ctx.rng.uniform(1.7, 1.85), RAW["bicyclist"], inst)
+    return True
+
+
+def _tree(ctx: _Ctx, x: float, y: float) -> bool:
+    r = ctx.rng
+    if not ctx.free(x - 0.5, x + 0.5, y - 0.5, y + 0.5):
+        return False
+    h = r.uniform(2.0, 4.0)
+    ctx.b.cylinder(x, y, r.uniform(0.15, 0.3), 0.0, h + 0.5, RAW["trunk"])
+    rad = r.uniform(1.5, 3.0)
+    ctx.b.ellipsoid((x, y, h + rad * 0.8), (rad, rad, rad * r.uniform(0.7, 1.0)), RAW["vegetation"])
+    return True
+
+
+def _pole(ctx: _Ctx, x: float, y: float, sign: bool) -> bool:
+    if not ctx.free(x - 0.3, x + 0.3, y - 0.3, y + 0.3):
+        return False
+    r = ctx.rng
+    if sign:
+        top = r.uniform(2.6, 3.2)
+        ctx.b.cylinder(x, y, 0.05, 0.0, top, RAW["pole"])
+        half = r.uniform(0.3, 0.45)
+        ctx.b.box((x - 0.04 - 0.06, y - half, top - 2 * half), (x - 0.06 + 0.04, y + half, top),
+                  RAW["traffic-sign"])
+    else:
+        ctx.b.cylinder(x, y, r.uniform(0.08, 0.15), 0.0, r.uniform(5.0, 8.0), RAW["pole"])
+    return True
+
+
+def _side_y(ctx: _Ctx, side: int, band: str) -> float:
+    """A y inside a lateral band ('park', 'sidewalk', 'terrain') on side +1 (left) / -1 (right)."""
+    lo, hi = {"park": (ctx.w, ctx.w + ctx.park),
+              "sidewalk": (ctx.side_in + 0.5, ctx.side_in + ctx.sw - 0.5),
+              "terrain": (ctx.side_in + ctx.sw + 0.7, ctx.building_y - 0.7)}[band]
+    if hi <= lo:
+        hi = lo
+    return side * float(ctx.rng.uniform(lo, hi)) if band != "park" else side * (lo + hi) / 2
+
+
+def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
+    """Build the scene and the ego path of `cfg.seed` (deterministic).
+
+    The first 45 m ahead of the start hold one instance of every class of SYNTH_CLASSES close
+    to the road, so even a short sequence sees most classes.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    w = float(rng.uniform(*cfg.road_half_width))
+    ctx = _Ctx(SceneBuilder(), rng, w, 2.5, float(rng.uniform(*cfg.sidewalk_width)),
+               float(rng.uniform(*cfg.terrain_width)), -cfg.margin, cfg.length + cfg.margin)
+    b, x0, x1 = ctx.b, ctx.x0, ctx.x1
+
+    # ---- ground: road, lane marking, parking patches, sidewalks, other-ground patches
+    b.ground(x0, x1, -w - ctx.park, w + ctx.park, RAW["road"])
+    for xs in np.arange(x0, x1, 6.0):
+        b.ground(xs, xs + 3.0, -0.08, 0.08, RAW["lane-marking"])
+    for side in (1, -1):
+        ys = sorted((side * ctx.side_in, side * (ctx.side_in + ctx.sw)))
+        b.ground(x0, x1, ys[0], ys[1], RAW["sidewalk"])
+    parking: list[tuple[int, float, float]] = [(1, 8.0, 30.0)]  # guaranteed, left side
+    xs = 35.0
+    while xs < x1:
+        if rng.random() < 0.5:
+            ln = float(rng.uniform(15, 40))
+            parking.append((int(rng.choice([1, -1])), xs, xs + ln))
+            xs += ln
+        xs += float(rng.uniform(10, 40))
+    for side, a, e in parking:
+        ys = sorted((side * ctx.w, side * (ctx.w + ctx.park)))
+        b.ground(a, e, ys[0], ys[1], RAW["parking"])
+    og: list[tuple[int, float, float]] = [(-1, 12.0, 18.0)]  # guaranteed driveway, right side
+    for xs in rng.uniform(x0, x1, int(cfg.length / 40) + 2):
+        og.append((int(rng.choice([1, -1])), float(xs), float(xs + rng.uniform(4, 10))))
+    for side, a, e in og:
+        ys = sorted((side * (ctx.side_in + ctx.sw), side * ctx.building_y))
+        b.ground(a, e, ys[0], ys[1], RAW["other-ground"])
+
+    # ---- buildings and fences along both sides
+    hmin, hmax = cfg.building_height
+    for side in (1, -1):
+        xs = x0 + float(rng.uniform(0, 10))
+        while xs < x1:
+            ln = float(rng.uniform(8, 30))
+            depth = float(rng.uniform(8, 15))
+            yb = ctx.building_y + float(rng.uniform(0, 2))
+            ys = sorted((side * yb, side * (yb + depth)))
+            b.box((xs, ys[0], 0.0), (xs + ln, ys[1], float(rng.uniform(hmin, hmax))), RAW["building"])
+            xs += ln
+            gap = float(rng.uniform(2, 12))
+            if gap > 4 or rng.random() < 0.3:  # fence across the gap
+                yf = side * (ctx.building_y - 0.3)
+                b.box((xs, yf - 0.06, 0.0), (xs + gap, yf + 0.06, float(rng.uniform(1.0, 2.0))),
+                      RAW["fence"])
+            xs += gap
+    # guaranteed fence close to the start
+    yf = -(ctx.side_in + ctx.sw + 0.3)
+    b.box((4.0, yf - 0.06, 0.0), (16.0, yf + 0.06, 1.4), RAW["fence"])
+
+    # ---- guaranteed objects within the first 45 m ahead of the start
+    left_park = ctx.w + ctx.park / 2
+    _vehicle(ctx, "car", 11.0, left_park)
+    _vehicle(ctx, "motorcycle", 16.0, left_park)
+    _vehicle(ctx, "truck", 24.0, left_park)
+    _vehicle(ctx, "other-vehicle", 40.0, left_park + 0.0)
+    _vehicle(ctx, "bicycle", 9.0, -(ctx.side_in + 0.6))
+    _person(ctx, 13.0, -(ctx.side_in + 1.2))
+    _bicyclist(ctx, 20.0, -(ctx.w - 0.4))
+    _pole(ctx, 7.0, -(ctx.side_in + 0.3), sign=True)
+    _pole(ctx, 18.0, ctx.side_in + 0.3, sign=False)
+    _tree(ctx, 26.0, -(ctx.side_in + ctx.sw + min(1.0, ctx.terr / 2)))
+
+    # ---- random objects along the whole scene
+    span = x1 - x0
+
+    def count(rate: float) -> int:
+        return int(rng.poisson(rate * span / 100.0))
+
+    for _ in range(count(cfg.trees_per_100m) * 2):
+        side = int(rng.choice([1, -1]))
+        band = "terrain" if ctx.terr > 1.6 and rng.random() < 0.6 else "sidewalk"
+        _tree(ctx, float(rng.uniform(x0, x1)), _side_y(ctx, side, band))
+    for _ in range(count(cfg.trees_per_100m)):  # bushes on terrain
+        side = int(rng.choice([1, -1]))
+        y = side * (ctx.side_in + ctx.sw + ctx.terr / 2)
+        x = float(rng.uniform(x0, x1))
+        rad = float(rng.uniform(0.5, min(1.5, max(0.5, ctx.terr / 2))))
+        if ctx.free(x - rad, x + rad, y - rad, y + rad):
+            b.ellipsoid((x, y, rad * 0.5), (rad, rad, rad * 0.8), RAW["vegetation"])
+    for _ in range(count(cfg.poles_per_100m) * 2):
+        side = int(rng.choice([1, -1]))
+        _pole(ctx, float(rng.uniform(x0, x1)), side * (ctx.side_in + 0.3), sign=rng.random() < 0.4)
+    for side, a, e in parking:
+        xs = a + float(rng.uniform(0.5, 3))
+        while xs < e - 2.5:
+            kind = str(rng.choice(["car", "car", "car", "car", "truck", "motorcycle", "other-vehicle"]))
+            if rng.random() < min(1.0, cfg.parked_cars_per_100m / 6.0):
+                _vehicle(ctx, kind, xs + 2.5, side * left_park)
+            xs += float(rng.uniform(5.5, 9.0))
+    for _ in range(count(cfg.people_per_100m) * 2):
+        side = int(rng.choice([1, -1]))
+        x = float(rng.uniform(x0, x1))
+        u = rng.random()
+        if u < 0.6:
+            _person(ctx, x, _side_y(ctx, side, "sidewalk"))
+        elif u < 0.8:
+            _vehicle(ctx, "bicycle", x, _side_y(ctx, side, "sidewalk"))
+        else:
+            _bicyclist(ctx, x, -(ctx.w - 0.4))
+
+    # ---- ego path and moving cars (one ahead in the ego lane, others oncoming)
+    speed = float(rng.uniform(*cfg.speed))
+    ego = EgoPath(start_x=0.0, lane_y=-w / 2, speed=speed, amp=float(rng.uniform(0.1, 0.3)),
+                  period=float(rng.uniform(60, 150)))
+    for k in range(cfg.moving_cars):
+        if k == 0:
+            _vehicle(ctx, "car", float(rng.uniform(14, 22)), -w / 2, moving_vel=speed)
+        else:
+            _vehicle(ctx, "car", float(rng.uniform(30, cfg.length + 40)), w / 2,
+                     moving_vel=-float(rng.uniform(6, 12)))
+    return b.build(), ego

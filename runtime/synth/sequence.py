@@ -1,0 +1,107 @@
+"""Write a synthetic sequence in the full SemanticKITTI layout.
+
+`sequences/SS/velodyne/FFFFFF.bin`, `labels/FFFFFF.label` (RAW ids, instance in the high 16 bits),
+`poses.txt` (camera frame, such that inv(Tr) @ P @ Tr is the LiDAR pose), `calib.txt` (P0..P3 and a
+realistic, synthetic Tr: KITTI axis convention plus a small rotation and offset), `times.txt`
+(10 Hz) and `synth_config.json` (the SynthConfig used, so the data can be regenerated).
+Poses are relative to the first LiDAR pose, as in KITTI (pose 0 = identity).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from .. import formats
+from ..errors import InputError
+from ..io_utils import atomic_write_bytes
+from .lidar import LidarConfig, simulate_scan
+from .scene import EgoPath, Scene, SceneConfig, generate_scene
+
+
+@dataclass
+class SynthConfig:
+    """One synthetic sequence.
+
+    Attributes:
+        seed: scene + noise seed.  frames: number of sweeps.  frame_dt: seconds between sweeps.
+        lidar: sensor model.  scene: street generator (its seed and length are set from here).
+    """
+
+    seed: int = 0
+    frames: int = 100
+    frame_dt: float = 0.1
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, "frames": self.frames, "frame_dt": self.frame_dt,
+                "lidar": self.lidar.to_dict(), "scene": self.scene.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "SynthConfig":
+        return cls(seed=int(d["seed"]), frames=int(d["frames"]), frame_dt=float(d["frame_dt"]),
+                   lidar=LidarConfig.from_dict(d.get("lidar", {})),
+                   scene=SceneConfig.from_dict(d.get("scene", {})))
+
+    def resolved_scene(self) -> SceneConfig:
+        """Scene config with this sequence's seed and a road long enough for all frames."""
+        s = SceneConfig.from_dict(self.scene.to_dict())
+        s.seed = self.seed
+        s.length = max(s.length, self.frames * self.frame_dt * s.speed[1] + 10.0)
+        return s
+
+
+def synthetic_tr() -> np.ndarray:
+    """A realistic LiDAR->camera transform [4, 4]: KITTI axes (camera x right, y down, z forward)
+    composed with a 0.4 deg / 0.3 deg mounting rotation and a (-0.01, -0.06, -0.28) m offset."""
+    axes = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    a, b = np.deg2rad(0.4), np.deg2rad(0.3)
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    tr = np.eye(4)
+    tr[:3, :3] = rx @ ry @ axes
+    tr[:3, 3] = (-0.01, -0.06, -0.28)
+    return tr
+
+
+def _projection(fx: float, cx: float, cy: float, bx: float) -> np.ndarray:
+    return np.array([[fx, 0, cx, -fx * bx], [0, fx, cy, 0], [0, 0, 1, 0]])
+
+
+def build_sequence(cfg: SynthConfig) -> tuple[Scene, EgoPath, np.ndarray, np.ndarray]:
+    """(scene, ego path, times [M], world LiDAR poses [M, 4, 4]) of `cfg` without writing."""
+    scene, ego = generate_scene(cfg.resolved_scene())
+    ego = EgoPath(ego.start_x, ego.lane_y, ego.speed, ego.amp, ego.period, cfg.lidar.height)
+    times = np.arange(cfg.frames) * cfg.frame_dt  # [M]
+    return scene, ego, times, ego.poses(times, seed=cfg.seed)
+
+
+def write_sequence(root: str | Path, sequence: str, cfg: SynthConfig) -> Path:
+    """Simulate and write `root/sequences/<sequence>/` (see module doc). Returns its path.
+
+    Byte-identical for the same cfg. Each file is written atomically.
+    """
+    if cfg.frames < 1:
+        raise InputError(f"--frames must be >= 1, got {cfg.frames}")
+    seq_dir = Path(root) / "sequences" / sequence
+    scene, _, times, poses_world = build_sequence(cfg)
+    rel = np.linalg.inv(poses_world[0]) @ poses_world  # [M, 4, 4] pose 0 = identity
+    tr = synthetic_tr()
+    for i in range(cfg.frames):
+        rng = np.random.default_rng([cfg.seed, i])
+        scan, label = simulate_scan(scene.at(times[i]), poses_world[i], cfg.lidar, rng)
+        formats.write_scan(seq_dir / "velodyne" / f"{i:06d}.bin", scan)
+        formats.write_label(seq_dir / "labels" / f"{i:06d}.label", label)
+    p = _projection(718.856, 607.1928, 185.2157, 0.0)
+    formats.write_calib(seq_dir / "calib.txt", {
+        "P0": p, "P1": _projection(718.856, 607.1928, 185.2157, 0.54), "P2": p, "P3": p, "Tr": tr})
+    formats.write_poses(seq_dir / "poses.txt", formats.lidar_to_camera_poses(rel, tr))
+    formats.write_times(seq_dir / "times.txt", times)
+    atomic_write_bytes(seq_dir / "synth_config.json",
+                       (json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n").encode())
+    return seq_dir

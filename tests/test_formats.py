@@ -1,0 +1,193 @@
+"""Format round-trips (byte-exact), SSC bit order and sizes, volumes, class tables, torch-free import."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffssc_runtime import classes, formats
+from diffssc_runtime.formats import V_KITTI, V_PANO
+
+
+def _rng() -> np.random.Generator:
+    return np.random.default_rng(0)
+
+
+def test_scan_roundtrip_byte_exact(tmp_path: Path) -> None:
+    scan = _rng().normal(size=(1000, 4)).astype(np.float32)
+    p = tmp_path / "000000.bin"
+    formats.write_scan(p, scan)
+    assert p.stat().st_size == 1000 * 16
+    back = formats.read_scan(p)
+    assert back.dtype == np.float32 and back.shape == (1000, 4)
+    assert back.tobytes() == scan.tobytes()
+    formats.write_scan(tmp_path / "again.bin", back)
+    assert (tmp_path / "again.bin").read_bytes() == p.read_bytes()
+
+
+def test_label_roundtrip_and_bits(tmp_path: Path) -> None:
+    sem = np.array([0, 10, 40, 252, 65535], np.uint16)
+    inst = np.array([0, 1, 0, 7, 65535], np.uint16)
+    p = tmp_path / "000000.label"
+    formats.write_label(p, sem, inst)
+    raw = formats.read_label(p, num_points=5)
+    assert raw.dtype == np.uint32 and raw[3] == (7 << 16) | 252
+    s2, i2 = formats.split_label(raw)
+    np.testing.assert_array_equal(s2, sem)
+    np.testing.assert_array_equal(i2, inst)
+    formats.write_label(tmp_path / "b.label", s2, i2)
+    assert (tmp_path / "b.label").read_bytes() == p.read_bytes()
+
+
+def test_poses_calib_times_roundtrip(tmp_path: Path) -> None:
+    rng = _rng()
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, :3, 3] = rng.normal(size=(5, 3))
+    formats.write_poses(tmp_path / "poses.txt", poses)
+    back = formats.read_poses(tmp_path / "poses.txt")
+    np.testing.assert_allclose(back, poses, atol=1e-9)
+    formats.write_poses(tmp_path / "poses2.txt", back)
+    assert (tmp_path / "poses2.txt").read_bytes() == (tmp_path / "poses.txt").read_bytes()
+    tr = np.eye(4)
+    tr[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    tr[:3, 3] = [0.1, -0.05, -0.3]
+    formats.write_calib(tmp_path / "calib.txt", {"P0": np.eye(4)[:3], "Tr": tr})
+    np.testing.assert_allclose(formats.read_tr(tmp_path / "calib.txt"), tr, atol=1e-12)
+    lidar = formats.camera_to_lidar_poses(formats.lidar_to_camera_poses(poses, tr), tr)
+    np.testing.assert_allclose(lidar, poses, atol=1e-12)
+    formats.write_times(tmp_path / "times.txt", np.arange(5) * 0.1)
+    np.testing.assert_allclose(formats.read_times(tmp_path / "times.txt"), np.arange(5) * 0.1)
+
+
+@pytest.mark.parametrize("volume", [V_KITTI, V_PANO])
+def test_voxel_files_sizes_and_roundtrip(tmp_path: Path, volume: formats.Volume) -> None:
+    rng = _rng()
+    bits = rng.random(volume.shape) < 0.1
+    labels = rng.integers(0, 260, volume.shape).astype(np.uint16)
+    formats.write_voxel_bits(tmp_path / "a.invalid", bits)
+    formats.write_voxel_label(tmp_path / "a.label", labels)
+    assert (tmp_path / "a.invalid").stat().st_size == volume.num_voxels // 8
+    assert (tmp_path / "a.label").stat().st_size == volume.num_voxels * 2
+    np.testing.assert_array_equal(formats.read_voxel_bits(tmp_path / "a.invalid", volume), bits)
+    np.testing.assert_array_equal(formats.read_voxel_label(tmp_path / "a.label", volume), labels)
+
+
+def test_voxel_bit_order_msb_first_z_fastest(tmp_path: Path) -> None:
+    assert V_KITTI.num_voxels // 8 == 256 * 256 * 32 // 8 == 262144
+    g = np.zeros(V_KITTI.shape, bool)
+    g[0, 0, 0] = True
+    formats.write_voxel_bits(tmp_path / "a.bin", g)
+    data = np.frombuffer((tmp_path / "a.bin").read_bytes(), np.uint8)
+    assert data[0] == 0b1000_0000 and data[1:].sum() == 0
+    g[:] = False
+    g[0, 0, 1] = True  # z fastest: the next bit of byte 0
+    formats.write_voxel_bits(tmp_path / "b.bin", g)
+    assert np.frombuffer((tmp_path / "b.bin").read_bytes(), np.uint8)[0] == 0b0100_0000
+    g[:] = False
+    g[0, 1, 0] = True  # y next: 32 voxels later = byte 4
+    formats.write_voxel_bits(tmp_path / "c.bin", g)
+    assert np.frombuffer((tmp_path / "c.bin").read_bytes(), np.uint8)[4] == 0b1000_0000
+    # identical to the semantic-kitti-api unpack (>> 7 & 1 first)
+    packed = np.array([0b1010_0001], np.uint8)
+    np.testing.assert_array_equal(formats.unpack_bits(packed, (8,)).astype(int), [1, 0, 1, 0, 0, 0, 0, 1])
+
+
+@pytest.mark.parametrize("label_type", ["ushort", "uint"])
+def test_ply_roundtrip(tmp_path: Path, label_type: str) -> None:
+    rng = _rng()
+    pts = rng.normal(size=(100, 3)).astype(np.float32)
+    cols = rng.integers(0, 256, (100, 3)).astype(np.uint8)
+    labs = rng.integers(0, 20, 100)
+    p = tmp_path / "a.ply"
+    formats.write_ply(p, pts, cols, labs, label_type=label_type)
+    d = formats.read_ply(p)
+    assert d["points"].tobytes() == pts.tobytes()
+    np.testing.assert_array_equal(d["colors"], cols)
+    np.testing.assert_array_equal(d["label"], labs)
+    assert d["label"].dtype == (np.uint16 if label_type == "ushort" else np.uint32)
+    formats.write_ply(tmp_path / "b.ply", d["points"], d["colors"], d["label"], label_type)
+    assert (tmp_path / "b.ply").read_bytes() == p.read_bytes()
+    formats.write_ply(tmp_path / "c.ply", pts)  # points only
+    assert formats.read_ply(tmp_path / "c.ply")["points"].shape == (100, 3)
+
+
+def test_npz_roundtrip(tmp_path: Path) -> None:
+    pts = _rng().normal(size=(10, 3)).astype(np.float32)
+    formats.write_npz(tmp_path / "a.npz", points=pts, labels=np.arange(10, dtype=np.uint8))
+    d = formats.read_npz(tmp_path / "a.npz", required=("points", "labels"))
+    assert d["points"].tobytes() == pts.tobytes()
+    formats.write_npz(tmp_path / "b.npz", **d)
+    assert (tmp_path / "b.npz").read_bytes() == (tmp_path / "a.npz").read_bytes()
+
+
+def test_volumes_match_design() -> None:
+    assert V_KITTI.origin == (0.0, -25.6, -2.0) and V_KITTI.shape == (256, 256, 32)
+    assert V_PANO.origin == (-51.2, -25.6, -2.0) and V_PANO.shape == (512, 256, 32)
+    np.testing.assert_allclose(V_KITTI.upper, (51.2, 25.6, 4.4))
+    np.testing.assert_allclose(V_PANO.upper, (51.2, 25.6, 4.4))
+    assert formats.Volume.from_dict(V_PANO.to_dict()) == V_PANO
+    ijk, inside = V_KITTI.voxel_indices(np.array([[0.1, -25.5, -1.9], [-0.1, 0, 0], [51.19, 25.59, 4.39]]))
+    np.testing.assert_array_equal(ijk[0], [0, 0, 0])
+    np.testing.assert_array_equal(inside, [True, False, True])
+    np.testing.assert_array_equal(ijk[2], [255, 255, 31])
+
+
+def test_voxelize_majority_and_tie_break() -> None:
+    vol = formats.Volume("t", (0.0, 0.0, 0.0), (2, 2, 8), 1.0)
+    pts = np.array([[0.5, 0.5, 0.5]] * 3 + [[1.5, 0.5, 0.5]] * 2 + [[0.5, 1.5, 0.5]] * 3 + [[9, 9, 9]])
+    lab = np.array([40, 10, 10, 50, 48, 0, 0, 70, 10])
+    grid, occ = formats.voxelize_labels(pts, lab, vol)
+    assert grid[0, 0, 0] == 10  # majority
+    assert grid[1, 0, 0] == 48  # tie -> smallest id
+    assert grid[0, 1, 0] == 70  # unlabeled (0) votes last
+    assert occ.sum() == 3 and grid.sum() == 10 + 48 + 70
+    perm = np.random.default_rng(1).permutation(len(pts))
+    grid2, _ = formats.voxelize_labels(pts[perm], lab[perm], vol)
+    np.testing.assert_array_equal(grid, grid2)  # order-independent
+
+
+PAPER_RGB = {  # paper/diffssc.tex \definecolor lines
+    "car": (100, 150, 245), "bicycle": (100, 230, 245), "motorcycle": (30, 60, 150),
+    "truck": (80, 30, 180), "other-vehicle": (0, 0, 255), "person": (255, 30, 30),
+    "bicyclist": (255, 40, 200), "motorcyclist": (150, 30, 90), "road": (255, 0, 255),
+    "parking": (255, 150, 255), "sidewalk": (75, 0, 75), "other-ground": (175, 0, 75),
+    "building": (255, 200, 0), "fence": (255, 120, 50), "vegetation": (0, 175, 0),
+    "trunk": (135, 60, 0), "terrain": (150, 240, 80), "pole": (255, 240, 150),
+    "traffic-sign": (255, 0, 0),
+}
+
+
+def test_class_tables() -> None:
+    assert classes.NUM_CLASSES == 20 and len(classes.CLASS_NAMES) == 20
+    for name, rgb in PAPER_RGB.items():
+        c = classes.CLASS_NAMES.index(name)
+        assert tuple(classes.colors_rgb(np.array([c]))[0]) == rgb, name
+    raw = np.array([0, 1, 52, 99, 10, 60, 252, 253, 254, 255, 256, 257, 258, 259, 81, 7], np.uint16)
+    np.testing.assert_array_equal(classes.learning_map(raw), [0, 0, 0, 0, 1, 9, 1, 7, 6, 8, 5, 5, 4, 5, 19, 0])
+    np.testing.assert_array_equal(classes.ssc_map(raw)[:4], [0, 255, 255, 255])
+    assert classes.ssc_map(np.array([7]))[0] == 255  # unknown raw id -> ignore, as the API
+    np.testing.assert_array_equal(classes.learning_map(classes.to_raw(np.arange(20))), np.arange(20))
+    # uint32 .label values: instance bits are dropped
+    assert classes.learning_map(np.array([(5 << 16) | 10], np.uint32))[0] == 1
+    assert classes.is_moving(np.array([251, 252, 259, 260])).tolist() == [False, True, True, False]
+    assert len(classes.KITTI360_CLASS_NAMES) == classes.KITTI360_NUM_CLASSES == 19
+    np.testing.assert_array_equal(classes.kitti360_learning_map(np.array([40, 52, 99, 31, 71])), [7, 17, 18, 0, 0])
+    assert classes.kitti360_ssc_map(np.array([0, 31]))[1] == 255
+    with pytest.raises(ValueError):
+        classes.LEARNING_MAP_LUT[0] = 3  # read-only tables
+
+
+def test_runtime_imports_without_torch() -> None:
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "import diffssc_runtime.classes, diffssc_runtime.formats, diffssc_runtime.groundtruth\n"
+        "import diffssc_runtime.metrics, diffssc_runtime.evaluate, diffssc_runtime.synth.cli\n"
+        "import diffssc_runtime.synth.scene, diffssc_runtime.synth.lidar, diffssc_runtime.synth.sequence\n"
+        "assert sys.modules['torch'] is None\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
