@@ -18,7 +18,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from diffssc_runtime.geometry import CHUNK, ConvPlan
+from diffssc_runtime.geometry import ConvPlan
 
 Maps = dict[str, Tensor]
 
@@ -31,23 +31,23 @@ def _bounds(blocks: Tensor) -> list[int]:
     return values
 
 
-def sparse_conv(
+def sparse_conv_eager(
     x: Tensor,  # [N_in, C_in]
     weight: Tensor,  # [K, C_in, C_out]
-    gather: Tensor,  # [S] padded pair slots -> input row
-    chunks: Tensor,  # [S / CHUNK] kernel offset per chunk
+    gather: Tensor,  # [S / chunk, chunk] padded pair slots -> input row
+    chunks: Tensor,  # [S / chunk] kernel offset per chunk
     pairs: Tensor,  # [P] pair slots grouped by output row, in block order
     blocks: Tensor,  # [K + 1] block boundaries in `pairs`
     unperm: Tensor,  # [N_out] block position of each output row
 ) -> Tensor:
     """Sparse convolution ``out[o] = sum_(i, k) W_k x[i]`` over the pairs of a ``ConvPlan``.
 
-    gather -> one batched GEMM (a chunk of ``CHUNK`` pairs per kernel offset) -> per pair-count
+    gather -> one batched GEMM (a chunk of pairs per kernel offset) -> per pair-count
     block, gather the contributions and ReduceSum -> restore row order. No scatter at all, so
     the result is deterministic on any thread count (``diffssc_runtime.geometry.ConvPlan``).
     """
     cin, cout = weight.shape[1], weight.shape[2]
-    xg = x.index_select(0, gather).reshape(-1, CHUNK, cin)  # [S / CHUNK, CHUNK, C_in]
+    xg = x.index_select(0, gather.reshape(-1)).reshape(gather.shape[0], gather.shape[1], cin)  # [S/ch, ch, C_in]
     contrib = torch.bmm(xg, weight.index_select(0, chunks)).reshape(-1, cout)  # [S, C_out]
     bounds = _bounds(blocks)
     parts = []
@@ -59,6 +59,31 @@ def sparse_conv(
         rows = contrib.index_select(0, pairs[a:b]).reshape(-1, c, cout)  # [n_c, c, C_out]
         parts.append(rows.sum(dim=1))  # [n_c, C_out]
     return torch.cat(parts, dim=0).index_select(0, unperm)  # [N_out, C_out]
+
+
+@torch.library.custom_op("diffssc::sparse_conv", mutates_args=())
+def _sparse_conv_op(
+    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, unperm: Tensor
+) -> Tensor:
+    """One opaque node per conv for ``torch.export``; ``diffssc_export.onnx_ops`` translates it
+    into standard ONNX ops (Gather, MatMul, Slice, ReduceSum, Concat)."""
+    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, unperm)
+
+
+@_sparse_conv_op.register_fake
+def _sparse_conv_fake(x, weight, gather, chunks, pairs, blocks, unperm):  # noqa: ANN001, ANN202
+    return x.new_empty((unperm.shape[0], weight.shape[2]))
+
+
+def sparse_conv(
+    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, unperm: Tensor
+) -> Tensor:
+    """``sparse_conv_eager`` (differentiable) in eager mode; under ``torch.export`` the opaque op
+    ``diffssc::sparse_conv``, which keeps the data-dependent block slicing out of the tracer and
+    exports in seconds instead of minutes."""
+    if torch.compiler.is_exporting():
+        return _sparse_conv_op(x, weight, gather, chunks, pairs, blocks, unperm)
+    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, unperm)
 
 
 def conv_with_plan(x: Tensor, weight: Tensor, maps: Maps, prefix: str) -> Tensor:
@@ -227,3 +252,21 @@ class SparseUNet(nn.Module):
             h = self.up[j](h, maps)  # [M_lvl, dec_j]
             h = self.dec[j](torch.cat([h, skips[lvl]], dim=1), maps)  # [M_lvl, dec_j]
         return h
+
+
+class PointUNet(nn.Module):
+    """Points in, points out: voxel mean pooling -> ``SparseUNet`` -> slicing -> linear head.
+
+    The small MinkUNet-shaped network of the sparse-core tests and benchmarks (and the body
+    of the segmenter). ``forward(feats [N, C_in], maps) -> [N, C_out]``.
+    """
+
+    def __init__(self, cin: int, cout: int, enc: list[int], dec: list[int]) -> None:
+        super().__init__()
+        self.unet = SparseUNet(cin, enc, dec)
+        self.head = nn.Linear(self.unet.out_channels + cin, cout)
+
+    def forward(self, feats: Tensor, maps: Maps) -> Tensor:
+        vox = voxel_mean(feats, maps["p2v_order"], maps["p2v_offsets"])  # [M_s1, C_in]
+        h = voxel_to_points(self.unet(vox, maps), maps["p2v_index"])  # [N, C_unet]
+        return self.head(torch.cat([h, feats], dim=1))  # [N, C_out]

@@ -304,17 +304,20 @@ def downsample(coords: np.ndarray) -> Downsample:
     return Downsample(coarse.coords, coarse.keys, coarse.point_to_voxel, kmap)
 
 
-#: Rows per GEMM chunk in a ``ConvPlan`` (each chunk multiplies by one kernel offset).
+#: Largest / smallest rows per GEMM chunk in a ``ConvPlan`` (a chunk uses one kernel offset).
 CHUNK = 1024
+MIN_CHUNK = 16
 
 
 @dataclass(frozen=True)
 class ConvPlan:
     """How a graph evaluates one sparse conv with no scatter: gather -> GEMM -> gather-reduce.
 
-    1. ``X = x[gather]`` reshaped ``[num_chunks, CHUNK, C_in]``: the input rows of every
-       (input, output) pair, grouped by kernel offset and padded per offset to whole chunks.
-    2. ``Y = X @ W[chunk_offset]`` (one batched MatMul) -> ``[num_chunks * CHUNK, C_out]``:
+    1. ``X = x[gather]`` ``[num_chunks, chunk, C_in]``: the input rows of every (input, output)
+       pair, grouped by kernel offset and padded per offset to whole chunks. The chunk size is
+       the second axis of ``gather`` (a power of two in ``[MIN_CHUNK, CHUNK]`` sized to the
+       cloud), so small clouds do not pay for large chunks.
+    2. ``Y = X @ W[chunk_offset]`` (one batched MatMul) -> ``[num_chunks * chunk, C_out]``:
        one contribution per pair.
     3. Output rows are ordered by their number of pairs ``c``; block ``c`` gathers its pairs'
        contributions ``Y[pairs[blocks[c-1]:blocks[c]]]`` as ``[n_c, c, C_out]`` and sums over
@@ -322,7 +325,7 @@ class ConvPlan:
     4. The concatenated blocks are put back into row order by ``unperm``.
 
     Attributes (all int64):
-        gather: ``[num_chunks * CHUNK]`` input row of each padded pair slot.
+        gather: ``[num_chunks, chunk]`` input row of each padded pair slot.
         chunk_offset: ``[num_chunks]`` kernel offset of each chunk.
         pairs: ``[P]`` slot of each real pair, grouped by output row in block order.
         blocks: ``[K + 1]`` boundaries in ``pairs`` of the blocks ``c = 1..K``.
@@ -341,14 +344,20 @@ class ConvPlan:
         return dict(zip(self.PARTS, (self.gather, self.chunk_offset, self.pairs, self.blocks, self.unperm)))
 
 
-def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int = CHUNK) -> ConvPlan:
+def chunk_size(num_pairs: int, num_groups: int) -> int:
+    """Power-of-two chunk size for ``num_pairs`` pairs in ``num_groups`` offset groups."""
+    mean = max(1, num_pairs // max(1, num_groups))
+    return int(min(CHUNK, max(MIN_CHUNK, 1 << int(np.ceil(np.log2(mean))))))
+
+
+def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> ConvPlan:
     """Plan of ``kmap`` for a conv whose weight has ``len(offsets_total)`` kernel offsets.
 
     Args:
         kmap: the pairs; group ``g`` uses kernel offset ``offsets[g]``. A submanifold map's
             implicit identity is added as the centre offset (``CENTER_3``).
         offsets: kernel offset of each group of ``kmap``.
-        chunk: rows per GEMM chunk.
+        chunk: rows per GEMM chunk (default: ``chunk_size`` of the map).
     """
     groups_in = [kmap.in_idx[kmap.splits[g] : kmap.splits[g + 1]] for g in range(kmap.num_offsets)]
     groups_out = [kmap.out_idx[kmap.splits[g] : kmap.splits[g + 1]] for g in range(kmap.num_offsets)]
@@ -360,6 +369,8 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int = CHUNK) -> ConvPl
         offs.append(CENTER_3)
     num_k = (max(offs) + 1) if offs else 1
     m = kmap.num_out
+    if chunk is None:
+        chunk = chunk_size(sum(len(o) for o in groups_out), len(groups_out))
     count = np.zeros(m, dtype=np.int64)
     for o in groups_out:
         count[o] += 1  # unique within a group
@@ -391,7 +402,7 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int = CHUNK) -> ConvPl
     blocks_c = np.bincount(count, minlength=num_k + 1)[1 : num_k + 1] * np.arange(1, num_k + 1)
     blocks = np.concatenate([[0], np.cumsum(blocks_c)]).astype(np.int64)
     cat = lambda xs: np.concatenate(xs).astype(np.int64) if xs else np.zeros(0, np.int64)  # noqa: E731
-    return ConvPlan(cat(gathers), cat(chunk_offset), pairs, blocks, unperm)
+    return ConvPlan(cat(gathers).reshape(-1, chunk), cat(chunk_offset), pairs, blocks, unperm)
 
 
 def voxel_centers(coords: np.ndarray, voxel_size: float) -> np.ndarray:

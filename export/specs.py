@@ -1,0 +1,82 @@
+"""One export spec per graph (STYLE.md #6): input/output names, symbolic axes, opset,
+tolerance and a dummy-input builder."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from diffssc_runtime.geometry import ConvPlan
+from diffssc_runtime.pyramid import build_pyramid, conv_names
+
+OPSET = 20
+
+# Symbolic axis of each ConvPlan part; `{p}` is the conv prefix.
+_PLAN_AXES = {
+    "gather": "{p}_chunks",
+    "chunks": "{p}_chunks",
+    "pairs": "{p}_pairs",
+    "blocks": None,  # static length K + 1
+    "unperm": "{p}_rows",
+}
+
+
+def pyramid_axes(levels: int, points_axis: str = "num_points") -> dict[str, dict[int, str]]:
+    """Symbolic axes of every pyramid tensor: ``{name: {axis: symbol}}``."""
+    axes: dict[str, dict[int, str]] = {
+        "p2v_order": {0: points_axis},
+        "p2v_offsets": {0: "num_voxels_s1_plus_1"},
+        "p2v_index": {0: points_axis},
+    }
+    for prefix in conv_names(levels):
+        for part in ConvPlan.PARTS:
+            sym = _PLAN_AXES[part]
+            axes[f"{prefix}_{part}"] = {0: sym.format(p=prefix)} if sym else {}
+        axes[f"{prefix}_gather"][1] = f"{prefix}_chunk"
+    return axes
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """How one graph is exported and checked.
+
+    Attributes:
+        name: graph name (file ``{name}.onnx``).
+        inputs: input names in positional order.
+        outputs: output names.
+        axes: symbolic axes per input ``{name: {axis: symbol}}``.
+        atol: max abs difference allowed between torch and onnxruntime per output.
+        dummy: builds example inputs ``{name: np.ndarray}`` from a seed.
+    """
+
+    name: str
+    inputs: list[str]
+    outputs: list[str]
+    axes: dict[str, dict[int, str]]
+    atol: float = 1e-4
+    opset: int = OPSET
+    dummy: Callable[[int], dict[str, np.ndarray]] | None = field(default=None, compare=False)
+
+
+def random_cloud(seed: int, n: int, extent: float = 6.0) -> np.ndarray:
+    """A clustered random cloud ``[n, 3]`` (surfaces-like: points near a few planes)."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-extent, extent, size=(n, 3))
+    plane = rng.integers(0, 3, size=n)
+    pts[np.arange(n), plane] = rng.normal(0, 0.05, size=n) + rng.choice([-2.0, 0.0, 2.0], size=n)
+    return pts
+
+
+def point_unet_spec(levels: int, cin: int, voxel_size: float, name: str = "point_unet") -> GraphSpec:
+    """Spec of ``diffssc.sparse.PointUNet`` (feats + pyramid -> per-point outputs)."""
+    axes = {"feats": {0: "num_points"}, **pyramid_axes(levels)}
+
+    def dummy(seed: int, n: int = 3000) -> dict[str, np.ndarray]:
+        pts = random_cloud(seed, n)
+        rng = np.random.default_rng(seed + 1)
+        feats = np.concatenate([pts, rng.normal(size=(n, cin - 3))], axis=1).astype(np.float32)
+        return {"feats": feats, **build_pyramid(pts, voxel_size, levels).tensors}
+
+    return GraphSpec(name, list(axes), ["out"], axes, dummy=dummy)

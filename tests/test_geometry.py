@@ -1,0 +1,171 @@
+"""Kernel maps, down/up maps, conv plans and closest-voxel queries vs brute force."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from diffssc_runtime import geometry as g
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.pyramid import build_pyramid, pyramid_names
+
+
+def brute_subm(coords: np.ndarray) -> np.ndarray:
+    """[M, 27] neighbour rows (sentinel M) by dictionary lookup."""
+    table = {tuple(c): i for i, c in enumerate(coords)}
+    m = len(coords)
+    return np.array([[table.get(tuple(c + d), m) for d in g.OFFSETS_3] for c in coords], dtype=np.int64)
+
+
+def dense_from_map(kmap: g.KernelMap, offsets: list[int], k_total: int) -> np.ndarray:
+    nbr = np.full((kmap.num_out, k_total), kmap.num_in, dtype=np.int64)
+    dense = kmap.dense_neighbors()
+    for col, k in enumerate(offsets):
+        nbr[:, k] = dense[:, col]
+    if kmap.has_identity:
+        nbr[:, g.CENTER_3] = np.arange(kmap.num_out)
+    return nbr
+
+
+coord_lists = st.lists(
+    st.tuples(st.integers(-6, 6), st.integers(-6, 6), st.integers(-3, 3)), min_size=1, max_size=120
+)
+
+
+def _unique_sorted(points: list[tuple[int, int, int]]) -> g.Voxelization:
+    return g.voxelize_coords(np.array(points, dtype=np.int64).reshape(-1, 3))
+
+
+@settings(max_examples=60, deadline=None)
+@given(coord_lists)
+def test_submanifold_map_matches_brute_force(points):
+    vox = _unique_sorted(points)  # duplicates in `points` collapse here
+    kmap = g.submanifold_map(vox.keys)
+    others = [k for k in range(27) if k != g.CENTER_3]
+    np.testing.assert_array_equal(dense_from_map(kmap, others, 27), brute_subm(vox.coords))
+    for k in range(kmap.num_offsets):  # output rows unique within an offset group
+        o = kmap.out_idx[kmap.splits[k] : kmap.splits[k + 1]]
+        assert len(np.unique(o)) == len(o)
+
+
+@settings(max_examples=60, deadline=None)
+@given(coord_lists)
+def test_downsample_and_transposed_maps_match_brute_force(points):
+    vox = _unique_sorted(points)
+    down = g.downsample(vox.coords)
+    parents = np.floor_divide(vox.coords, 2)
+    expect_coarse = np.unique(parents, axis=0)
+    # coarse set = unique parents, in key order
+    assert {tuple(c) for c in down.coords} == {tuple(c) for c in expect_coarse}
+    np.testing.assert_array_equal(np.sort(g.encode_keys(down.coords)), g.encode_keys(down.coords))
+    table = {tuple(c): i for i, c in enumerate(vox.coords)}
+    nbr = down.kmap.dense_neighbors()  # [M_c, 8]
+    for row, c in enumerate(down.coords):
+        for k, o in enumerate(g.OFFSETS_2):
+            assert nbr[row, k] == table.get(tuple(2 * c + o), len(vox.coords))
+    up = down.kmap.transposed().dense_neighbors()  # [M_f, 8]: exactly one parent per fine voxel
+    assert ((up < down.coords.shape[0]).sum(axis=1) == 1).all()
+    for f, c in enumerate(vox.coords):
+        k = int(((c - 2 * parents[f]) * [4, 2, 1]).sum())
+        assert tuple(down.coords[up[f, k]]) == tuple(parents[f])
+
+
+@settings(max_examples=40, deadline=None)
+@given(coord_lists, st.integers(1, 7))
+def test_conv_plan_reproduces_pair_sums(points, chunk):
+    vox = _unique_sorted(points)
+    kmap = g.submanifold_map(vox.keys)
+    others = [k for k in range(27) if k != g.CENTER_3]
+    plan = g.conv_plan(kmap, others, chunk=chunk)
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(vox.num_voxels, 2))
+    w = rng.normal(size=(27, 2, 2))
+    expect = x @ w[g.CENTER_3]
+    nbr = dense_from_map(kmap, others, 27)
+    for k in others:
+        ok = nbr[:, k] < vox.num_voxels
+        expect[ok] += x[nbr[ok, k]] @ w[k]
+    contrib = np.einsum("scd,scde->sce", x[plan.gather].reshape(-1, chunk, 2), w[plan.chunk_offset][:, None])
+    contrib = contrib.reshape(-1, 2)
+    parts = [
+        contrib[plan.pairs[plan.blocks[c - 1] : plan.blocks[c]]].reshape(-1, c, 2).sum(1)
+        for c in range(1, len(plan.blocks))
+    ]
+    np.testing.assert_allclose(np.concatenate(parts)[plan.unperm], expect, atol=1e-12)
+
+
+def test_adversarial_clouds():
+    # single voxel: no neighbours, identity only
+    vox = g.voxelize(np.array([[0.01, 0.02, 0.03]] * 5), 0.1)
+    assert vox.num_voxels == 1 and vox.counts.tolist() == [5]
+    kmap = g.submanifold_map(vox.keys)
+    assert kmap.in_idx.size == 0 and kmap.has_identity
+    # negative and huge coordinates near the range limit
+    big = g.MAX_ABS_COORD - 1
+    coords = np.array([[-big, big, -big], [-big + 1, big, -big], [big, -big, big], [-1, -1, -1], [0, 0, 0]])
+    vox = g.voxelize_coords(coords)
+    np.testing.assert_array_equal(dense_from_map(g.submanifold_map(vox.keys), [k for k in range(27) if k != 13], 27),
+                                  brute_subm(vox.coords))
+    np.testing.assert_array_equal(g.decode_keys(g.encode_keys(coords)), coords)
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(InputError, match="empty"):
+        g.voxelize(np.zeros((0, 3)), 0.1)
+    with pytest.raises(InputError, match="NaN/Inf"):
+        g.voxelize(np.array([[0.0, np.nan, 0.0]]), 0.1)
+    with pytest.raises(InputError, match="exceed"):
+        g.voxelize(np.array([[1e9, 0.0, 0.0]]), 0.05)
+    with pytest.raises(InputError, match="range"):
+        g.encode_keys(np.array([[g.MAX_ABS_COORD + 10, 0, 0]]))
+    with pytest.raises(InputError, match="empty"):
+        g.closest_voxels(np.zeros((0, 3), np.int64), np.zeros((1, 3), np.int64))
+
+
+def test_voxelization_is_deterministic_and_order_independent():
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-5, 5, size=(2000, 3))
+    a = g.voxelize(pts, 0.5)
+    perm = rng.permutation(len(pts))
+    b = g.voxelize(pts[perm], 0.5)
+    np.testing.assert_array_equal(a.coords, b.coords)
+    np.testing.assert_array_equal(a.point_to_voxel[perm], b.point_to_voxel)
+    # CSR groups exactly the points of each voxel, stably
+    for v in range(0, a.num_voxels, 37):
+        members = a.order[a.offsets[v] : a.offsets[v + 1]]
+        np.testing.assert_array_equal(members, np.flatnonzero(a.point_to_voxel == v))
+
+
+@settings(max_examples=40, deadline=None)
+@given(coord_lists, coord_lists)
+def test_closest_voxels_match_brute_force(q_points, t_points):
+    q = _unique_sorted(q_points).coords
+    t = _unique_sorted(t_points).coords
+    idx = g.closest_voxels(q, t)
+    d_brute = np.sqrt(((q[:, None, :] - t[None, :, :]) ** 2).sum(-1)).min(axis=1)
+    d_got = np.sqrt(((q - t[idx]) ** 2).sum(-1))
+    np.testing.assert_allclose(d_got, d_brute)  # ties may pick any of the equidistant voxels
+
+
+def test_pyramid_copies_tile_one_build():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(500, 3)) * 3
+    one = build_pyramid(pts, 0.5, 3)
+    two = build_pyramid(pts, 0.5, 3, copies=2)
+    assert list(two.tensors) == pyramid_names(3)
+    m = one.num_voxels[0]
+    n = len(pts)
+    np.testing.assert_array_equal(two.tensors["p2v_index"], np.concatenate([one.tensors["p2v_index"], one.tensors["p2v_index"] + m]))
+    np.testing.assert_array_equal(two.tensors["p2v_order"][:n], one.tensors["p2v_order"])
+    batched = build_pyramid(np.concatenate([pts, pts]), 0.5, 3, batch=np.repeat([0, 1], n))
+    for name in ("p2v_index",) + tuple(k for k in two.tensors if k.endswith("_unperm")):
+        assert two.tensors[name].shape == batched.tensors[name].shape
+
+
+def test_offsets_tables():
+    assert g.OFFSETS_3.tolist() == [list(p) for p in itertools.product((-1, 0, 1), repeat=3)]
+    assert g.OFFSETS_3[g.CENTER_3].tolist() == [0, 0, 0]

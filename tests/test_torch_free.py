@@ -1,0 +1,31 @@
+"""The runtime imports, builds kernel maps and runs its numpy code with torch blocked."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent(
+    """
+    import importlib, pkgutil, sys
+    sys.modules["torch"] = None  # any `import torch` now raises ImportError
+    import numpy as np
+    import diffssc_runtime
+    for info in pkgutil.walk_packages(diffssc_runtime.__path__, "diffssc_runtime."):
+        importlib.import_module(info.name)
+    import diffssc.cli  # the console script is torch-free too
+    from diffssc_runtime.pyramid import build_pyramid
+    rng = np.random.default_rng(0)
+    py = build_pyramid(rng.normal(size=(5000, 3)) * 5, 0.2, 4)
+    assert py.tensors["subm_s1_unperm"].shape[0] == py.num_voxels[0]
+    assert "torch" not in {m.split(".")[0] for m, v in sys.modules.items() if v is not None}
+    print("ok")
+    """
+)
+
+
+def test_runtime_without_torch():
+    out = subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
