@@ -21,7 +21,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "verify": ("diffssc_export.verify", "verify_main", "export"),
     "complete": ("diffssc_runtime.complete", "complete_main", None),
     "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
-    "bench": ("diffssc_runtime.bench", "bench_main", None),
+    "bench": ("diffssc_export.bench", "bench_main", "export"),
     "info": ("diffssc_runtime.sessions", "info_main", None),
 }
 

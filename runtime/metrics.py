@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .classes import CLASS_NAMES, IGNORE_INDEX, NUM_CLASSES, learning_map
+from .geometry import NearestIndex
 from .errors import InputError
 from .formats import Volume, voxelize_labels
 
@@ -119,58 +120,16 @@ def raw_to_ssc_prediction(raw: np.ndarray) -> np.ndarray:
     return learning_map(raw)
 
 
-def _grid_keys(cells: np.ndarray, span: np.ndarray) -> np.ndarray:
-    return (cells[:, 0] * span[1] + cells[:, 1]) * span[2] + cells[:, 2]
-
-
-def nearest_distances(query: np.ndarray, ref: np.ndarray, cell: float = 0.1,
-                      max_pairs: int = 4_000_000) -> np.ndarray:
-    """Exact Euclidean distance from each query point [N, 3] to its nearest ref point [M, 3].
-
-    Voxel hash with growing cells: a neighbour found within distance h among the 27 cells of
-    size h around a query is provably the nearest; unresolved queries retry with h * 4, and a
-    chunked brute force finishes any rest. Returns [N] float64.
-    """
-    q = np.asarray(query, dtype=np.float64)[:, :3]
-    r = np.asarray(ref, dtype=np.float64)[:, :3]
-    if len(r) == 0:
-        raise InputError("nearest neighbours: the reference cloud is empty")
-    out = np.full(len(q), np.inf)
-    todo = np.arange(len(q))
-    lo = np.minimum(q.min(0), r.min(0)) if len(q) else r.min(0)
-    extent = float(np.max(np.maximum(q.max(0), r.max(0)) - lo)) if len(q) else 0.0
-    h = cell
-    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    while len(todo) and h <= 2 * extent + cell:
-        rc = np.floor((r - lo) / h).astype(np.int64) + 1  # [M, 3] (>= 1: neighbours stay >= 0)
-        span = rc.max(0) + 2
-        rkey = _grid_keys(rc, span)
-        order = np.argsort(rkey, kind="stable")
-        rkey_s, r_s = rkey[order], r[order]
-        qc = np.floor((q[todo] - lo) / h).astype(np.int64) + 1  # [T, 3]
-        best = np.full(len(todo), np.inf)
-        chunk = max(1, max_pairs // (27 * max(1, int(len(r) / max(1, len(np.unique(rkey_s)))))))
-        for a in range(0, len(todo), chunk):
-            qi = np.arange(a, min(a + chunk, len(todo)))
-            nk = _grid_keys((qc[qi, None, :] + offsets[None]).reshape(-1, 3), span)  # [t*27]
-            lo_i = np.searchsorted(rkey_s, nk, "left")
-            cnt = np.searchsorted(rkey_s, nk, "right") - lo_i
-            owner = np.repeat(np.repeat(qi, 27), cnt)  # [P] index into todo
-            start = np.repeat(lo_i - (np.cumsum(cnt) - cnt), cnt)
-            ridx = start + np.arange(int(cnt.sum()))
-            d2 = ((r_s[ridx] - q[todo[owner]]) ** 2).sum(1)  # [P]
-            np.minimum.at(best, owner, d2)
-        best = np.sqrt(best)
-        done = best <= h
-        out[todo[done]] = best[done]
-        todo = todo[~done]
-        h *= 4
-    for a in range(0, len(todo), 256):  # brute force for what is left
-        idx = todo[a:a + 256]
-        for b in range(0, len(r), 200_000):
-            d = np.sqrt(((q[idx, None, :] - r[None, b:b + 200_000]) ** 2).sum(-1)).min(1)
-            out[idx] = np.minimum(out[idx], d)
-    return out
+def nearest_distances(query: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """Exact distance from each query point ``[Q, 3]`` to its nearest point in ``ref`` ``[R, 3]``
+    (``geometry.NearestIndex``, the one nearest-neighbour implementation of the runtime)."""
+    query = np.asarray(query, dtype=np.float64).reshape(-1, 3)
+    ref = np.asarray(ref, dtype=np.float64).reshape(-1, 3)
+    if len(query) == 0:
+        return np.zeros(0)
+    if len(ref) == 0:
+        return np.full(len(query), np.inf)
+    return NearestIndex(ref).query(query)[1]
 
 
 def chamfer_distance(a: np.ndarray, b: np.ndarray) -> float:

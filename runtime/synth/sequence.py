@@ -105,3 +105,12 @@ def write_sequence(root: str | Path, sequence: str, cfg: SynthConfig) -> Path:
     atomic_write_bytes(seq_dir / "synth_config.json",
                        (json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n").encode())
     return seq_dir
+
+
+def synthetic_scan(seed: int = 0, frame: int = 0, cfg: SynthConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """One simulated sweep ``(scan [N, 4] float32, label [N] uint32)`` of sequence ``seed``,
+    identical to frame ``frame`` that ``write_sequence`` writes for the same config."""
+    cfg = cfg or SynthConfig(seed=seed, frames=frame + 1)
+    scene, _, times, poses_world = build_sequence(cfg)
+    rng = np.random.default_rng([cfg.seed, frame])
+    return simulate_scan(scene.at(times[frame]), poses_world[frame], cfg.lidar, rng)

@@ -1,0 +1,185 @@
+"""`diffssc bench {sparse,step,pipeline}`: benchmarks whose ratios are measured in one run.
+
+``sparse``: one 3x3x3 submanifold conv on the real scan (synthetic fallback) voxelized at
+0.1 m and 0.05 m, C in {32, 64}: onnxruntime (2 threads), torch eager (2 threads), spconv
+2.3.8 CPU (when installed: cached index pairs, and its index build), a dense GEMM doing the
+same useful FLOPs in onnxruntime (the bound), and our numpy kernel-map + plan build. Medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+REAL_SCAN = Path(__file__).resolve().parents[1].parent / "shared/data/semantickitti-full-sample/sequences/00/velodyne/000000.bin"
+THREADS = 2
+
+
+def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
+    """Median wall time of ``fn`` in milliseconds."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
+def bench_scan() -> tuple[np.ndarray, str]:
+    """The real scan if present (``DIFFSSC_SHARED_DATA`` or ../shared/data), else a synthetic one."""
+    root = os.environ.get("DIFFSSC_SHARED_DATA")
+    path = Path(root) / "semantickitti-full-sample/sequences/00/velodyne/000000.bin" if root else REAL_SCAN
+    if path.is_file():
+        from diffssc_runtime.formats import read_scan
+
+        return read_scan(path), str(path)
+    from diffssc_runtime.synth.sequence import synthetic_scan
+
+    return synthetic_scan(seed=0)[0], "synthetic (seed 0, frame 0)"
+
+
+def _session(path: Path | bytes):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = THREADS
+    opts.inter_op_num_threads = 1
+    src = str(path) if isinstance(path, Path) else path
+    return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
+
+
+def _gemm_session(c: int):
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = np.random.default_rng(0).standard_normal((c, c)).astype(np.float32)
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "w"], ["y"])], "gemm",
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, ["rows", c])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["rows", c])],
+        [numpy_helper.from_array(w, "w")],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    return _session(model.SerializeToString())
+
+
+def _spconv_times(coords: np.ndarray, feats_np: np.ndarray, repeats: int) -> tuple[float | None, float | None]:
+    try:
+        import spconv.pytorch as spconv
+        import torch
+    except Exception:  # noqa: BLE001 - optional benchmark dependency
+        return None, None
+    c = feats_np.shape[1]
+    shifted = coords - coords.min(axis=0)
+    idx = torch.from_numpy(np.concatenate([np.zeros((len(shifted), 1), np.int64), shifted], 1)).int()
+    feats = torch.from_numpy(feats_np)
+    shape = (shifted.max(axis=0) + 1).tolist()
+    conv_a = spconv.SubMConv3d(c, c, 3, bias=False, indice_key="bench")
+    conv_b = spconv.SubMConv3d(c, c, 3, bias=False, indice_key="bench")
+    with torch.no_grad():
+        def first() -> object:
+            return conv_a(spconv.SparseConvTensor(feats, idx, shape, 1))
+
+        full_ms = median_ms(first, repeats)
+        prepared = first()
+        cached_ms = median_ms(lambda: conv_b(prepared), repeats)
+    return cached_ms, max(full_ms - cached_ms, 0.0)
+
+
+def bench_sparse(repeats: int = 10) -> list[dict]:
+    """One submanifold conv at 0.1 m / 0.05 m and C in {32, 64}; see the module docstring."""
+    import torch
+
+    from diffssc.sparse import SubMConv3d
+    from diffssc_export.onnx_export import export_onnx
+    from diffssc_export.specs import GraphSpec, pyramid_axes
+    from diffssc_runtime.geometry import conv_plan, submanifold_map, voxelize
+    from diffssc_runtime.pyramid import SUBM_GROUP_OFFSETS
+
+    torch.set_num_threads(THREADS)
+    scan, source = bench_scan()
+    rows = []
+    plan_names = [f"subm_s1_{p}" for p in ("gather", "chunks", "pairs", "blocks", "unperm")]
+    axes = {"x": {0: "num_voxels"}, **{n: pyramid_axes(1)[n] for n in plan_names}}
+    spec = GraphSpec("subm_conv", ["x", *plan_names], ["y"], axes)
+    with tempfile.TemporaryDirectory() as tmp:
+        convs, sessions = {}, {}
+        for c in (32, 64):
+            torch.manual_seed(0)
+            convs[c] = SubMConv3d(c, c, "s1").eval()
+            vox = voxelize(scan, 0.2)
+            plan = conv_plan(submanifold_map(vox.keys), SUBM_GROUP_OFFSETS).as_arrays()
+            example = {"x": np.zeros((vox.num_voxels, c), np.float32), **{f"subm_s1_{k}": v for k, v in plan.items()}}
+            path = Path(tmp) / f"subm_{c}.onnx"
+            export_onnx(convs[c], spec, example, path)
+            sessions[c] = _session(path)
+        for res in (0.1, 0.05):
+            def build() -> dict[str, np.ndarray]:
+                v = voxelize(scan, res)
+                return conv_plan(submanifold_map(v.keys), SUBM_GROUP_OFFSETS).as_arrays()
+
+            kmap_ms = median_ms(build, repeats)
+            vox = voxelize(scan, res)
+            plan = build()
+            useful_rows = int(plan["pairs"].shape[0])  # pairs incl. the centre = useful GEMM rows
+            for c in (32, 64):
+                x = np.random.default_rng(1).standard_normal((vox.num_voxels, c)).astype(np.float32)
+                feed = {"x": x, **{f"subm_s1_{k}": v for k, v in plan.items()}}
+                ort_ms = median_ms(lambda: sessions[c].run(None, feed), repeats)
+                tfeed = {k: torch.from_numpy(v) for k, v in feed.items()}
+                with torch.no_grad():
+                    torch_ms = median_ms(lambda: convs[c](tfeed["x"], tfeed), repeats)
+                gemm = _gemm_session(c)
+                a = np.random.default_rng(2).standard_normal((useful_rows, c)).astype(np.float32)
+                gemm_ms = median_ms(lambda: gemm.run(None, {"a": a}), repeats)
+                spconv_ms, spconv_kmap_ms = _spconv_times(vox.coords, x, repeats)
+                rows.append({
+                    "voxels": vox.num_voxels, "channels": c, "resolution": res,
+                    "pairs_per_voxel": round(useful_rows / vox.num_voxels, 2),
+                    "ort_ms": round(ort_ms, 2), "torch_ms": round(torch_ms, 2),
+                    "spconv_ms": None if spconv_ms is None else round(spconv_ms, 2),
+                    "spconv_kmap_ms": None if spconv_kmap_ms is None else round(spconv_kmap_ms, 2),
+                    "gemm_bound_ms": round(gemm_ms, 2), "kmap_ms": round(kmap_ms, 2),
+                    "source": source, "threads": THREADS,
+                })
+    return rows
+
+
+def _print_table(rows: list[dict]) -> None:
+    keys = ["resolution", "voxels", "channels", "ort_ms", "torch_ms", "spconv_ms", "spconv_kmap_ms", "gemm_bound_ms", "kmap_ms"]
+    print(" | ".join(keys))
+    for r in rows:
+        print(" | ".join(str(r[k]) for k in keys))
+    for r in rows:
+        if r["spconv_ms"]:
+            print(f"res {r['resolution']} C {r['channels']}: ort/spconv {r['ort_ms'] / r['spconv_ms']:.2f}, "
+                  f"ort/gemm {r['ort_ms'] / r['gemm_bound_ms']:.2f}, kmap/spconv_kmap {r['kmap_ms'] / max(r['spconv_kmap_ms'], 1e-9):.2f}")
+
+
+def bench_main(args: argparse.Namespace) -> int:
+    repeats = args.repeats or 10
+    if args.what == "sparse":
+        result: object = bench_sparse(repeats)
+    else:
+        from diffssc_export.bench_pipeline import bench_pipeline, bench_step
+
+        result = bench_step(args.model, repeats) if args.what == "step" else bench_pipeline(args.model)
+    if args.json:
+        json.dump(result, sys.stdout)
+        sys.stdout.write("\n")
+    elif isinstance(result, list):
+        _print_table(result)
+    else:
+        for k, v in result.items():  # type: ignore[union-attr]
+            print(f"{k}: {v}")
+    return 0
