@@ -36,13 +36,11 @@ import torch
 
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.samplers import (
-    ResidualAdapter,
     Sampler,
     SamplerConfig,
-    initial_sample,
     make_sampler,
     make_w_diag,
-    sample_loop,
+    residual_sample,
 )
 from diffssc_runtime.schedules import NoiseSchedule, ScheduleConfig
 
@@ -263,7 +261,4 @@ def reference_sample(
     """
     w = torch.as_tensor(np.asarray(w_diag) if isinstance(w_diag, np.ndarray) else w_diag)
     w = w.to(dtype=anchor.dtype, device=anchor.device)
-    adapter = ResidualAdapter(anchor, w)
-    x_T = initial_sample(sampler.init_noise_sigma, z)
-    x_0 = sample_loop(adapter.wrap(raw_denoise), x_T, sampler, noise_fn)
-    return adapter.from_whitened(x_0)
+    return residual_sample(raw_denoise, anchor, z, sampler, w, noise_fn)

@@ -20,29 +20,30 @@ from .specs import GraphSpec
 
 
 class FlatInputs(nn.Module):
-    """Adapter: positional tensors named by ``spec.inputs`` -> ``module(first, {rest})``.
+    """Adapter: positional tensors named by ``spec.inputs`` -> ``module(*leading, {rest})``.
 
-    Graph modules take ``(features, maps)``; ONNX wants a flat, named signature.
+    Graph modules take ``(features..., maps)``; ONNX wants a flat, named signature. The first
+    ``leading`` inputs are passed positionally, the rest as the maps dict.
     """
 
-    def __init__(self, module: nn.Module, names: list[str]) -> None:
+    def __init__(self, module: nn.Module, names: list[str], leading: int = 1) -> None:
         super().__init__()
-        self.module, self.names = module, list(names)
+        self.module, self.names, self.leading = module, list(names), leading
 
     def forward(self, *tensors: torch.Tensor) -> torch.Tensor:
-        first, rest = tensors[0], dict(zip(self.names[1:], tensors[1:]))
-        return self.module(first, rest)
+        k = self.leading
+        return self.module(*tensors[:k], dict(zip(self.names[k:], tensors[k:])))
 
 
 def export_onnx(
     module: nn.Module, spec: GraphSpec, example: dict[str, np.ndarray], path: str | Path,
-    metadata: dict[str, str] | None = None, flat: bool = True,
+    metadata: dict[str, str] | None = None, leading: int = 1,
 ) -> Path:
     """Export ``module`` to ``path`` (atomically) and run ``onnx.checker`` (full check).
 
     Args:
-        module: torch module; with ``flat`` it is called as ``module(x, {name: tensor})``,
-            otherwise with the inputs positionally in ``spec.inputs`` order.
+        module: torch module, called as ``module(*first_inputs, {name: tensor})`` with the
+            first ``leading`` inputs of ``spec.inputs`` positional.
         spec: names, symbolic axes and opset.
         example: example inputs by name (numpy).
         path: target ``.onnx`` file.
@@ -52,7 +53,7 @@ def export_onnx(
 
     path = Path(path)
     module = module.eval()
-    wrapped = FlatInputs(module, spec.inputs) if flat else module
+    wrapped = FlatInputs(module, spec.inputs, leading)
     args = tuple(torch.from_numpy(np.ascontiguousarray(example[n])) for n in spec.inputs)
     dynamic = tuple({ax: torch.export.Dim.AUTO for ax in spec.axes.get(n, {})} or None for n in spec.inputs)
     with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
@@ -60,10 +61,14 @@ def export_onnx(
         logging.getLogger("torch").setLevel(logging.ERROR)
         program = torch.onnx.export(
             wrapped, args, dynamo=True, external_data=False, opset_version=spec.opset,
-            input_names=spec.inputs, output_names=spec.outputs, dynamic_shapes=(dynamic,) if flat else dynamic,
+            input_names=spec.inputs, output_names=spec.outputs, dynamic_shapes=(dynamic,),
             optimize=False, verbose=False, custom_translation_table=translation_table(),
         )
     model = program.model_proto
+    for node in model.graph.node:  # drop exporter debug info (stack traces with local paths): 10x smaller files
+        node.doc_string = ""
+        del node.metadata_props[:]
+    del model.graph.value_info[:]
     for i, name in enumerate(spec.inputs):  # readable symbolic axis names
         dims = model.graph.input[i].type.tensor_type.shape.dim
         for ax, sym in spec.axes.get(name, {}).items():
@@ -76,3 +81,154 @@ def export_onnx(
         onnx.save_model(model, str(tmp), save_as_external_data=False)
         onnx.checker.check_model(str(tmp), full_check=True)
     return path
+
+
+NETS = ("segmenter", "diffusion", "refiner")
+
+
+def load_trained(checkpoints: str | Path) -> dict[str, tuple[nn.Module, object]]:
+    """``{net: (module in eval mode, config)}`` from ``CHECKPOINTS/{segmenter,diffusion,refiner}``
+    run folders (their latest checkpoint) or checkpoint folders."""
+    from diffssc.checkpoint import latest_checkpoint, load_checkpoint
+    from diffssc.train import build_model
+    from diffssc_runtime.errors import ModelError
+
+    out = {}
+    for net in NETS:
+        run = Path(checkpoints) / net
+        folder = latest_checkpoint(run) or run
+        if not (folder / "model.safetensors").is_file():
+            raise ModelError(
+                f"no {net} checkpoint under {run} (expected a run folder of `diffssc train {net} --out {run}`)"
+            )
+        ckpt = load_checkpoint(folder, with_state=False)
+        model = build_model(net, ckpt.config)
+        model.load_state_dict(ckpt.weights)
+        out[net] = (model.eval(), ckpt.config)
+    classes = {net: cfg.num_classes for net, (_, cfg) in out.items()}
+    if len(set(classes.values())) != 1:
+        raise ModelError(f"checkpoints disagree on the class count: {classes}")
+    return out
+
+
+def graph_modules(trained: dict[str, tuple[nn.Module, object]]) -> dict[str, tuple[nn.Module, object, int]]:
+    """``{graph: (module, config, leading positional inputs)}`` for the four graphs."""
+    seg, seg_cfg = trained["segmenter"]
+    diff, diff_cfg = trained["diffusion"]
+    ref, ref_cfg = trained["refiner"]
+    return {
+        "segmenter": (seg, seg_cfg, 1),
+        "condition": (diff.condition, diff_cfg, 1),
+        "denoiser": (diff.denoiser, diff_cfg, 3),
+        "refiner": (ref, ref_cfg, 1),
+    }
+
+
+def weights_sha256(modules: list[nn.Module]) -> str:
+    """Hash of every parameter and buffer (names, shapes and bytes), in a fixed order."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for m in modules:
+        for name, t in sorted(m.state_dict().items()):
+            h.update(name.encode())
+            h.update(str(tuple(t.shape)).encode())
+            h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict, sha: str) -> dict:
+    """The manifest (see ``diffssc_runtime.sessions``): everything the runtime needs to build
+    the graph inputs and run the sampler, without torch."""
+    from diffssc_runtime import classes
+    from diffssc_runtime.geometry import CHUNK, MIN_CHUNK
+    from diffssc_runtime.pyramid import BATCH_STRIDE, level_strides
+    from diffssc_runtime.sessions import FORMAT_VERSION
+
+    diff_cfg = graphs["denoiser"][1]
+    seg_cfg, ref_cfg = graphs["segmenter"][1], graphs["refiner"][1]
+    voxel = {
+        "segmenter": seg_cfg.segmenter.voxel_size, "condition": diff_cfg.denoiser.voxel_size,
+        "denoiser": diff_cfg.denoiser.voxel_size, "refiner": ref_cfg.refiner.voxel_size,
+    }
+    levels = {
+        "segmenter": seg_cfg.segmenter.unet.levels, "condition": diff_cfg.condition.unet.levels,
+        "denoiser": diff_cfg.denoiser.unet.levels, "refiner": ref_cfg.refiner.unet.levels,
+    }
+    out_channels = {
+        "segmenter": seg_cfg.num_classes, "condition": diff_cfg.denoiser.cond_width,
+        "denoiser": 3 + diff_cfg.num_classes, "refiner": 3,
+    }
+    return {
+        "format_version": FORMAT_VERSION,
+        "weights_sha256": sha,
+        "num_classes": diff_cfg.num_classes,
+        "class_names": list(classes.CLASS_NAMES),
+        "class_colors_rgb": np.asarray(classes.COLORS_RGB).tolist(),
+        "learning_map_inv": [int(v) for v in classes.to_raw(np.arange(diff_cfg.num_classes))],
+        "diffusion": diff_cfg.diffusion.to_dict(),
+        "sampler": diff_cfg.sampler.to_dict(),
+        "guidance": diff_cfg.guidance.to_dict(),
+        "upsample": diff_cfg.upsample.to_dict(),
+        "refiner": {"k": ref_cfg.refiner.k, "max_offset": ref_cfg.refiner.max_offset},
+        "max_range": diff_cfg.data.max_range,
+        "sparse": {"chunk_max": CHUNK, "chunk_min": MIN_CHUNK, "batch_stride": BATCH_STRIDE},
+        "configs": {"segmenter": seg_cfg.to_dict(), "diffusion": diff_cfg.to_dict(), "refiner": ref_cfg.to_dict()},
+        "graphs": {
+            name: {
+                "file": f"{name}.onnx",
+                "inputs": specs[name].inputs,
+                "outputs": specs[name].outputs,
+                "voxel_size": voxel[name],
+                "levels": levels[name],
+                "voxel_size_per_level": [voxel[name] * s for s in level_strides(levels[name])],
+                "num_classes": diff_cfg.num_classes,
+                "output_channels": out_channels[name],
+                "atol": specs[name].atol,
+                "opset": specs[name].opset,
+            }
+            for name in graphs
+        },
+    }
+
+
+def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) -> dict:
+    """Export the four graphs + manifest into ``out_dir`` (written to a temporary folder next
+    to it, then renamed: an interrupted export leaves no half model folder)."""
+    import json
+    import shutil
+    import tempfile
+
+    from diffssc_runtime.sessions import MANIFEST_KEY
+
+    from .specs import graph_specs
+
+    out_dir = Path(out_dir)
+    trained = load_trained(checkpoints)
+    graphs = graph_modules(trained)
+    specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
+    sha = weights_sha256([trained[n][0] for n in NETS])
+    manifest = build_manifest(graphs, specs, sha)
+    text = json.dumps(manifest, indent=2, sort_keys=True)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        for name, (module, _, leading) in graphs.items():
+            spec = specs[name]
+            export_onnx(module, spec, spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, leading)
+        (tmp / "manifest.json").write_text(text + "\n")
+        for net in NETS:  # the training configs travel with the model
+            (tmp / f"config_{net}.json").write_text(trained[net][1].to_json())
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        tmp.rename(out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return manifest
+
+
+def export_main(args) -> int:  # noqa: ANN001
+    manifest = export_model(args.checkpoints, args.out)
+    print(f"exported {len(manifest['graphs'])} graphs to {args.out} (weights {manifest['weights_sha256'][:12]})")
+    return 0

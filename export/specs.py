@@ -80,3 +80,99 @@ def point_unet_spec(levels: int, cin: int, voxel_size: float, name: str = "point
         return {"feats": feats, **build_pyramid(pts, voxel_size, levels).tensors}
 
     return GraphSpec(name, list(axes), ["out"], axes, dummy=dummy)
+
+
+# --- the four DiffSSC graphs ---------------------------------------------------------------
+
+def _cloud_with_semantics(seed: int, n: int, num_classes: int, extent: float = 8.0) -> np.ndarray:
+    """``[n, 3 + C]`` float32: clustered xyz + random logits."""
+    rng = np.random.default_rng(seed + 7)
+    xyz = random_cloud(seed, n, extent)
+    return np.concatenate([xyz, rng.normal(size=(n, num_classes))], axis=1).astype(np.float32)
+
+
+def _fusion_axes(levels: int) -> dict[str, dict[int, str]]:
+    from diffssc_runtime.denoiser_inputs import fusion_strides
+
+    axes: dict[str, dict[int, str]] = {}
+    for s in fusion_strides(levels):
+        axes[f"cond_idx_s{s}"] = {0: f"num_voxels_s{s}"}
+        axes[f"batch_s{s}"] = {0: f"num_voxels_s{s}"}
+    return axes
+
+
+def segmenter_spec(config) -> GraphSpec:  # noqa: ANN001 - diffssc.config.Config
+    """``scan [N, 4]`` + pyramid -> ``logits [N, C]``."""
+    seg = config.segmenter
+    levels = seg.unet.levels
+    axes = {"scan": {0: "num_points"}, **pyramid_axes(levels)}
+
+    def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
+        pts = random_cloud(seed, n)
+        rem = np.random.default_rng(seed).uniform(0, 1, size=(n, 1))
+        scan = np.concatenate([pts, rem], axis=1).astype(np.float32)
+        return {"scan": scan, **build_pyramid(scan, seg.voxel_size, levels).tensors}
+
+    return GraphSpec("segmenter", list(axes), ["logits"], axes, dummy=dummy)
+
+
+def condition_spec(config) -> GraphSpec:  # noqa: ANN001
+    """``cond_x [N_c, 3 + C]`` + condition pyramid -> ``cond_feats [M_c, D]``."""
+    from diffssc_runtime.denoiser_inputs import condition_inputs
+
+    levels = config.condition.unet.levels
+    voxel = config.denoiser.voxel_size
+    axes = {"cond_x": {0: "num_cond_points"}, **pyramid_axes(levels, "num_cond_points")}
+
+    def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
+        x = _cloud_with_semantics(seed, n, config.num_classes)
+        return {"cond_x": x, **condition_inputs(x, voxel, levels).pyramid.tensors}
+
+    return GraphSpec("condition", list(axes), ["cond_feats"], axes, dummy=dummy)
+
+
+def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
+    """``y_t [N, 3 + C]``, ``t [B]``, ``cond_feats [M_c, D]`` + denoiser inputs -> ``eps``."""
+    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+
+    den = config.denoiser
+    levels = den.unet.levels
+    axes = {
+        "y_t": {0: "num_points"}, "t": {0: "num_scans"}, "cond_feats": {0: "num_cond_voxels"},
+        **pyramid_axes(levels), **_fusion_axes(levels),
+    }
+
+    def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
+        # two scans in one batch, so the per-scan timestep axis is dynamic too
+        y = _cloud_with_semantics(seed, n, config.num_classes)
+        batch = (np.arange(n) >= n // 2).astype(np.int64)
+        cond = condition_inputs(y, den.voxel_size, config.condition.unet.levels, batch=batch)
+        rng = np.random.default_rng(seed)
+        feats = rng.normal(size=(cond.num_rows, den.cond_width)).astype(np.float32)
+        t = rng.integers(0, config.diffusion.schedule.num_train_timesteps, size=2).astype(np.int64)
+        return {"y_t": y, "t": t, "cond_feats": feats, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch)}
+
+    return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy)
+
+
+def refiner_spec(config) -> GraphSpec:  # noqa: ANN001
+    """``x [N, 3 + C]`` (xyz, class probabilities) + pyramid -> ``offsets [N, k, 3]``."""
+    ref = config.refiner
+    levels = ref.unet.levels
+    axes = {"x": {0: "num_points"}, **pyramid_axes(levels)}
+
+    def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
+        x = _cloud_with_semantics(seed, n, config.num_classes)
+        e = np.exp(x[:, 3:] - x[:, 3:].max(axis=1, keepdims=True))
+        x[:, 3:] = e / e.sum(axis=1, keepdims=True)
+        return {"x": x, **build_pyramid(x, ref.voxel_size, levels).tensors}
+
+    return GraphSpec("refiner", list(axes), ["offsets"], axes, dummy=dummy)
+
+
+def graph_specs(config) -> dict[str, GraphSpec]:  # noqa: ANN001
+    """The four specs by graph name."""
+    return {
+        "segmenter": segmenter_spec(config), "condition": condition_spec(config),
+        "denoiser": denoiser_spec(config), "refiner": refiner_spec(config),
+    }

@@ -9,6 +9,15 @@ from pathlib import Path
 from typing import Iterator
 
 
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o644 & ~mask
+
+
+_DEFAULT_MODE = _umask_mode()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success it is renamed onto `path`.
@@ -23,6 +32,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        os.chmod(tmp_path, _DEFAULT_MODE)  # mkstemp creates 0600; published files are 0644 & ~umask
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():

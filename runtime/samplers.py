@@ -532,3 +532,38 @@ def forward_noise(
             raise InputError(f"timesteps out of range [0, {schedule.num_train_timesteps - 1}]")
         sigma = schedule.sigmas[t_arr][..., None]  # [N, 1]
     return y + sigma * (w_diag * eps)  # type: ignore[operator]
+
+
+def residual_sample(
+    raw_denoise: Callable[[A, int], A],
+    anchor: A,
+    z: A,
+    sampler: Sampler,
+    w_diag: A,
+    noise_fn: Callable[[int, Any], A] | None = None,
+) -> A:
+    """The whole reverse process around an anchor, for numpy arrays or torch tensors alike.
+
+    ``y_T = anchor + sigma_max W z``; each step calls ``raw_denoise(y_t, t) -> eps`` on absolute
+    samples through :class:`ResidualAdapter`; returns ``y_0 = anchor + W x_0``. The onnxruntime
+    pipeline and the torch reference (``diffssc.diffusion.reference_sample``) both run this
+    function, so the two loops are the same code.
+    """
+    adapter = ResidualAdapter(anchor, w_diag)
+    x_T = initial_sample(sampler.init_noise_sigma, z)
+    x_0 = sample_loop(adapter.wrap(raw_denoise), x_T, sampler, noise_fn)
+    return adapter.from_whitened(x_0)
+
+
+def seeded_noise(seed: int) -> tuple[Callable[[Any], np.ndarray], Callable[[int, Any], np.ndarray]]:
+    """The noise convention of a completion with ``seed`` (float64 numpy arrays):
+    start noise ``z = default_rng(seed)``, step ``i`` noise ``default_rng([seed, i + 1])``.
+    Shared by the runtime and the torch reference so both see identical noise."""
+
+    def start(shape: Any) -> np.ndarray:
+        return np.random.default_rng(seed).standard_normal(tuple(shape))
+
+    def step(i: int, shape: Any) -> np.ndarray:
+        return np.random.default_rng([seed, i + 1]).standard_normal(tuple(shape))
+
+    return start, step

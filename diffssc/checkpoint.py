@@ -1,0 +1,110 @@
+"""Checkpoints: safetensors weights (config in the metadata) + config JSON + training state.
+
+Layout of a run folder ``OUT``::
+
+    OUT/config.json                         the config of the run (written at start)
+    OUT/metrics.jsonl                       one JSON object per logged step / validation
+    OUT/checkpoints/step_00000020/model.safetensors   weights; metadata: net, step, config JSON
+    OUT/checkpoints/step_00000020/config.json
+    OUT/checkpoints/step_00000020/train_state.pt      optimizer + torch/numpy/python RNG state
+    OUT/checkpoints/latest.json             {"step": 20, "dir": "step_00000020"} (written last)
+
+Every file is written atomically (temp file + ``os.replace``) and ``latest.json`` only after the
+step's three files exist, so a kill at any moment leaves the previous checkpoint usable.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load as st_load
+from safetensors.torch import save as st_save
+
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.io_utils import atomic_write_bytes
+
+from .config import Config
+
+__all__ = ["save_checkpoint", "latest_checkpoint", "load_checkpoint", "Checkpoint", "rng_state", "set_rng_state"]
+
+
+def rng_state() -> dict[str, Any]:
+    """torch, numpy and python global RNG states."""
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def save_checkpoint(
+    run_dir: str | Path,
+    net: str,
+    step: int,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    config: Config,
+    extra: dict[str, Any] | None = None,
+) -> Path:
+    """Write the checkpoint of ``step`` and point ``latest.json`` at it; returns its folder."""
+    ckpt_root = Path(run_dir) / "checkpoints"
+    name = f"step_{step:08d}"
+    folder = ckpt_root / name
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()}
+    meta = {"net": net, "step": str(step), "config": json.dumps(config.to_dict())}
+    atomic_write_bytes(folder / "model.safetensors", st_save(tensors, metadata=meta))
+    atomic_write_bytes(folder / "config.json", config.to_json().encode())
+    buf = io.BytesIO()
+    torch.save({"step": step, "net": net, "optimizer": optimizer.state_dict(), "rng": rng_state(), "extra": extra or {}}, buf)
+    atomic_write_bytes(folder / "train_state.pt", buf.getvalue())
+    atomic_write_bytes(ckpt_root / "latest.json", (json.dumps({"step": step, "dir": name}) + "\n").encode())
+    return folder
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    """Folder of the newest complete checkpoint of a run, or None."""
+    pointer = Path(run_dir) / "checkpoints" / "latest.json"
+    if not pointer.is_file():
+        return None
+    return pointer.parent / json.loads(pointer.read_text())["dir"]
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: ``weights`` (name -> tensor), ``config``, ``net``, ``step`` and the
+    training ``state`` (None when ``with_state=False``)."""
+
+    weights: dict[str, torch.Tensor]
+    config: Config
+    net: str
+    step: int
+    state: dict[str, Any] | None
+
+
+def load_checkpoint(folder: str | Path, with_state: bool = True) -> Checkpoint:
+    """Load ``model.safetensors`` (+ ``train_state.pt``) of a checkpoint folder."""
+    folder = Path(folder)
+    wpath = folder / "model.safetensors"
+    if not wpath.is_file():
+        raise InputError(f"checkpoint weights missing: {wpath}")
+    raw = wpath.read_bytes()
+    weights = st_load(raw)
+    from safetensors import safe_open
+
+    with safe_open(str(wpath), framework="pt") as f:
+        meta = f.metadata() or {}
+    config = Config.from_dict(json.loads(meta["config"])) if "config" in meta else Config.from_json((folder / "config.json").read_text())
+    state = None
+    if with_state:
+        state = torch.load(folder / "train_state.pt", weights_only=False)
+    return Checkpoint(weights, config, meta.get("net", ""), int(meta.get("step", -1)), state)

@@ -1,0 +1,333 @@
+"""Typed configuration of the DiffSSC models and their training (STYLE.md #3, #10).
+
+One :class:`Config` holds every section; ``Config.to_dict()`` is plain JSON and
+``Config.from_dict`` is its exact inverse (unknown keys raise :class:`InputError`). The config a
+run used is written next to its results (``OUT/config.json``) and inside every checkpoint.
+
+Shipped configs (``diffssc/configs/*.json``, loaded by :func:`load_config`):
+
+- ``tiny``: tests; trains in seconds (widths [8, 8, 16, 16] / [16, 8, 8], 0.4 m, ~2k points).
+- ``cpu``: a useful model on 2 CPU cores within ~45 minutes per net on synthetic data.
+- ``paper``: the paper / LiDiff setting (cosine schedule, 20 epochs, LiDiff MinkUNet widths
+  [32, 32, 64, 128, 256] / [256, 128, 96, 96] at 0.05 m, 18k points x 10 = 180k, 5 levels).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.samplers import SamplerConfig
+
+from .diffusion import DiffusionConfig
+from .losses import LossConfig
+
+__all__ = [
+    "UNetConfig",
+    "DenoiserConfig",
+    "ConditionConfig",
+    "RefinerConfig",
+    "SegmenterConfig",
+    "UpsampleConfig",
+    "GuidanceConfig",
+    "DataConfig",
+    "TrainConfig",
+    "TrainingConfig",
+    "Config",
+    "load_config",
+    "config_names",
+    "NETS",
+]
+
+NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def _to_plain(value: Any) -> Any:
+    if hasattr(value, "to_dict"):
+        return value.to_dict()
+    if isinstance(value, (list, tuple)):
+        return [_to_plain(v) for v in value]
+    return value
+
+
+def _from_plain(tp: Any, value: Any) -> Any:
+    if isinstance(tp, type) and hasattr(tp, "from_dict"):
+        if not isinstance(value, dict):
+            raise InputError(f"{tp.__name__} section must be a JSON object, got {value!r}")
+        return tp.from_dict(value)
+    origin = typing.get_origin(tp)
+    if origin in (list, tuple):
+        (arg,) = typing.get_args(tp)[:1]
+        return [_from_plain(arg, v) for v in value]
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+class _Section:
+    """Mixin: ``to_dict`` / ``from_dict`` over the dataclass fields, nested sections included."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: _to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):  # noqa: ANN206
+        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"unknown {cls.__name__} keys {unknown}; known keys: {sorted(known)}")
+        hints = typing.get_type_hints(cls)
+        return cls(**{k: _from_plain(hints[k], v) for k, v in data.items()})
+
+
+def _check_widths(name: str, enc: list[int], dec: list[int]) -> None:
+    if len(enc) < 1 or len(dec) != len(enc) - 1 or min(enc + dec) < 1:
+        raise InputError(f"{name}: need positive widths with len(dec) == len(enc) - 1, got enc={enc} dec={dec}")
+
+
+@dataclass
+class UNetConfig(_Section):
+    """Widths of a :class:`diffssc.sparse.SparseUNet`: ``levels = len(enc)``."""
+
+    enc: list[int] = field(default_factory=lambda: [8, 8, 16, 16])
+    dec: list[int] = field(default_factory=lambda: [16, 8, 8])
+
+    def __post_init__(self) -> None:
+        _check_widths("UNetConfig", self.enc, self.dec)
+
+    @property
+    def levels(self) -> int:
+        return len(self.enc)
+
+
+@dataclass
+class DenoiserConfig(_Section):
+    """The MinkUNet denoiser of paper Fig. 3.
+
+    Args:
+        unet: widths; ``levels = len(unet.enc)``.
+        voxel_size: base voxel edge (m) of the denoiser and of the condition voxels.
+        cond_width: D, width of the condition features C (condition encoder output).
+        time_dim: width of the sinusoidal timestep encoding tau.
+        fusion_hidden: width of each fusion MLP (cond MLP, time MLP and W -> W').
+        point_hidden: width of the per-point input embedding and point head.
+        xyz_scale: absolute xyz (m) are divided by this before the point MLP.
+    """
+
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    voxel_size: float = 0.4
+    cond_width: int = 16
+    time_dim: int = 16
+    fusion_hidden: int = 16
+    point_hidden: int = 16
+    xyz_scale: float = 20.0
+
+
+@dataclass
+class ConditionConfig(_Section):
+    """The condition encoder: a small sparse UNet over the partial semantic scan, voxelized at
+    the denoiser's ``voxel_size``; it outputs ``DenoiserConfig.cond_width`` features per voxel."""
+
+    unet: UNetConfig = field(default_factory=lambda: UNetConfig([8, 16], [8]))
+    point_hidden: int = 16
+
+
+@dataclass
+class RefinerConfig(_Section):
+    """Refinement net (paper Sec. Refinement): k tanh-bounded offsets per point.
+
+    Args:
+        unet: widths.  voxel_size: base voxel edge (m).  k: offsets per point (LiDiff 6).
+        num_points: input points per scan in training (the target has ``num_points * k``).
+        max_offset: r, offsets are ``r * tanh(.)`` metres.
+        point_hidden: point embedding / head width.  xyz_scale: as in the denoiser.
+        input_noise: std (m) of the Gaussian corruption of the GT points used as training input.
+        logit_noise: std of the Gaussian noise on the GT logits of the training input.
+    """
+
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    voxel_size: float = 0.4
+    num_points: int = 500
+    k: int = 6
+    max_offset: float = 0.5
+    point_hidden: int = 16
+    xyz_scale: float = 20.0
+    input_noise: float = 0.05
+    logit_noise: float = 0.5
+
+
+@dataclass
+class SegmenterConfig(_Section):
+    """Our Cylinder3D replacement: sparse UNet over the raw scan (xyz + remission) -> 20 logits.
+
+    Args:
+        max_points: raw scans are subsampled (seeded) to at most this many points in training.
+    """
+
+    unet: UNetConfig = field(default_factory=UNetConfig)
+    voxel_size: float = 0.4
+    point_hidden: int = 16
+    xyz_scale: float = 20.0
+    max_points: int = 4000
+
+
+@dataclass
+class UpsampleConfig(_Section):
+    """Upsampling of the semantic scan (LiDiff: 18k points x 10 = 180k)."""
+
+    num_points: int = 500
+    repeats: int = 4
+
+    @property
+    def total(self) -> int:
+        return self.num_points * self.repeats
+
+
+@dataclass
+class GuidanceConfig(_Section):
+    """Classifier-free guidance and the training condition.
+
+    Args:
+        drop_prob: probability a scan's condition is replaced by the NULL row (LiDiff 0.1).
+        weight: default guidance weight w (LiDiff 6; 1.0 = no guidance, one pass).
+        cond_source: ``gt_noisy`` (GT labels -> logit map + Gaussian noise; fast, default) or
+            ``segmenter`` (not implemented yet).
+        cond_logit_noise: std of the Gaussian noise on the condition logits (``gt_noisy``).
+    """
+
+    drop_prob: float = 0.1
+    weight: float = 1.0
+    cond_source: str = "gt_noisy"
+    cond_logit_noise: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.drop_prob <= 1.0:
+            raise InputError(f"guidance drop_prob must be in [0, 1], got {self.drop_prob}")
+        if self.cond_source not in ("gt_noisy",):
+            raise InputError(f"cond_source {self.cond_source!r} is not supported; use 'gt_noisy'")
+
+
+@dataclass
+class DataConfig(_Section):
+    """Dataset settings. Sequence ids are SemanticKITTI folder names.
+
+    Args:
+        train_sequences / val_sequences: folders under ``ROOT/sequences``.
+        max_range: V_sphere radius (m, paper 60).
+        val_frames: validation frames scored per validation (0 = all).
+    """
+
+    train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"])
+    val_sequences: list[str] = field(default_factory=lambda: ["08"])
+    max_range: float = 60.0
+    val_frames: int = 2
+
+
+@dataclass
+class TrainConfig(_Section):
+    """Optimisation of one net (AdamW, linear warm-up then cosine or constant lr).
+
+    Args:
+        batch_size: scans per process (global batch = world_size * batch_size).
+        max_steps: optimiser steps (0 = derive from ``epochs``).
+        epochs: used when ``max_steps == 0``.
+        lr_schedule: ``constant`` or ``cosine`` (to ``lr * min_lr_ratio``).
+        val_interval / ckpt_interval / log_interval: in steps (0 = never; final step always).
+        val_sampler_steps: DDIM steps of the quick validation completion.
+    """
+
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 2
+    max_steps: int = 40
+    epochs: int = 0
+    seed: int = 0
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    val_interval: int = 0
+    ckpt_interval: int = 20
+    log_interval: int = 1
+    val_sampler_steps: int = 5
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise InputError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
+        if self.batch_size < 1:
+            raise InputError(f"batch_size must be >= 1, got {self.batch_size}")
+
+
+@dataclass
+class TrainingConfig(_Section):
+    """One :class:`TrainConfig` per net."""
+
+    segmenter: TrainConfig = field(default_factory=TrainConfig)
+    diffusion: TrainConfig = field(default_factory=TrainConfig)
+    refiner: TrainConfig = field(default_factory=TrainConfig)
+
+
+@dataclass
+class Config(_Section):
+    """Every section of a DiffSSC run. ``num_classes`` must equal ``diffusion.num_classes``."""
+
+    name: str = "tiny"
+    num_classes: int = 20
+    denoiser: DenoiserConfig = field(default_factory=DenoiserConfig)
+    condition: ConditionConfig = field(default_factory=ConditionConfig)
+    refiner: RefinerConfig = field(default_factory=RefinerConfig)
+    segmenter: SegmenterConfig = field(default_factory=SegmenterConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(name="ddim", steps=10))
+    upsample: UpsampleConfig = field(default_factory=UpsampleConfig)
+    guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+
+    def __post_init__(self) -> None:
+        if self.num_classes != self.diffusion.num_classes:
+            raise InputError(
+                f"num_classes ({self.num_classes}) != diffusion.num_classes ({self.diffusion.num_classes})"
+            )
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=False) + "\n"
+
+    @classmethod
+    def from_json(cls, text: str) -> "Config":
+        return cls.from_dict(json.loads(text))
+
+    def replace(self, **changes: Any) -> "Config":
+        """A copy with top-level sections replaced (sections are copied via their dicts)."""
+        d = self.to_dict()
+        for k, v in changes.items():
+            d[k] = _to_plain(v)
+        return Config.from_dict(d)
+
+
+def config_names() -> list[str]:
+    """Names of the shipped configs."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+
+
+def load_config(name_or_path: str | Path) -> Config:
+    """A shipped config by name (``tiny``, ``cpu``, ``paper``) or a JSON file path."""
+    path = Path(name_or_path)
+    if not path.suffix and not path.exists():
+        path = CONFIG_DIR / f"{name_or_path}.json"
+        if not path.is_file():
+            raise InputError(f"unknown config {name_or_path!r}; shipped configs: {config_names()} (or pass a JSON file)")
+    if not path.is_file():
+        raise InputError(f"config file not found: {path}")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc})") from exc
+    return Config.from_dict(data)

@@ -1,0 +1,231 @@
+"""Datasets over a SemanticKITTI-layout root and the per-net batch builders.
+
+``ROOT/sequences/SS/velodyne/FFFFFF.bin`` (scan), ``labels/FFFFFF.label`` (raw ids -> learning
+map), ``gt_points/FFFFFF.npz`` (``points`` [M, 3], ``labels`` [M] learning classes; written by
+``diffssc data gt`` / ``data synth`` for every 5th frame) and ``voxels/FFFFFF.{label,invalid}``.
+Scans and GT points are cropped to V_sphere (radius ``DataConfig.max_range``, paper 60 m).
+
+Determinism (resume bit-for-bit, DDP == single process): the global batch of step ``g`` is the
+positions ``[g GB, (g + 1) GB)`` of the stream of per-epoch permutations
+``default_rng([seed, epoch]).permutation(n)`` (:func:`global_batch_indices`), and every random
+draw of a sample (subsampling, t, eps, CFG drop, corruption) comes from
+``default_rng([seed, g, j])`` for its position ``j`` in the global batch
+(:func:`sample_rng`). Rank ``r`` of ``W`` takes positions ``[r B, (r + 1) B)``. Nothing depends
+on the process layout or on RNG state carried across steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from diffssc_runtime import classes, formats
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.pyramid import build_pyramid
+from diffssc_runtime.upsample import labels_to_logits, subsample, subsample_indices
+
+from .config import Config
+from .diffusion import LocalAnisotropicDiffusion
+
+__all__ = [
+    "FrameRef",
+    "KittiFrames",
+    "global_batch_indices",
+    "sample_rng",
+    "segmenter_batch",
+    "diffusion_batch",
+    "refiner_batch",
+    "diffusion_example",
+]
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One frame: ``seq_dir/velodyne/{frame}.bin`` etc."""
+
+    seq_dir: Path
+    frame: str
+
+    @property
+    def name(self) -> str:
+        return f"{self.seq_dir.name}/{self.frame}"
+
+
+def _crop(points: np.ndarray, max_range: float) -> np.ndarray:
+    return np.einsum("ij,ij->i", points[:, :3], points[:, :3]) <= max_range * max_range
+
+
+class KittiFrames(torch.utils.data.Dataset):
+    """Frames of ``sequences`` under ``root`` (only frames with GT points when ``require_gt``).
+
+    Items are dicts of numpy arrays: ``scan`` [N, 4] float32, ``labels`` [N] int64 (learning
+    classes), ``gt_points`` [M, 3] float32, ``gt_labels`` [M] int64 (absent without GT), all
+    cropped to V_sphere, and ``name`` ("SS/FFFFFF"). Loaded frames are cached in the instance.
+    """
+
+    def __init__(self, root: str | Path, sequences: list[str], max_range: float = 60.0, require_gt: bool = True,
+                 cache: bool = True) -> None:
+        self.root, self.max_range, self.require_gt = Path(root), float(max_range), require_gt
+        self.frames: list[FrameRef] = []
+        for seq in sequences:
+            seq_dir = formats.sequence_dir(self.root, seq)
+            for frame in formats.list_frames(seq_dir):
+                if require_gt and not (seq_dir / "gt_points" / f"{frame}.npz").is_file():
+                    continue
+                self.frames.append(FrameRef(seq_dir, frame))
+        if not self.frames:
+            what = "frames with gt_points/*.npz (run `diffssc data gt`)" if require_gt else "frames"
+            raise InputError(f"no {what} in {self.root} sequences {sequences}")
+        self._cache: dict[int, dict[str, Any]] | None = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        if self._cache is not None and i in self._cache:
+            return self._cache[i]
+        ref = self.frames[i]
+        scan = formats.read_scan(ref.seq_dir / "velodyne" / f"{ref.frame}.bin")  # [N, 4]
+        label_path = ref.seq_dir / "labels" / f"{ref.frame}.label"
+        if label_path.is_file():
+            sem, _ = formats.split_label(formats.read_label(label_path, scan.shape[0]))
+            labels = classes.learning_map(sem).astype(np.int64)  # [N]
+        else:
+            labels = np.zeros(scan.shape[0], np.int64)
+        keep = _crop(scan, self.max_range)
+        item: dict[str, Any] = {"name": ref.name, "scan": scan[keep].astype(np.float32), "labels": labels[keep]}
+        gt_path = ref.seq_dir / "gt_points" / f"{ref.frame}.npz"
+        if gt_path.is_file():
+            gt = formats.read_npz(gt_path, required=("points", "labels"))
+            pts = np.asarray(gt["points"], np.float32)[:, :3]
+            keep_gt = _crop(pts, self.max_range)
+            item["gt_points"] = pts[keep_gt]
+            item["gt_labels"] = np.asarray(gt["labels"], np.int64)[keep_gt]
+        elif self.require_gt:
+            raise InputError(f"missing ground truth {gt_path}")
+        if self._cache is not None:
+            self._cache[i] = item
+        return item
+
+    def label_counts(self, num_classes: int) -> np.ndarray:
+        """Per-class point counts ``[C]`` of the scans' labels (for the segmenter's weights)."""
+        counts = np.zeros(num_classes, np.int64)
+        for i in range(len(self)):
+            counts += np.bincount(self[i]["labels"], minlength=num_classes)[:num_classes]
+        return counts
+
+
+def global_batch_indices(n: int, global_batch: int, step: int, seed: int) -> list[int]:
+    """Dataset indices of the global batch of optimiser step ``step`` (see module doc)."""
+    if n < 1:
+        raise InputError("empty dataset")
+    out: list[int] = []
+    start = step * global_batch
+    for pos in range(start, start + global_batch):
+        epoch, j = divmod(pos, n)
+        perm = np.random.default_rng([seed, epoch]).permutation(n)
+        out.append(int(perm[j]))
+    return out
+
+
+def sample_rng(seed: int, step: int, position: int) -> np.random.Generator:
+    """The generator of the sample at ``position`` of step ``step``'s global batch."""
+    return np.random.default_rng([seed, step, position])
+
+
+def _cat_batch(sizes: list[int]) -> np.ndarray:
+    return np.concatenate([np.full(s, b, np.int64) for b, s in enumerate(sizes)])
+
+
+def segmenter_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], config: Config) -> dict[str, Any]:
+    """Batched scans for the segmenter: ``scan`` [N, 4], ``labels`` [N], ``batch`` [N],
+    ``maps`` (pyramid tensors, numpy). Each scan is subsampled to ``segmenter.max_points``."""
+    scans, labels = [], []
+    for item, rng in zip(items, rngs):
+        n = item["scan"].shape[0]
+        idx = subsample_indices(n, min(n, config.segmenter.max_points), rng)
+        scans.append(item["scan"][idx])
+        labels.append(item["labels"][idx])
+    batch = _cat_batch([s.shape[0] for s in scans])
+    scan = np.concatenate(scans).astype(np.float32)
+    pyr = build_pyramid(scan, config.segmenter.voxel_size, config.segmenter.unet.levels, batch=batch)
+    return {"scan": scan, "labels": np.concatenate(labels), "batch": batch, "maps": pyr.tensors,
+            "sizes": [s.shape[0] for s in scans]}
+
+
+def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Config,
+                      diffusion: LocalAnisotropicDiffusion, t: int | None = None) -> dict[str, np.ndarray]:
+    """One training example of the diffusion model (Eq. local diffusion), all numpy:
+
+    - condition ``cond_x`` [num_points, 3 + C]: the scan subsampled to ``upsample.num_points``
+      with logits = logit map of its GT labels + N(0, ``cond_logit_noise``^2) (``gt_noisy``,
+      a fast stand-in for the segmenter's logits).
+    - ``y`` [num_points * repeats, 3 + C]: the GT points resampled to the diffusion count, with
+      the logit map of their labels; ``t`` ~ U{0..T-1}; ``eps`` ~ N(0, I); ``y_t = y + sigma_t W eps``.
+    - ``drop``: classifier-free guidance, True with probability ``guidance.drop_prob``.
+    """
+    c, lm = config.num_classes, config.diffusion.logit_map
+    scan_idx = subsample_indices(item["scan"].shape[0], config.upsample.num_points, rng)
+    cond_logits = labels_to_logits(item["labels"][scan_idx], c, lm.smoothing, lm.center)
+    cond_logits = cond_logits + rng.normal(0.0, config.guidance.cond_logit_noise, cond_logits.shape)
+    cond_x = np.concatenate([item["scan"][scan_idx, :3], cond_logits], axis=1).astype(np.float32)
+    gt_idx = subsample_indices(item["gt_points"].shape[0], config.upsample.total, rng)
+    y = np.concatenate(
+        [item["gt_points"][gt_idx], labels_to_logits(item["gt_labels"][gt_idx], c, lm.smoothing, lm.center)], axis=1
+    ).astype(np.float32)  # [N*, 3 + C]
+    t_draw = int(rng.integers(0, diffusion.num_train_timesteps))
+    t = t_draw if t is None else int(t)
+    eps = rng.standard_normal(y.shape).astype(np.float32)  # [N*, 3 + C]
+    drop = bool(rng.random() < config.guidance.drop_prob)
+    sigma = float(diffusion.schedule.sigma(t))
+    y_t = (y + sigma * diffusion.w_diag_np.astype(np.float32) * eps).astype(np.float32)  # Eq. (local diffusion)
+    return {"cond_x": cond_x, "y": y, "y_t": y_t, "eps": eps, "t": np.int64(t), "drop": np.bool_(drop)}
+
+
+def diffusion_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], config: Config,
+                    diffusion: LocalAnisotropicDiffusion, t: int | None = None) -> dict[str, Any]:
+    """Batched diffusion examples with every index input (``cond_maps``: condition encoder,
+    ``maps``: denoiser incl. ``cond_idx_s*`` / ``batch_s*``), built by
+    ``diffssc_runtime.denoiser_inputs`` exactly as at inference."""
+    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+
+    ex = [diffusion_example(it, rng, config, diffusion, t) for it, rng in zip(items, rngs)]
+    cond_x = np.concatenate([e["cond_x"] for e in ex])
+    cond_batch = _cat_batch([e["cond_x"].shape[0] for e in ex])
+    y_t = np.concatenate([e["y_t"] for e in ex])
+    batch = _cat_batch([e["y_t"].shape[0] for e in ex])
+    vs = config.denoiser.voxel_size
+    cond = condition_inputs(cond_x, vs, config.condition.unet.levels, batch=cond_batch)
+    drop = np.array([bool(e["drop"]) for e in ex])
+    maps = denoiser_inputs(y_t, cond, vs, config.denoiser.unet.levels, batch=batch, drop=drop)
+    return {
+        "cond_x": cond_x, "cond_maps": cond.pyramid.tensors, "y_t": y_t, "eps": np.concatenate([e["eps"] for e in ex]),
+        "t": np.array([e["t"] for e in ex], np.int64), "drop": drop, "batch": batch, "maps": maps,
+        "sizes": [e["y_t"].shape[0] for e in ex],
+    }
+
+
+def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], config: Config) -> dict[str, Any]:
+    """Refiner training input: GT points "corrupted like a diffusion output" (fast stand-in for
+    real diffusion outputs): ``refiner.num_points`` GT points + N(0, ``input_noise``^2) metres,
+    probabilities = softmax(logit map + N(0, ``logit_noise``^2)). Target: ``num_points * k``
+    GT points (Chamfer). Returns ``x`` [N, 3 + C], ``batch``, ``maps``, ``targets`` (list)."""
+    rc, c, lm = config.refiner, config.num_classes, config.diffusion.logit_map
+    xs, targets = [], []
+    for item, rng in zip(items, rngs):
+        gt, gl = item["gt_points"], item["gt_labels"]
+        idx = subsample_indices(gt.shape[0], rc.num_points, rng)
+        xyz = gt[idx] + rng.normal(0.0, rc.input_noise, (idx.shape[0], 3))
+        logits = labels_to_logits(gl[idx], c, lm.smoothing, lm.center) + rng.normal(0.0, rc.logit_noise, (idx.shape[0], c))
+        probs = np.exp(logits - logits.max(axis=1, keepdims=True))
+        probs /= probs.sum(axis=1, keepdims=True)
+        xs.append(np.concatenate([xyz, probs], axis=1).astype(np.float32))
+        targets.append(subsample(gt, rc.num_points * rc.k, rng).astype(np.float32))
+    batch = _cat_batch([x.shape[0] for x in xs])
+    x = np.concatenate(xs)
+    pyr = build_pyramid(x, rc.voxel_size, rc.unet.levels, batch=batch)
+    return {"x": x, "batch": batch, "maps": pyr.tensors, "targets": targets, "sizes": [v.shape[0] for v in xs]}

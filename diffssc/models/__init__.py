@@ -1,0 +1,12 @@
+"""The four DiffSSC nets: condition encoder, denoiser, refiner, segmenter (export-safe)."""
+
+from .condition import ConditionEncoder
+from .denoiser import DenoiserAdapter, Denoiser, DiffusionModel, complete_scan, make_adapter, maps_to_torch
+from .refiner import Refiner, chamfer_distance, propagate
+from .segmenter import Segmenter, class_weights, external_logits, segmentation_loss
+
+__all__ = [
+    "ConditionEncoder", "Denoiser", "DiffusionModel", "DenoiserAdapter", "complete_scan", "make_adapter",
+    "maps_to_torch", "Refiner", "chamfer_distance", "propagate", "Segmenter", "class_weights",
+    "external_logits", "segmentation_loss",
+]

@@ -1,0 +1,220 @@
+"""The DiffSSC denoiser eps_theta(Y_t, X, t) (paper Fig. 3, Sec. Denoiser Architecture) and
+the adapter that lets the torch reference sampler call it (STYLE.md #1).
+
+Input ``y_t [N, 3 + C]`` absolute (xyz metres, semantic logits) -> per-point features -> voxel
+mean at stride 1 -> MinkUNet (:class:`diffssc.sparse.SparseUNet`) with a
+:class:`~diffssc.models.fusion.FusionLayer` before every stage after the stem -> slice back to
+points -> point head -> the UNIT noise ``eps [N, 3 + C]`` of Eq. (local diffusion) (the paper's
+semantic channel included; see ``diffssc.losses`` for the unit-noise parametrisation).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from diffssc.config import Config, DenoiserConfig
+from diffssc.diffusion import DiffusionConfig
+from diffssc_runtime.schedules import NoiseSchedule
+from diffssc.sparse import Maps
+from diffssc_runtime.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
+from diffssc_runtime.pyramid import level_strides
+
+from .blocks import PointVoxelNet
+from .condition import ConditionEncoder
+from .fusion import FusionLayer, timestep_embedding
+
+__all__ = ["Denoiser", "DiffusionModel", "DenoiserAdapter", "maps_to_torch", "stage_fusion_strides"]
+
+
+def maps_to_torch(arrays: dict[str, np.ndarray], device: torch.device | str | None = None) -> Maps:
+    """numpy int64 index arrays -> torch int64 tensors (``torch.from_numpy``, no copy on CPU)."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in arrays.items()}
+
+
+def stage_fusion_strides(levels: int) -> list[int]:
+    """Stride of the FEATURES each stage's fusion layer sees, in execution order."""
+    strides = level_strides(levels)
+    return strides[: levels - 1] + strides[1:][::-1]
+
+
+#: Semantic preconditioning features are clamped to this range (Clip in the graph).
+PRECOND_CLAMP = 6.0
+
+
+class Denoiser(nn.Module):
+    """MinkUNet denoiser with fusion layers (Fig. 3).
+
+    Semantic input preconditioning (our choice, in the spirit of EDM's ``c_in``): besides the raw
+    noised logits ``s_t`` each point gets ``u = (s_t - l_off) / (sigma_s sigma_t)`` and
+    ``v = (s_t - l_on) / (sigma_s sigma_t)``, clamped to +-6, where ``l_on`` / ``l_off`` are the
+    two values of the one-hot -> logit map and ``sigma_t = sqrt(1 - abar_t)`` is gathered from a
+    constant schedule table by the point's scan (``batch_s1[p2v_index]``). For a clean one-hot
+    target the true noise of each semantic channel is exactly ``u`` (off classes) or ``v`` (the
+    on class), so the net only has to choose; without this the net must learn a t-dependent gain
+    of up to ``1 / (sigma_s sigma_t)`` from inputs whose noise is 5x smaller than their offsets.
+
+    Args:
+        config: widths, voxel size, fusion widths.  num_classes: C.
+        diffusion: the forward process (schedule table, sigma_s, logit map).
+    """
+
+    def __init__(self, config: DenoiserConfig, num_classes: int, diffusion: DiffusionConfig | None = None) -> None:
+        super().__init__()
+        diffusion = diffusion if diffusion is not None else DiffusionConfig(num_classes=num_classes)
+        self.num_classes = num_classes
+        self.levels = config.unet.levels
+        self.time_dim = config.time_dim
+        sched = NoiseSchedule(diffusion.schedule)
+        self.register_buffer("sigmas", torch.tensor(np.asarray(sched.sigmas), dtype=torch.float32), persistent=False)  # [T]
+        sm, c = diffusion.logit_map.smoothing, num_classes
+        l_on, l_off = math.log(1 - sm + sm / c), math.log(sm / c)
+        if diffusion.logit_map.center:
+            mean = (l_on + (c - 1) * l_off) / c
+            l_on, l_off = l_on - mean, l_off - mean
+        self.l_on, self.l_off, self.sigma_s = float(l_on), float(l_off), float(diffusion.sigma_s)
+        self.net = PointVoxelNet(
+            3 * num_classes, 3 + num_classes, config.unet.enc, config.unet.dec,
+            config.voxel_size, config.point_hidden, config.xyz_scale,
+        )
+        stages = self.net.unet.stage_inputs()  # (name, stride label, input width)
+        self.stage_names = [name for name, _, _ in stages]
+        self.stage_strides = stage_fusion_strides(self.levels)
+        assert sorted(set(self.stage_strides)) == fusion_strides(self.levels)
+        self.fusion = nn.ModuleDict(
+            {name: FusionLayer(config.cond_width, config.time_dim, config.fusion_hidden, width) for name, _, width in stages}
+        )
+        self.null_cond = nn.Parameter(torch.randn(1, config.cond_width) * 0.02)  # [1, D] CFG NULL row
+
+    def forward(self, y_t: Tensor, t: Tensor, cond_feats: Tensor, maps: Maps) -> Tensor:
+        """Predict the unit noise.
+
+        Args:
+            y_t: ``[N, 3 + C]`` float32 noised points (absolute xyz metres, logits).
+            t: ``[B]`` int64 timestep of each scan (indexes the schedule table; the sinusoidal
+                encoding uses it as float).
+            cond_feats: ``[M_c, D]`` float32 condition encoder output.
+            maps: int64 tensors from ``denoiser_inputs``: ``p2v_order``, ``p2v_offsets``,
+                ``p2v_index``, every ``subm_s*`` / ``down_s*`` / ``up_s*`` plan, and
+                ``cond_idx_s{s}``, ``batch_s{s}`` ``[M_s]`` for every level ``s``.
+
+        Returns:
+            ``[N, 3 + C]`` float32 predicted unit noise ``eps_theta``.
+        """
+        cond_rows = torch.cat([cond_feats, self.null_cond], dim=0)  # [M_c + 1, D]
+        tau = timestep_embedding(t, self.time_dim)  # [B, time_dim]
+
+        def modulate(stage: int, feats: Tensor) -> Tensor:
+            s = self.stage_strides[stage]
+            layer = self.fusion[self.stage_names[stage]]
+            return layer(feats, cond_rows, maps[f"cond_idx_s{s}"], tau, maps[f"batch_s{s}"])  # [M_s, width]
+
+        s_t = y_t[:, 3:]  # [N, C]
+        sig_b = self.sigmas.index_select(0, t.to(torch.int64))  # [B]
+        point_batch = maps["batch_s1"].index_select(0, maps["p2v_index"])  # [N]
+        scale = (1.0 / (self.sigma_s * sig_b.index_select(0, point_batch))).unsqueeze(1)  # [N, 1]
+        u = torch.clamp((s_t - self.l_off) * scale, -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, C]
+        v = torch.clamp((s_t - self.l_on) * scale, -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, C]
+        return self.net(torch.cat([s_t, u, v], dim=1), y_t[:, :3], maps, modulate)  # [N, 3 + C]
+
+
+class DiffusionModel(nn.Module):
+    """Condition encoder + denoiser, trained jointly (one module so DDP sees all parameters)."""
+
+    def __init__(self, config: Config) -> None:
+        super().__init__()
+        self.condition = ConditionEncoder(config.condition, config.denoiser, config.num_classes)
+        self.denoiser = Denoiser(config.denoiser, config.num_classes, config.diffusion)
+
+    def forward(self, y_t: Tensor, t: Tensor, cond_x: Tensor, cond_maps: Maps, maps: Maps) -> Tensor:
+        """``eps_theta(Y_t, X, t)``: ``cond_x [N_c, 3 + C]`` with its pyramid ``cond_maps``."""
+        cond_feats = self.condition(cond_x, cond_maps)  # [M_c, D]
+        return self.denoiser(y_t, t, cond_feats, maps)  # [N, 3 + C]
+
+
+class DenoiserAdapter:
+    """``raw_denoise(y_t, t) -> eps`` for :func:`diffssc.diffusion.reference_sample`.
+
+    Holds the prebuilt condition features and their :class:`ConditionIndex`; every call rebuilds
+    the pyramid and ``cond_idx`` from the current points (they move). With guidance weight
+    ``w != 1`` the cond and uncond passes run as ONE batch of two copies sharing one kernel-map
+    build (DESIGN.md), combined as ``eps_u + w (eps_c - eps_u)`` (LiDiff).
+
+    Args:
+        denoiser: the torch module.  cond_feats: ``[M_c, D]``.  cond: its index.
+        voxel_size, levels: the denoiser's.  guidance: w.  batch: ``[N]`` scan ids or None.
+    """
+
+    def __init__(
+        self,
+        denoiser: Denoiser,
+        cond_feats: Tensor,
+        cond: ConditionIndex,
+        voxel_size: float,
+        levels: int,
+        guidance: float = 1.0,
+        batch: np.ndarray | None = None,
+    ) -> None:
+        self.denoiser, self.cond_feats, self.cond = denoiser, cond_feats, cond
+        self.voxel_size, self.levels, self.guidance = voxel_size, levels, float(guidance)
+        self.batch = batch
+        self.num_scans = 1 if batch is None else int(np.max(batch)) + 1
+
+    @torch.no_grad()
+    def __call__(self, y_t: Tensor, t: int) -> Tensor:
+        copies = 1 if self.guidance == 1.0 else 2
+        pts = y_t[:, :3].detach().cpu().numpy()  # [N, 3]
+        maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.voxel_size, self.levels, self.batch, copies), y_t.device)
+        tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=y_t.device)  # [B]
+        y_in = y_t.to(torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
+        eps = self.denoiser(y_in, tt, self.cond_feats, maps)  # [copies N, 3 + C]
+        if copies == 2:
+            e_c, e_u = eps.chunk(2, dim=0)
+            eps = e_u + self.guidance * (e_c - e_u)
+        return eps.to(y_t.dtype)
+
+
+def make_adapter(
+    model: DiffusionModel, config: Config, cond_x: np.ndarray, guidance: float | None = None
+) -> tuple[DenoiserAdapter, ConditionIndex]:
+    """Encode the condition of one scan ``cond_x [N_c, 3 + C]`` and wrap the denoiser."""
+    cond = condition_inputs(cond_x, config.denoiser.voxel_size, config.condition.unet.levels)
+    cond_feats = model.condition(torch.from_numpy(np.asarray(cond_x, np.float32)), maps_to_torch(cond.pyramid.tensors))
+    w = config.guidance.weight if guidance is None else guidance
+    return DenoiserAdapter(model.denoiser, cond_feats, cond, config.denoiser.voxel_size, config.denoiser.unet.levels, w), cond
+
+
+def complete_scan(
+    model: DiffusionModel,
+    config: Config,
+    cond_x: np.ndarray,
+    anchor: np.ndarray,
+    steps: int | None = None,
+    seed: int = 0,
+    guidance: float | None = None,
+) -> np.ndarray:
+    """Reference completion of one scan: ``y_0 [N*, 3 + C]`` from the anchor (upsampled scan).
+
+    Uses the configured sampler (``steps`` overrides its step count) through
+    :func:`diffssc.diffusion.reference_sample`; noise from ``numpy.random.default_rng(seed)``.
+    """
+    from diffssc.diffusion import LocalAnisotropicDiffusion, reference_sample
+
+    diff = LocalAnisotropicDiffusion(config.diffusion)
+    scfg = config.sampler.to_dict()
+    if steps is not None:
+        scfg["steps"] = int(steps)
+    sampler = diff.make_sampler(scfg)
+    rng = np.random.default_rng(seed)
+    z = torch.from_numpy(rng.standard_normal(anchor.shape))  # [N*, 3 + C] float64
+    noise_fn: Callable[[int, tuple[int, ...]], Tensor] = lambda i, shape: torch.from_numpy(  # noqa: E731
+        np.random.default_rng([seed, i + 1]).standard_normal(tuple(shape))
+    )
+    with torch.no_grad():
+        adapter, _ = make_adapter(model, config, cond_x, guidance)
+        y0 = reference_sample(adapter, torch.from_numpy(np.asarray(anchor, np.float64)), z, sampler, diff.w_diag, noise_fn)
+    return y0.numpy()

@@ -1,0 +1,66 @@
+"""Refinement net (paper Sec. Refinement; after Lyu et al. / LiDiff's refinement stage).
+
+A sparse UNet over the completed points predicts ``k`` offsets ``b_k`` per point, bounded as
+``r tanh(.)`` metres; each offset point inherits its source point's class probabilities
+(semantics are propagated). Trained with the symmetric Chamfer distance to the GT points.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from diffssc.config import RefinerConfig
+from diffssc.sparse import Maps
+
+from .blocks import PointVoxelNet
+
+__all__ = ["Refiner", "propagate", "chamfer_distance", "nearest_sq_dist"]
+
+
+class Refiner(nn.Module):
+    """``[N, 3 + C]`` (xyz metres, class probabilities) -> offsets ``[N, k, 3]`` in ``(-r, r)``."""
+
+    def __init__(self, config: RefinerConfig, num_classes: int) -> None:
+        super().__init__()
+        self.k, self.max_offset = int(config.k), float(config.max_offset)
+        self.num_classes = num_classes
+        self.levels = config.unet.levels
+        self.net = PointVoxelNet(
+            num_classes, 3 * self.k, config.unet.enc, config.unet.dec, config.voxel_size, config.point_hidden, config.xyz_scale
+        )
+
+    def forward(self, x: Tensor, maps: Maps) -> Tensor:
+        """``x``: ``[N, 3 + C]`` float32; ``maps``: ``build_pyramid(x, voxel_size, levels)``
+        tensors (``p2v_*`` and every conv plan) -> ``[N, k, 3]`` float32 offsets (metres)."""
+        raw = self.net(x[:, 3:], x[:, :3], maps)  # [N, 3 k]
+        return self.max_offset * torch.tanh(raw).reshape(-1, self.k, 3)  # [N, k, 3]
+
+
+def propagate(xyz: Tensor, probs: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
+    """New points ``[N k, 3]`` = ``xyz + b_k`` and their probabilities ``[N k, C]`` (each of the
+    k points of source ``i`` inherits ``probs[i]``; row ``i k + j`` is offset ``j`` of point ``i``)."""
+    n, k, _ = offsets.shape
+    pts = (xyz.unsqueeze(1) + offsets).reshape(n * k, 3)  # [N k, 3]
+    p = probs.unsqueeze(1).expand(n, k, probs.shape[1]).reshape(n * k, -1)  # [N k, C]
+    return pts, p
+
+
+def nearest_sq_dist(a: Tensor, b: Tensor, chunk: int = 2048) -> Tensor:
+    """Squared distance ``[N]`` from each row of ``a [N, 3]`` to its nearest row of ``b [M, 3]``.
+
+    Exact: the nearest rows are found without autograd by chunked ``torch.cdist`` (memory
+    ``chunk x M``), then the distance is recomputed on the gathered pairs, which gives the same
+    value and the same gradient as ``min`` (w.r.t. both ``a`` and ``b``) at O(N) graph memory."""
+    with torch.no_grad():
+        nn_idx = torch.cat(
+            [torch.cdist(a[i : i + chunk].detach(), b.detach()).argmin(dim=1) for i in range(0, a.shape[0], chunk)]
+        )  # [N]
+    d = a - b.index_select(0, nn_idx)  # [N, 3]
+    return (d * d).sum(dim=1)  # [N]
+
+
+def chamfer_distance(a: Tensor, b: Tensor, chunk: int = 2048) -> Tensor:
+    """Symmetric Chamfer distance ``mean_a min_b |a-b|^2 + mean_b min_a |a-b|^2`` (pytorch3d's
+    default reduction, without pytorch3d)."""
+    return nearest_sq_dist(a, b, chunk).mean() + nearest_sq_dist(b, a, chunk).mean()

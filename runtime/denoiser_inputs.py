@@ -1,0 +1,150 @@
+"""Every index input of one condition-encoder call and one denoiser call (numpy only).
+
+Training (``diffssc.train``), the torch reference sampler (``diffssc.models.denoiser.
+DenoiserAdapter``) and the onnxruntime pipeline all build their graph inputs with these two
+functions, so they cannot disagree.
+
+Condition alignment (paper Sec. Denoiser Architecture: "a closest point algorithm is employed to
+align the conditional input with the features"): for the voxels of every pyramid level the
+denoiser fuses at, ``cond_idx_s{s}[v]`` is the row of the condition voxel (stride 1 of the
+condition pyramid, at the denoiser's base voxel size) whose centre is closest to the centre of
+voxel ``v``. The value ``num_cond_rows`` selects the learned NULL row (classifier-free guidance).
+``batch_s{s}[v]`` is the scan of voxel ``v`` (an index into the per-scan timesteps ``t [B]``),
+read off the voxel coordinates, which carry the ``BATCH_STRIDE`` shift of ``build_pyramid``.
+
+Exact, batch-invariant ties: voxel centres lie on a lattice, so a coarse voxel's centre is
+often equidistant to several condition voxels (e.g. the 8 fine centres around a stride-2 centre)
+and a KD-tree would break the tie by its build order, which changes with the batch. So the
+search runs in doubled base-voxel units, where every centre is an exact integer
+(``2 c + 1`` at stride 1, ``(2 c_s + 1) s`` at stride ``s``), and the queries are moved by the
+fixed tiny offset ``TIE_BREAK`` (incommensurate components, far below the smallest gap between
+distinct lattice distances): the nearest voxel is unique and the same whatever else is in the
+batch or in which order.
+
+Batched clouds: both pyramids are built with the same ``batch`` ids, so the shifted centres of
+different scans are ``BATCH_STRIDE`` voxels apart and a nearest-neighbour query never crosses
+scans (as long as each scan has condition points).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import NearestIndex
+from .pyramid import BATCH_STRIDE, Pyramid, build_pyramid, level_strides
+
+#: Offset of the queries (doubled base-voxel units) that makes lattice ties unique.
+TIE_BREAK = np.array([1.0, 2.0**0.5, 3.0**0.5]) * 1e-6
+
+__all__ = ["ConditionIndex", "condition_inputs", "denoiser_inputs", "fusion_strides", "voxel_batch_ids"]
+
+
+def fusion_strides(levels: int) -> list[int]:
+    """Strides whose voxels get a fusion layer: the encoder stages act on s1 .. s(2^(L-2)) before
+    their stride-2 conv, the decoder stages on s(2^(L-1)) .. s2 before their transposed conv;
+    together every level. (``SparseUNet.stage_inputs`` labels encoder stages by their OUTPUT
+    stride; the features fused are at the input stride listed here.)"""
+    return level_strides(levels) if levels > 1 else []
+
+
+def voxel_batch_ids(coords: np.ndarray, stride: int) -> np.ndarray:
+    """Scan index ``[M]`` of voxels at ``stride`` from their (batch-shifted) coordinates."""
+    x = np.asarray(coords, dtype=np.int64)[:, 0] * stride  # base-voxel x, shifted by b * BATCH_STRIDE
+    return np.floor_divide(x + BATCH_STRIDE // 2, BATCH_STRIDE).astype(np.int64)
+
+
+def _check_extent(points: np.ndarray, voxel_size: float) -> None:
+    lim = (BATCH_STRIDE // 2 - 2) * voxel_size
+    if points.shape[0] and np.abs(points[:, 0]).max() >= lim:
+        raise InputError(
+            f"points reach |x| = {np.abs(points[:, 0]).max():.1f} m; batching at voxel {voxel_size} m "
+            f"needs |x| < {lim:.1f} m: crop the scan to V_sphere first"
+        )
+
+
+@dataclass(frozen=True)
+class ConditionIndex:
+    """The condition encoder's pyramid and the nearest-voxel index over its output rows.
+
+    Attributes:
+        pyramid: index tensors of the condition encoder (row ``i`` of its output = voxel ``i``
+            of ``pyramid.coords[0]``).
+        index: nearest-neighbour index over the (batch-shifted) stride-1 voxel centres, in
+            doubled base-voxel units (``2 c + 1``).
+        num_rows: M_c, the number of condition rows; ``num_rows`` itself means NULL.
+    """
+
+    pyramid: Pyramid
+    index: NearestIndex
+    num_rows: int
+
+
+def condition_inputs(
+    cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None
+) -> ConditionIndex:
+    """Index inputs of the condition encoder over the partial semantic scan ``[N_c, >=3]``.
+
+    Built once per scan (per batch in training); ``.pyramid.tensors`` are the encoder's graph
+    inputs and ``.index`` is passed to :func:`denoiser_inputs` at every sampler step.
+    """
+    cond_points = np.asarray(cond_points)
+    _check_extent(cond_points, voxel_size)
+    pyr = build_pyramid(cond_points, voxel_size, levels, batch=batch)
+    centres = (2 * pyr.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units, exact integers
+    return ConditionIndex(pyr, NearestIndex(centres), int(pyr.coords[0].shape[0]))
+
+
+def denoiser_inputs(
+    points: np.ndarray,
+    cond: ConditionIndex,
+    voxel_size: float,
+    levels: int,
+    batch: np.ndarray | None = None,
+    copies: int = 1,
+    null_copies: tuple[bool, ...] | None = None,
+    drop: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """All index inputs of one denoiser call over the current points ``[N, >=3]``.
+
+    Args:
+        points: current samples (only xyz is used), one row per point of every scan.
+        cond: from :func:`condition_inputs` (same ``voxel_size`` and ``batch`` convention).
+        voxel_size, levels: the denoiser's base voxel and pyramid depth.
+        batch: ``[N]`` scan index (0..B-1) or None for one scan.
+        copies: stacked identical copies (classifier-free guidance: 2, cond + uncond in one
+            batch sharing one kernel-map build).
+        null_copies: per copy, True = every voxel of that copy uses the NULL condition row;
+            default: no copy for ``copies == 1``, the second for ``copies == 2``.
+        drop: ``[B]`` bool, scans whose condition is dropped (CFG training).
+
+    Returns:
+        ``pyramid_names(levels)`` tensors plus ``cond_idx_s{s}`` and ``batch_s{s}`` ``[M_s]``
+        int64 for every ``s`` in :func:`fusion_strides` (rows of copy ``c`` follow copy
+        ``c - 1``, as in the tiled pyramid).
+    """
+    points = np.asarray(points)
+    _check_extent(points, voxel_size)
+    if null_copies is None:
+        null_copies = tuple(c == 1 for c in range(copies)) if copies == 2 else (False,) * copies
+    if len(null_copies) != copies:
+        raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
+    pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
+    out = dict(pyr.tensors)
+    strides = level_strides(levels)
+    for s in fusion_strides(levels):
+        coords = pyr.coords[strides.index(s)]  # [M_s, 3] (one copy)
+        centres = ((2 * coords + 1) * s).astype(np.float64) + TIE_BREAK  # [M_s, 3] doubled units
+        idx, _ = cond.index.query(centres)  # [M_s]
+        bid = voxel_batch_ids(coords, s)  # [M_s]
+        if drop is not None:
+            drop = np.asarray(drop, dtype=bool)
+            if bid.size and bid.max() >= drop.shape[0]:
+                raise InputError(f"drop has {drop.shape[0]} entries but the batch has scan id {bid.max()}")
+            idx = np.where(drop[bid], cond.num_rows, idx)
+        null = np.full_like(idx, cond.num_rows)
+        out[f"cond_idx_s{s}"] = np.concatenate([null if n else idx for n in null_copies]).astype(np.int64)
+        out[f"batch_s{s}"] = np.tile(bid, copies).astype(np.int64)
+    return out

@@ -1,0 +1,113 @@
+"""onnxruntime sessions of an exported model folder and its manifest (STYLE.md #8).
+
+A model folder holds ``segmenter.onnx``, ``condition.onnx``, ``denoiser.onnx``,
+``refiner.onnx`` and ``manifest.json``; the same manifest is embedded in every ONNX file's
+metadata (key ``diffssc_manifest``), so a single file still says what it is. Loading checks the
+format version, that every file exists, parses as ONNX and carries the same manifest, and
+that the graphs agree on the class count.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ModelError
+
+FORMAT_VERSION = 1
+MANIFEST_KEY = "diffssc_manifest"
+GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """onnxruntime settings: intra-op threads (None = onnxruntime's default) and providers."""
+
+    threads: int | None = None
+    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+
+
+def read_manifest(model_dir: str | Path) -> dict[str, Any]:
+    """``manifest.json`` of a model folder, validated (format version, graph list)."""
+    path = Path(model_dir) / "manifest.json"
+    if not Path(model_dir).is_dir():
+        raise ModelError(f"model folder not found: {model_dir} (export one with `diffssc export`)")
+    if not path.is_file():
+        raise ModelError(f"{path} is missing: not a diffssc model folder (export one with `diffssc export`)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{path} is not valid JSON ({exc}); re-export the model") from exc
+    version = manifest.get("format_version")
+    if version != FORMAT_VERSION:
+        raise ModelError(
+            f"{path}: manifest format version {version!r}, this runtime reads version {FORMAT_VERSION}; "
+            "re-export the model with this diffssc version"
+        )
+    missing = [g for g in GRAPHS if g not in manifest.get("graphs", {})]
+    if missing:
+        raise ModelError(f"{path}: graphs {missing} missing from the manifest; re-export the model")
+    return manifest
+
+
+class GraphSession:
+    """One ONNX graph: ``run(feed) -> dict`` of named outputs, inputs checked by name."""
+
+    def __init__(self, path: Path, manifest: dict[str, Any], options: SessionOptions) -> None:
+        import onnxruntime as ort
+
+        if not path.is_file():
+            raise ModelError(f"ONNX file missing: {path} (re-export the model folder)")
+        opts = ort.SessionOptions()
+        if options.threads is not None:
+            opts.intra_op_num_threads = int(options.threads)
+        opts.inter_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=list(options.providers))
+        except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
+            raise ModelError(f"cannot load {path}: {str(exc).splitlines()[0]} (file corrupt? re-export it)") from exc
+        meta = self.session.get_modelmeta().custom_metadata_map
+        embedded = meta.get(MANIFEST_KEY)
+        if embedded is None:
+            raise ModelError(f"{path} has no embedded diffssc manifest: not exported by `diffssc export`")
+        if json.loads(embedded).get("weights_sha256") != manifest.get("weights_sha256"):
+            raise ModelError(f"{path} belongs to another export than {path.parent / 'manifest.json'}; re-export the folder")
+        self.path = path
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+
+    def run(self, feed: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        missing = [n for n in self.input_names if n not in feed]
+        if missing:
+            raise ModelError(f"{self.path.name}: inputs {missing[:5]} not provided")
+        outs = self.session.run(self.output_names, {n: feed[n] for n in self.input_names})
+        return dict(zip(self.output_names, outs))
+
+
+def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) -> tuple[dict[str, Any], dict[str, GraphSession]]:
+    """The manifest and one ``GraphSession`` per graph; checks class counts agree."""
+    options = options or SessionOptions()
+    manifest = read_manifest(model_dir)
+    sessions = {g: GraphSession(Path(model_dir) / manifest["graphs"][g]["file"], manifest, options) for g in GRAPHS}
+    classes = {g: manifest["graphs"][g].get("num_classes") for g in GRAPHS}
+    if len(set(classes.values())) != 1:
+        raise ModelError(f"{model_dir}: graphs disagree on the class count {classes}; re-export from one training run")
+    for g, sess in sessions.items():
+        out = sess.session.get_outputs()[0]
+        expect = manifest["graphs"][g].get("output_channels")
+        got = out.shape[-1] if out.shape else None
+        if expect is not None and isinstance(got, int) and got != expect:
+            raise ModelError(f"{sess.path}: output has {got} channels, the manifest says {expect}")
+    return manifest, sessions
+
+
+def info_main(args: argparse.Namespace) -> int:
+    """``diffssc info MODEL_DIR``: print the manifest."""
+    manifest = read_manifest(args.model_dir)
+    print(json.dumps(manifest, indent=2, sort_keys=True))
+    return 0
