@@ -1,0 +1,217 @@
+"""`diffssc verify MODEL_DIR --checkpoints DIR`: export-and-verify (STYLE.md #7).
+
+1. Per graph: torch vs onnxruntime (2 threads) on random inputs (the spec's dummy builder) and
+   on a real scan (the shared SemanticKITTI scan, else a synthetic one), max abs / rel diff per
+   output; bar: ``spec.atol`` (1e-4).
+2. Full-loop parity: the torch reference sampler (``diffssc.diffusion.reference_sample``) and
+   the runtime pipeline (``Pipeline.diffuse``) fed the same anchor, condition and noise, for
+   DDPM, DDIM and DPM-Solver++ at S in {1, 10, 50}:
+   * teacher-forced: every step's ``y_t`` of the runtime loop is also given to the torch
+     denoiser; bar: per-step eps max abs diff <= 1e-4;
+   * free-running: both loops run independently; bar: >= 99.9 % of points within 1e-3 m and
+     argmax classes agreeing on >= 99.9 % of points. The max and the number of diverging points
+     are reported (a point crossing a voxel boundary may legitimately diverge).
+
+All failures are collected and raised together as one ``VerifyError`` naming each graph or loop
+and its max difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from diffssc_runtime.errors import DiffsscError
+
+LOOP_SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+LOOP_STEPS = (1, 10, 50)
+EPS_ATOL = 1e-4
+POINT_TOL_M = 1e-3
+AGREE_FRACTION = 0.999
+
+
+class VerifyError(DiffsscError):
+    """Parity failures of an exported model; the message lists every failing check."""
+
+
+@dataclass
+class Report:
+    graphs: list[dict[str, Any]] = field(default_factory=list)
+    loops: list[dict[str, Any]] = field(default_factory=list)
+    failures: list[str] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"graphs": self.graphs, "loops": self.loops, "failures": self.failures, "passed": not self.failures}
+
+
+def _diff(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    d = np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+    scale = max(float(np.abs(b).max()), 1e-12)
+    return float(d.max()), float(d.max() / scale)
+
+
+def _torch_graph(module, leading: int, feed: dict[str, np.ndarray], names: list[str]) -> np.ndarray:  # noqa: ANN001
+    tensors = [torch.from_numpy(np.ascontiguousarray(feed[n])) for n in names]
+    with torch.no_grad():
+        return module(*tensors[:leading], dict(zip(names[leading:], tensors[leading:]))).numpy()
+
+
+def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:  # noqa: ANN001
+    """Graph inputs built from a real scan, exactly as the pipeline builds them."""
+    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    from diffssc_runtime.pipeline import softmax
+    from diffssc_runtime.pyramid import build_pyramid
+    from diffssc_runtime.upsample import upsample_scan
+
+    g = pipe.graphs
+    scan, _ = pipe.prepare_scan(scan, seed)
+    seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
+    logits = pipe.sessions["segmenter"].run(seg)["logits"]
+    sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)
+    cond = condition_inputs(sem, g["condition"]["voxel_size"], g["condition"]["levels"])
+    cnd = {"cond_x": sem, **cond.pyramid.tensors}
+    feats = pipe.sessions["condition"].run(cnd)["cond_feats"]
+    up = pipe.manifest["upsample"]
+    anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
+    rng = np.random.default_rng(seed)
+    t = int(pipe.schedule.config.num_train_timesteps // 2)
+    y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)
+    den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": feats,
+           **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}
+    x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)
+    ref = {"x": x, **build_pyramid(x, g["refiner"]["voxel_size"], g["refiner"]["levels"]).tensors}
+    return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
+
+
+def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Report) -> None:  # noqa: ANN001
+    """Step 1 of the module docstring."""
+    real = real_inputs(pipe, scan)
+    for name, (module, _, leading) in graphs.items():
+        spec = specs[name]
+        for source, feed in (("random", spec.dummy(1)), ("real scan", real[name])):
+            ort_out = pipe.sessions[name].run(feed)[spec.outputs[0]]
+            ref = _torch_graph(module, leading, feed, spec.inputs)
+            abs_d, rel_d = _diff(ort_out, ref)
+            ok = abs_d <= spec.atol
+            report.graphs.append({"graph": name, "inputs": source, "output": spec.outputs[0], "rows": int(ref.shape[0]),
+                                  "max_abs": abs_d, "max_rel": rel_d, "atol": spec.atol, "ok": ok})
+            if not ok:
+                report.failures.append(f"graph {name} ({source}): output {spec.outputs[0]} max abs diff {abs_d:.3g} > {spec.atol}")
+
+
+def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
+                 samplers: tuple[str, ...] = LOOP_SAMPLERS, seed: int = 0) -> None:
+    """Step 2 of the module docstring."""
+    from diffssc.diffusion import reference_sample
+    from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
+    from diffssc_runtime.samplers import seeded_noise
+    from diffssc_runtime.upsample import upsample_scan
+
+    diff_model, cfg = trained["diffusion"]
+    scan, _ = pipe.prepare_scan(scan, seed)
+    logits = pipe.segment(scan)
+    sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)
+    up = pipe.manifest["upsample"]
+    anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed).astype(np.float64)
+    ort_feats, cond = pipe.encode_condition(sem)
+    with torch.no_grad():
+        t_feats = diff_model.condition(torch.from_numpy(sem), maps_to_torch(cond.pyramid.tensors))
+    g = pipe.graphs["denoiser"]
+    adapter = DenoiserAdapter(diff_model.denoiser, t_feats, cond, g["voxel_size"], g["levels"], 1.0)
+    start, step_noise = seeded_noise(seed)
+    z = start(anchor.shape)
+    w = torch.from_numpy(pipe.w_diag)
+    for name in samplers:
+        for s in steps:
+            sampler = pipe.sampler(name, s)
+            # teacher-forced: record the runtime loop's y_t, feed each to torch
+            seen: list[tuple[np.ndarray, int, np.ndarray]] = []
+            raw = pipe.raw_denoiser(ort_feats, cond)
+
+            def recording(y_t: np.ndarray, t: int) -> np.ndarray:
+                eps = raw(y_t, t)
+                seen.append((y_t.copy(), t, eps))
+                return eps
+
+            from diffssc_runtime.samplers import residual_sample
+
+            y_ort = residual_sample(recording, anchor, z, sampler, pipe.w_diag, step_noise)
+            step_max = 0.0
+            for y_t, t, eps in seen:
+                e_t = adapter(torch.from_numpy(y_t), t).numpy()
+                step_max = max(step_max, _diff(eps, e_t)[0])
+            # free-running torch reference with the same noise
+            sampler_t = pipe.sampler(name, s)
+            y_ref = reference_sample(adapter, torch.from_numpy(anchor), torch.from_numpy(z), sampler_t, w,
+                                     lambda i, shape: torch.from_numpy(step_noise(i, shape))).numpy()
+            dist = np.linalg.norm(y_ort[:, :3] - y_ref[:, :3], axis=1)
+            within = float((dist <= POINT_TOL_M).mean())
+            agree = float((y_ort[:, 3:].argmax(1) == y_ref[:, 3:].argmax(1)).mean())
+            row = {"sampler": name, "steps": s, "teacher_forced_eps_max_abs": step_max,
+                   "free_points_within_1mm": within, "free_max_dist_m": float(dist.max()),
+                   "free_points_diverged": int((dist > POINT_TOL_M).sum()), "free_class_agreement": agree,
+                   "points": int(anchor.shape[0])}
+            report.loops.append(row)
+            if step_max > EPS_ATOL:
+                report.failures.append(f"loop {name} S={s} teacher-forced: eps max abs diff {step_max:.3g} > {EPS_ATOL}")
+            if s == max(steps) and (within < AGREE_FRACTION or agree < AGREE_FRACTION):
+                report.failures.append(
+                    f"loop {name} S={s} free-running: {within:.4%} of points within {POINT_TOL_M} m, "
+                    f"{agree:.4%} classes agree (max {dist.max():.3g} m, {row['free_points_diverged']} diverged)"
+                )
+
+
+def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarray | None = None,
+                 steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2) -> Report:
+    """Run every check; raises ``VerifyError`` listing all failures, else returns the report."""
+    from diffssc_runtime.pipeline import Pipeline
+
+    from .bench import bench_scan
+    from .onnx_export import graph_modules, load_trained
+    from .specs import graph_specs
+
+    torch.set_num_threads(threads)
+    pipe = Pipeline.from_dir(model_dir, threads=threads)
+    trained = load_trained(checkpoints)
+    graphs = graph_modules(trained)
+    specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
+    if scan is None:
+        scan = bench_scan()[0]
+    report = Report()
+    verify_graphs(pipe, graphs, specs, scan, report)
+    verify_loops(pipe, trained, scan, report, steps)
+    if report.failures:
+        raise VerifyError(f"{model_dir}: {len(report.failures)} parity check(s) failed:\n  " + "\n  ".join(report.failures))
+    return report
+
+
+def format_report(report: Report) -> str:
+    lines = ["graph      inputs     output     rows     max_abs    max_rel    ok"]
+    for r in report.graphs:
+        lines.append(f"{r['graph']:<10} {r['inputs']:<10} {r['output']:<10} {r['rows']:<8} {r['max_abs']:<10.3g} "
+                     f"{r['max_rel']:<10.3g} {'yes' if r['ok'] else 'NO'}")
+    lines.append("sampler      S    eps_max(teacher)  within_1mm  max_dist_m  diverged  class_agree")
+    for r in report.loops:
+        lines.append(f"{r['sampler']:<12} {r['steps']:<4} {r['teacher_forced_eps_max_abs']:<17.3g} "
+                     f"{r['free_points_within_1mm']:<11.4%} {r['free_max_dist_m']:<11.3g} {r['free_points_diverged']:<9} "
+                     f"{r['free_class_agreement']:.4%}")
+    return "\n".join(lines)
+
+
+def verify_main(args: argparse.Namespace) -> int:
+    try:
+        report = verify_model(args.model_dir, args.checkpoints)
+    except VerifyError:
+        raise
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(format_report(report))
+        print("verify: all parity checks passed")
+    return 0

@@ -1,0 +1,280 @@
+"""The DiffSSC scan-completion pipeline on numpy + onnxruntime (paper Fig. 2), no torch.
+
+1. Segmentation: raw scan ``[N, 4]`` -> per-point logits (segmenter graph), or external
+   labels / logits supplied by the caller (e.g. a Cylinder3D run).
+2. Upsampling: the semantic scan ``[xyz, logits]`` is subsampled / duplicated to
+   ``num_points * repeats`` points: the anchor of the reverse process.
+3. Diffusion: the condition encoder runs once per scan; then the chosen sampler (DDPM, DDIM,
+   DPM-Solver++; any step count) runs the denoiser graph, with kernel maps, voxelization and
+   closest-condition queries rebuilt in numpy at every step because the points move.
+   Classifier-free guidance runs the cond and uncond passes as ONE batch of two copies that
+   share one kernel-map build.
+4. Refinement: the refiner predicts ``k`` offsets per point; semantics propagate to the new
+   points.
+
+The sampler loop is ``diffssc_runtime.samplers.residual_sample``, the same function the torch
+reference runs.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
+from .errors import InputError
+from .pyramid import build_pyramid
+from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample, seeded_noise
+from .schedules import NoiseSchedule, ScheduleConfig
+from .sessions import GraphSession, SessionOptions, load_sessions
+from .upsample import labels_to_logits, upsample_scan
+
+#: Scans with more points than this are subsampled (with a warning) before completion.
+MAX_INPUT_POINTS = 1_000_000
+SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """Row-wise softmax ``[N, C]`` -> probabilities (float32)."""
+    z = logits - logits.max(axis=1, keepdims=True)
+    e = np.exp(z)
+    return (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
+@dataclass
+class Completion:
+    """Result of one scan completion.
+
+    Attributes:
+        points: ``[M, 3]`` float32 completed points (refined when refinement ran).
+        labels: ``[M]`` int64 learning classes (argmax of ``probs``).
+        probs: ``[M, C]`` float32 class probabilities.
+        input_points: ``[N, 3]`` the (cropped) input scan.  input_labels: ``[N]`` its labels.
+        diffusion_points: ``[N*, 3]`` the sampler output before refinement (None if skipped).
+        timings: seconds per stage.  settings: sampler, steps, guidance, seed.
+    """
+
+    points: np.ndarray
+    labels: np.ndarray
+    probs: np.ndarray
+    input_points: np.ndarray
+    input_labels: np.ndarray
+    diffusion_points: np.ndarray | None
+    timings: dict[str, float] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+
+
+class Pipeline:
+    """Scan completion with an exported model folder (``diffssc export``)."""
+
+    def __init__(self, manifest: dict[str, Any], sessions: dict[str, GraphSession]) -> None:
+        self.manifest = manifest
+        self.sessions = sessions
+        self.num_classes = int(manifest["num_classes"])
+        diff = manifest["diffusion"]
+        self.schedule = NoiseSchedule(ScheduleConfig.from_dict(diff["schedule"]))
+        self.w_diag = make_w_diag(self.num_classes, diff["sigma_p"], diff["sigma_s"])  # [3 + C]
+        self.logit_map = diff["logit_map"]
+        self.graphs = manifest["graphs"]
+
+    @classmethod
+    def from_dir(cls, model_dir: str | Path, threads: int | None = None, providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> "Pipeline":
+        """Load ``model_dir`` (checks files, format version, manifest and class counts)."""
+        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, providers))
+        return cls(manifest, sessions)
+
+    # -- stages --------------------------------------------------------------------------
+
+    def prepare_scan(self, scan: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Validate a scan ``[N, >=3]`` and crop it to V_sphere; huge scans are subsampled.
+
+        Returns the scan ``[N', 4]`` and the row of each kept point in the input ``[N']``."""
+        scan = np.asarray(scan, dtype=np.float32)
+        if scan.ndim != 2 or scan.shape[1] < 3:
+            raise InputError(f"scan must have shape [N, 3] or [N, 4], got {scan.shape}")
+        if scan.shape[1] == 3:
+            scan = np.concatenate([scan, np.zeros((scan.shape[0], 1), np.float32)], axis=1)
+        scan = scan[:, :4]
+        if scan.shape[0] == 0:
+            raise InputError("empty scan (0 points): nothing to complete")
+        bad = ~np.isfinite(scan).all(axis=1)
+        if bad.any():
+            raise InputError(f"scan has {int(bad.sum())} points with NaN/Inf values; drop them first")
+        r = float(self.manifest.get("max_range", 60.0))
+        keep = np.linalg.norm(scan[:, :3], axis=1) <= r
+        if not keep.any():
+            raise InputError(f"no point of the scan lies within V_sphere ({r} m of the sensor)")
+        rows = np.flatnonzero(keep)
+        scan = scan[keep]
+        if scan.shape[0] > MAX_INPUT_POINTS:
+            warnings.warn(
+                f"scan has {scan.shape[0]} points within {r} m; subsampling to {MAX_INPUT_POINTS} "
+                "(diffssc_runtime.pipeline.MAX_INPUT_POINTS)", stacklevel=2,
+            )
+            idx = np.sort(np.random.default_rng(seed).choice(scan.shape[0], MAX_INPUT_POINTS, replace=False))
+            scan, rows = scan[idx], rows[idx]
+        return scan, rows
+
+    def segment(self, scan: np.ndarray) -> np.ndarray:
+        """Segmenter graph: ``[N, 4]`` -> logits ``[N, C]``."""
+        g = self.graphs["segmenter"]
+        maps = build_pyramid(scan, g["voxel_size"], g["levels"]).tensors
+        return self.sessions["segmenter"].run({"scan": scan, **maps})["logits"]
+
+    def external_logits(self, labels_or_logits: np.ndarray, n: int) -> np.ndarray:
+        """Logits ``[N, C]`` from external per-point labels ``[N]`` or logits ``[N, C]``."""
+        arr = np.asarray(labels_or_logits)
+        if arr.shape[0] != n:
+            raise InputError(f"external labels have {arr.shape[0]} rows, the scan has {n} points")
+        if arr.ndim == 2:
+            if arr.shape[1] != self.num_classes:
+                raise InputError(f"external logits have {arr.shape[1]} classes, the model {self.num_classes}")
+            return arr.astype(np.float32)
+        return labels_to_logits(arr.astype(np.int64), self.num_classes, self.logit_map["smoothing"], self.logit_map["center"])
+
+    def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
+        """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
+        g = self.graphs["condition"]
+        cond = condition_inputs(cond_x, g["voxel_size"], g["levels"])
+        feats = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_feats"]
+        return feats, cond
+
+    def raw_denoiser(self, cond_feats: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
+                     timer: dict[str, float] | None = None) -> Callable[[np.ndarray, int], np.ndarray]:
+        """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph.
+
+        With ``guidance != 1`` one call runs a batch of two copies (cond, NULL) sharing one
+        kernel-map build and returns ``eps_u + w (eps_c - eps_u)``.
+        """
+        g = self.graphs["denoiser"]
+        copies = 1 if guidance == 1.0 else 2
+        timer = timer if timer is not None else {}
+
+        def raw_denoise(y_t: np.ndarray, t: int) -> np.ndarray:
+            t0 = time.perf_counter()
+            maps = denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"], copies=copies)
+            t1 = time.perf_counter()
+            y_in = np.ascontiguousarray(np.tile(y_t.astype(np.float32), (copies, 1)))  # [copies N, 3 + C]
+            feed = {"y_t": y_in, "t": np.array([t], np.int64), "cond_feats": cond_feats, **maps}
+            eps = self.sessions["denoiser"].run(feed)["eps"].astype(np.float64)  # [copies N, 3 + C]
+            timer["numpy_s"] = timer.get("numpy_s", 0.0) + (t1 - t0)
+            timer["ort_s"] = timer.get("ort_s", 0.0) + (time.perf_counter() - t1)
+            if copies == 2:
+                n = y_t.shape[0]
+                eps = eps[n:] + guidance * (eps[:n] - eps[n:])
+            return eps
+
+        return raw_denoise
+
+    def sampler(self, name: str | None, steps: int | None):  # noqa: ANN201
+        """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""
+        cfg = dict(self.manifest["sampler"])
+        if name is not None:
+            if name not in SAMPLERS:
+                raise InputError(f"unknown sampler {name!r}; choose one of {', '.join(SAMPLERS)}")
+            cfg["name"] = name
+        if steps is not None:
+            cfg["steps"] = int(steps)
+        return make_sampler(self.schedule, SamplerConfig.from_dict(cfg))
+
+    def diffuse(self, anchor: np.ndarray, cond_feats: np.ndarray, cond: ConditionIndex, sampler,  # noqa: ANN001
+                guidance: float, seed: int, timer: dict[str, float] | None = None,
+                progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+        """The reverse process around ``anchor`` ``[N*, 3 + C]`` -> ``y_0`` (float64)."""
+        start, step_noise = seeded_noise(seed)
+        raw = self.raw_denoiser(cond_feats, cond, guidance, timer)
+        if progress is not None:
+            total, calls = len(sampler.timesteps), [0]
+            inner = raw
+
+            def raw(y_t: np.ndarray, t: int) -> np.ndarray:  # noqa: F811
+                out = inner(y_t, t)
+                calls[0] += 1
+                progress(calls[0], total)
+                return out
+
+        return residual_sample(raw, anchor.astype(np.float64), start(anchor.shape), sampler, self.w_diag, step_noise)
+
+    def refine(self, xyz: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Refiner graph: k offsets per point; points ``[N k, 3]`` and propagated probs."""
+        g = self.graphs["refiner"]
+        x = np.concatenate([xyz, probs], axis=1).astype(np.float32)  # [N, 3 + C]
+        maps = build_pyramid(x, g["voxel_size"], g["levels"]).tensors
+        offsets = self.sessions["refiner"].run({"x": x, **maps})["offsets"]  # [N, k, 3]
+        n, k, _ = offsets.shape
+        pts = (xyz[:, None, :] + offsets).reshape(n * k, 3)  # [N k, 3]
+        return pts.astype(np.float32), np.repeat(probs, k, axis=0)  # [N k, C]
+
+    # -- the whole pipeline --------------------------------------------------------------
+
+    def complete(
+        self,
+        points: np.ndarray,
+        steps: int | None = None,
+        sampler: str | None = None,
+        guidance: float | None = None,
+        seed: int = 0,
+        labels: np.ndarray | None = None,
+        diffusion: bool = True,
+        refine: bool = True,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> Completion:
+        """Complete one scan.
+
+        Args:
+            points: ``[N, 4]`` (x, y, z, remission) or ``[N, 3]`` in the LiDAR frame, metres.
+            steps: sampler steps S, ``1 <= S <= T`` (default: the manifest's).
+            sampler: ``ddpm``, ``ddim`` or ``dpmsolver++`` (default: the manifest's).
+            guidance: classifier-free guidance weight (default: the manifest's; 1 = off).
+            seed: noise seed (same seed, same inputs -> same output).
+            labels: external per-point labels ``[N]`` or logits ``[N, C]`` replacing the
+                segmenter (rows must match ``points`` before cropping).
+            diffusion / refine: run those stages (ablations B and C of the paper).
+            progress: ``progress(step, total)`` after every denoiser call.
+        """
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        raw = np.asarray(points)
+        scan, rows = self.prepare_scan(raw, seed)
+        if labels is not None:
+            labels = np.asarray(labels)
+            if labels.shape[0] != raw.shape[0]:
+                raise InputError(f"external labels have {labels.shape[0]} rows, the scan has {raw.shape[0]} points")
+            logits = self.external_logits(labels[rows], scan.shape[0])
+        else:
+            logits = self.segment(scan)
+        timings["segmentation_s"] = time.perf_counter() - t0
+        sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)  # [N, 3 + C]
+        up = self.manifest["upsample"]
+        anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)  # [N*, 3 + C]
+        settings: dict[str, Any] = {"seed": seed, "diffusion": diffusion, "refine": refine, "points_in": int(scan.shape[0])}
+        y0_xyz, y0_logits, diffusion_points = anchor[:, :3], anchor[:, 3:], None
+        if diffusion:
+            smp = self.sampler(sampler, steps)
+            w = float(self.manifest["guidance"]["weight"] if guidance is None else guidance)
+            settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
+            t1 = time.perf_counter()
+            cond_feats, cond = self.encode_condition(sem)
+            timings["condition_s"] = time.perf_counter() - t1
+            t2 = time.perf_counter()
+            y0 = self.diffuse(anchor, cond_feats, cond, smp, w, seed, timings, progress)
+            timings["diffusion_s"] = time.perf_counter() - t2
+            y0_xyz, y0_logits = y0[:, :3].astype(np.float32), y0[:, 3:]
+            diffusion_points = y0_xyz
+        probs = softmax(y0_logits)
+        out_pts = y0_xyz.astype(np.float32)
+        if refine:
+            t3 = time.perf_counter()
+            out_pts, probs = self.refine(out_pts, probs)
+            timings["refinement_s"] = time.perf_counter() - t3
+        timings["total_s"] = time.perf_counter() - t0
+        return Completion(
+            points=out_pts, labels=probs.argmax(axis=1).astype(np.int64), probs=probs,
+            input_points=scan[:, :3], input_labels=logits.argmax(axis=1).astype(np.int64),
+            diffusion_points=diffusion_points, timings=timings, settings=settings,
+        )
