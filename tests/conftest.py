@@ -36,3 +36,25 @@ def kitti_full() -> Path:
 def kitti_sample() -> Path:
     """Dataset root of the 50-point real scan subset."""
     return _data_dir("semantickitti-sample")
+
+
+@pytest.fixture(scope="session")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Tiny checkpoints (a few training steps per net on a tiny synthetic dataset) and their
+    export: {"data": dataset root, "checkpoints": folder of the three runs, "model": model dir}."""
+    from test_train import small_config, synth_root
+
+    from diffssc.checkpoint import latest_checkpoint
+    from diffssc.train import train
+    from diffssc_export.onnx_export import export_model
+
+    base = tmp_path_factory.getbasetemp()
+    data = synth_root(base)
+    ckpt = base / "tiny_checkpoints"
+    for net in ("segmenter", "diffusion", "refiner"):
+        if latest_checkpoint(ckpt / net) is None:
+            train(net, small_config(net, steps=3), data, ckpt / net, progress=False)
+    model = base / "tiny_model"
+    if not (model / "manifest.json").is_file():
+        export_model(ckpt, model)
+    return {"data": data, "checkpoints": ckpt, "model": model}

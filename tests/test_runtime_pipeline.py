@@ -1,0 +1,166 @@
+"""The torch-free runtime: completion, deploy-time sampler choice, outputs, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffssc.cli import main
+from diffssc_runtime import formats, pipeline
+from diffssc_runtime.errors import InputError, ModelError
+from diffssc_runtime.pipeline import Pipeline
+
+
+def _scan(seed: int = 0) -> np.ndarray:
+    from diffssc_runtime.synth.lidar import LidarConfig
+    from diffssc_runtime.synth.sequence import SynthConfig, synthetic_scan
+
+    return synthetic_scan(cfg=SynthConfig(seed=seed, frames=1, lidar=LidarConfig(beams=16, azimuth_steps=400)))[0]
+
+
+@pytest.fixture(scope="module")
+def pipe(tiny_model) -> Pipeline:
+    return Pipeline.from_dir(tiny_model["model"], threads=2)
+
+
+def test_complete_with_torch_blocked(tiny_model, tmp_path):
+    scan_path = tmp_path / "sequences" / "08" / "velodyne" / "000000.bin"
+    formats.write_scan(scan_path, _scan())
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["torch"] = None
+        from diffssc.cli import main
+        rc = main(["complete", {str(scan_path)!r}, "--model", {str(tiny_model['model'])!r}, "--steps", "3",
+                   "--out", {str(tmp_path / 'out')!r}])
+        assert "torch" not in {{m.split(".")[0] for m, v in sys.modules.items() if v is not None}}
+        sys.exit(rc)
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    pred = tmp_path / "out" / "sequences" / "08" / "predictions"
+    for name in ("000000.npz", "000000.ply", "000000.label", "000000.png"):
+        assert (pred / name).is_file(), name
+    assert (tmp_path / "out" / "sequences" / "08" / "predictions_pano" / "000000.label").stat().st_size == 512 * 256 * 32 * 2
+    assert (pred / "000000.label").stat().st_size == 256 * 256 * 32 * 2
+
+
+@pytest.mark.parametrize("sampler", ["ddpm", "ddim", "dpmsolver++"])
+def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
+    scan = _scan()
+    n_out = pipe.manifest["upsample"]["num_points"] * pipe.manifest["upsample"]["repeats"] * pipe.manifest["refiner"]["k"]
+    for steps in (1, 7):
+        res = pipe.complete(scan, steps=steps, sampler=sampler, seed=3)
+        assert res.settings["steps"] == steps and res.settings["sampler"] == sampler
+        assert res.points.shape == (n_out, 3) and np.isfinite(res.points).all()
+        assert res.probs.shape == (n_out, 20) and np.allclose(res.probs.sum(1), 1, atol=1e-4)
+
+
+def test_full_chain_s_equals_t(pipe):
+    res = pipe.complete(_scan(), steps=1000, sampler="ddpm", seed=0, refine=False)
+    assert res.settings["steps"] == 1000 and np.isfinite(res.points).all()
+
+
+def test_guidance_batch_and_determinism(pipe):
+    scan = _scan()
+    a = pipe.complete(scan, steps=4, sampler="ddim", seed=1, guidance=3.0)
+    b = pipe.complete(scan, steps=4, sampler="ddim", seed=1, guidance=3.0)
+    c = pipe.complete(scan, steps=4, sampler="ddim", seed=1, guidance=1.0)
+    np.testing.assert_array_equal(a.points, b.points)
+    assert not np.array_equal(a.points, c.points)
+
+
+def test_cli_same_seed_same_bytes_and_folder_resume(tiny_model, tmp_path):
+    seq = tmp_path / "data" / "sequences" / "00" / "velodyne"
+    for i in range(2):
+        formats.write_scan(seq / f"{i:06d}.bin", _scan(i))
+    args = ["complete", str(seq.parent), "--model", str(tiny_model["model"]), "--steps", "2", "--seed", "5"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b")]) == 0
+    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
+    assert len(files) == 2 * 5 + 0
+    for rel in files:
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+    first = tmp_path / "a" / "sequences" / "00" / "predictions" / "000001.npz"
+    first.unlink()
+    before = (tmp_path / "a" / "sequences" / "00" / "predictions" / "000000.ply").stat().st_mtime_ns
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert first.is_file()
+    assert (tmp_path / "a" / "sequences" / "00" / "predictions" / "000000.ply").stat().st_mtime_ns == before
+
+
+def _broken_copy(tiny_model, tmp_path: Path, edit) -> Path:  # noqa: ANN001
+    model = tmp_path / "model"
+    shutil.copytree(tiny_model["model"], model)
+    edit(model)
+    return model
+
+
+def _set_manifest(model: Path, fn) -> None:  # noqa: ANN001
+    m = json.loads((model / "manifest.json").read_text())
+    fn(m)
+    (model / "manifest.json").write_text(json.dumps(m))
+
+
+@pytest.mark.parametrize(
+    "edit,match",
+    [
+        (lambda m: (m / "denoiser.onnx").unlink(), "ONNX file missing"),
+        (lambda m: (m / "refiner.onnx").write_bytes((m / "refiner.onnx").read_bytes()[:1000]), "cannot load"),
+        (lambda m: _set_manifest(m, lambda d: d.update(format_version=99)), "format version 99"),
+        (lambda m: _set_manifest(m, lambda d: d["graphs"]["refiner"].update(num_classes=19)), "disagree on the class count"),
+        (lambda m: (m / "manifest.json").unlink(), "manifest.json is missing"),
+    ],
+)
+def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
+    model = _broken_copy(tiny_model, tmp_path, edit)
+    with pytest.raises(ModelError, match=match):
+        Pipeline.from_dir(model)
+    scan = tmp_path / "s.bin"
+    formats.write_scan(scan, _scan())
+    assert main(["complete", str(scan), "--model", str(model), "--out", str(tmp_path / "out")]) == 2
+    assert match.split()[0] in capsys.readouterr().err
+    assert not (tmp_path / "out" / "sequences").exists()  # no partial output
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [({"steps": 0}, "steps"), ({"steps": 1001}, "steps"), ({"sampler": "euler"}, "unknown sampler")],
+)
+def test_bad_sampler_settings(pipe, kwargs, match):
+    with pytest.raises(InputError, match=match):
+        pipe.complete(_scan(), **kwargs)
+
+
+def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
+    with pytest.raises(InputError, match="empty scan"):
+        pipe.complete(np.zeros((0, 4), np.float32))
+    bad = _scan()
+    bad[5, 1] = np.nan
+    with pytest.raises(InputError, match="NaN/Inf"):
+        pipe.complete(bad)
+    # a 3-million-point scan: subsampled to the configured limit with a warning
+    monkeypatch.setattr(pipeline, "MAX_INPUT_POINTS", 20_000)
+    rng = np.random.default_rng(0)
+    huge = np.concatenate([rng.uniform(-30, 30, (3_000_000, 2)), rng.uniform(-2, 2, (3_000_000, 2))], 1).astype(np.float32)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = pipe.complete(huge, steps=1)
+    assert any("subsampling to 20000" in str(w.message) for w in caught)
+    assert res.input_points.shape[0] == 20_000
+    # unwritable output folder: clear error, exit code 2
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    scan = tmp_path / "s.bin"
+    formats.write_scan(scan, _scan())
+    model = str(pipe.sessions["denoiser"].path.parent)
+    assert main(["complete", str(scan), "--model", model, "--out", str(blocker / "out")]) == 2
+    assert "not writable" in capsys.readouterr().err
+    assert main(["complete", str(scan), "--model", model, "--steps", "0", "--out", str(tmp_path / "o")]) == 2
