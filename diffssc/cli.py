@@ -23,6 +23,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
     "info": ("diffssc_runtime.sessions", "info_main", None),
+    "demo": ("diffssc_runtime.demo", "demo_main", None),
 }
 
 
@@ -113,6 +114,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--model", default=None, help="model folder (step/pipeline)")
     b.set_defaults(target="bench")
+
+    d = sub.add_parser("demo", help="synthesize a scan, complete it with the shipped model, score it (no torch)")
+    d.add_argument("--out", default="out/demo")
+    d.add_argument("--model", default="models/diffssc-synth-cpu")
+    d.add_argument("--frames", type=int, default=10, help="frames of the synthetic sequence (GT aggregates them)")
+    d.add_argument("--steps", type=int, default=None)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(target="demo")
 
     i = sub.add_parser("info", help="print a model folder's manifest")
     i.add_argument("model_dir")
