@@ -14,13 +14,12 @@ Shipped configs (``diffssc/configs/*.json``, loaded by :func:`load_config`):
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from diffssc_runtime.config_base import ConfigSection, to_plain
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.samplers import SamplerConfig
 
@@ -48,42 +47,7 @@ NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 
 
-def _to_plain(value: Any) -> Any:
-    if hasattr(value, "to_dict"):
-        return value.to_dict()
-    if isinstance(value, (list, tuple)):
-        return [_to_plain(v) for v in value]
-    return value
-
-
-def _from_plain(tp: Any, value: Any) -> Any:
-    if isinstance(tp, type) and hasattr(tp, "from_dict"):
-        if not isinstance(value, dict):
-            raise InputError(f"{tp.__name__} section must be a JSON object, got {value!r}")
-        return tp.from_dict(value)
-    origin = typing.get_origin(tp)
-    if origin in (list, tuple):
-        (arg,) = typing.get_args(tp)[:1]
-        return [_from_plain(arg, v) for v in value]
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    return value
-
-
-class _Section:
-    """Mixin: ``to_dict`` / ``from_dict`` over the dataclass fields, nested sections included."""
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: _to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]):  # noqa: ANN206
-        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"unknown {cls.__name__} keys {unknown}; known keys: {sorted(known)}")
-        hints = typing.get_type_hints(cls)
-        return cls(**{k: _from_plain(hints[k], v) for k, v in data.items()})
+_Section = ConfigSection
 
 
 def _check_widths(name: str, enc: list[int], dec: list[int]) -> None:
@@ -308,7 +272,7 @@ class Config(_Section):
         """A copy with top-level sections replaced (sections are copied via their dicts)."""
         d = self.to_dict()
         for k, v in changes.items():
-            d[k] = _to_plain(v)
+            d[k] = to_plain(v)
         return Config.from_dict(d)
 
 

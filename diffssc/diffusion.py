@@ -28,12 +28,13 @@ log 0.005 ~= -5.30; ``softmax(logits) = p`` recovers the smoothed distribution e
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, Callable
 
 import numpy as np
 import torch
 
+from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.samplers import (
     Sampler,
@@ -54,15 +55,8 @@ __all__ = [
 ]
 
 
-def _reject_unknown(cls: type, data: dict[str, Any]) -> None:
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise InputError(f"unknown {cls.__name__} keys {unknown}; known keys: {sorted(known)}")
-
-
 @dataclass(frozen=True)
-class LogitMapConfig:
+class LogitMapConfig(ConfigSection):
     """One-hot -> logit map: ``log((1 - smoothing) onehot + smoothing / C)``.
 
     Args:
@@ -77,17 +71,9 @@ class LogitMapConfig:
         if not 0.0 < float(self.smoothing) <= 1.0:
             raise InputError(f"logit smoothing must be in (0, 1], got {self.smoothing!r}")
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"smoothing": float(self.smoothing), "center": bool(self.center)}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "LogitMapConfig":
-        _reject_unknown(cls, data)
-        return cls(**data)
-
 
 @dataclass(frozen=True)
-class DiffusionConfig:
+class DiffusionConfig(ConfigSection):
     """Typed config of the forward process (Eq. local diffusion), stored in checkpoints.
 
     Args:
@@ -108,22 +94,6 @@ class DiffusionConfig:
             raise InputError(f"num_classes must be >= 1, got {self.num_classes}")
         if self.sigma_p <= 0 or self.sigma_s <= 0:
             raise InputError(f"sigma_p, sigma_s must be > 0, got {self.sigma_p}, {self.sigma_s}")
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["schedule"] = self.schedule.to_dict()
-        d["logit_map"] = self.logit_map.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "DiffusionConfig":
-        _reject_unknown(cls, data)
-        d = dict(data)
-        if "schedule" in d:
-            d["schedule"] = ScheduleConfig.from_dict(d["schedule"])
-        if "logit_map" in d:
-            d["logit_map"] = LogitMapConfig.from_dict(d["logit_map"])
-        return cls(**d)
 
 
 def onehot_to_logits(

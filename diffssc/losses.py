@@ -34,11 +34,11 @@ code           paper                                meaning
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass, fields
 
 import torch
 
+from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
 
 __all__ = ["LossConfig", "LossTerms", "moments", "diffusion_loss", "literal_local_loss"]
@@ -47,7 +47,7 @@ _STD_FLOOR = 1e-12  # guards skew = m3 / std^3 for a constant prediction
 
 
 @dataclass(frozen=True)
-class LossConfig:
+class LossConfig(ConfigSection):
     """Loss weights (Sec. Experiments) and the W of Eq. (local diffusion).
 
     Args:
@@ -68,17 +68,6 @@ class LossConfig:
             v = getattr(self, f.name)
             if not isinstance(v, (int, float)) or v < 0:
                 raise InputError(f"LossConfig.{f.name} must be a float >= 0, got {v!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: float(v) for k, v in asdict(self).items()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "LossConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"unknown LossConfig keys {unknown}; known keys: {sorted(known)}")
-        return cls(**data)
 
 
 @dataclass

@@ -59,7 +59,6 @@ def _session(path: Path | bytes):
 
 
 def _gemm_session(c: int):
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     w = np.random.default_rng(0).standard_normal((c, c)).astype(np.float32)

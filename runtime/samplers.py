@@ -36,11 +36,12 @@ ever touches a sample. Samples are never clipped.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Generic, Sequence, TypeVar
 
 import numpy as np
 
+from .config_base import ConfigSection
 from .errors import InputError
 from .schedules import NoiseSchedule
 
@@ -76,7 +77,7 @@ A = TypeVar("A")  # a sample array type: numpy.ndarray or torch.Tensor (+, -, * 
 
 
 @dataclass(frozen=True)
-class SamplerConfig:
+class SamplerConfig(ConfigSection):
     """Deploy-time sampler choice, serialisable to/from a plain dict (STYLE #3).
 
     Args:
@@ -125,22 +126,6 @@ class SamplerConfig:
             self.steps_offset < 0
         ):
             raise InputError(f"steps_offset must be an integer >= 0, got {self.steps_offset!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON dict of the init arguments."""
-        d = asdict(self)
-        d["steps"] = int(d["steps"])
-        d["eta"] = float(d["eta"])
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "SamplerConfig":
-        """Inverse of :meth:`to_dict`; unknown keys raise :class:`InputError`."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"unknown SamplerConfig keys {unknown}; known keys: {sorted(known)}")
-        return cls(**data)
 
 
 def _check_steps(steps: Any, num_train_timesteps: int | None) -> int:

@@ -44,11 +44,12 @@ Schedules (``ScheduleConfig.name``):
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
 
+from .config_base import ConfigSection
 from .errors import InputError
 
 __all__ = ["SCHEDULE_NAMES", "ScheduleConfig", "NoiseSchedule", "make_betas"]
@@ -90,7 +91,7 @@ SCHEDULE_NAMES: tuple[str, ...] = tuple(_BUILDERS)
 
 
 @dataclass(frozen=True)
-class ScheduleConfig:
+class ScheduleConfig(ConfigSection):
     """Typed, JSON-serialisable schedule configuration (paper Sec. Experiments defaults).
 
     Args:
@@ -121,23 +122,6 @@ class ScheduleConfig:
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and 0.0 < float(value) < 1.0):
                 raise InputError(f"{key} must be a float in (0, 1), got {value!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-JSON dict of the init arguments."""
-        d = asdict(self)
-        d["num_train_timesteps"] = int(d["num_train_timesteps"])
-        d["beta_start"] = float(d["beta_start"])
-        d["beta_end"] = float(d["beta_end"])
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ScheduleConfig":
-        """Inverse of :meth:`to_dict`; unknown keys raise :class:`InputError`."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise InputError(f"unknown ScheduleConfig keys {unknown}; known keys: {sorted(known)}")
-        return cls(**data)
 
 
 def make_betas(config: ScheduleConfig) -> np.ndarray:

@@ -1,0 +1,55 @@
+"""One serialisation for every typed config (STYLE.md #3, #10): ``to_dict`` / ``from_dict``
+over the dataclass fields, nested sections included, unknown keys rejected by name."""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from typing import Any
+
+import numpy as np
+
+from .errors import InputError
+
+
+def to_plain(value: Any) -> Any:
+    """JSON-ready value: nested sections -> dicts, sequences -> lists, numpy scalars -> Python."""
+    if hasattr(value, "to_dict"):
+        return value.to_dict()
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def from_plain(tp: Any, value: Any) -> Any:
+    """Inverse of ``to_plain`` for a field of type ``tp``."""
+    if isinstance(tp, type) and hasattr(tp, "from_dict"):
+        if not isinstance(value, dict):
+            raise InputError(f"{tp.__name__} section must be a JSON object, got {value!r}")
+        return tp.from_dict(value)
+    origin = typing.get_origin(tp)
+    if origin in (list, tuple):
+        args = typing.get_args(tp)
+        items = [from_plain(args[0], v) for v in value] if args else list(value)
+        return tuple(items) if origin is tuple else items
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+class ConfigSection:
+    """Mixin for config dataclasses: ``to_dict`` / ``from_dict`` (unknown keys -> InputError)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: to_plain(getattr(self, f.name)) for f in dataclasses.fields(self)}  # type: ignore[arg-type]
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):  # noqa: ANN206
+        known = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise InputError(f"unknown {cls.__name__} keys {unknown}; known keys: {sorted(known)}")
+        hints = typing.get_type_hints(cls)
+        return cls(**{k: from_plain(hints[k], v) for k, v in data.items()})
