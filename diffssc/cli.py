@@ -98,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
     c.add_argument("--labels", default=None, help="external per-point labels/logits instead of the segmenter")
+    c.add_argument("--stages", choices=["full", "no-diffusion", "no-refine", "input"], default="full",
+                   help="ablations: no-diffusion = segmentation + refinement (paper B), no-refine = "
+                        "diffusion without refinement (C), input = the segmented input scan only")
+    c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
+    c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
     c.add_argument("--out", required=True)
     c.set_defaults(target="complete")
 

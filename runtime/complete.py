@@ -146,8 +146,10 @@ def complete_main(args: argparse.Namespace) -> int:
             print(f"{path.name}: outputs exist, skipped")
             continue
         points = read_points(path)
+        stages = getattr(args, "stages", "full")
         result = pipe.complete(points, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed,
-                               labels=external, progress=_progress(path.name))
+                               labels=external, progress=_progress(path.name), stages=stages,
+                               num_points=getattr(args, "points", None), repeats=getattr(args, "repeats", None))
         write_outputs(result, paths)
         done += 1
         t = result.timings

@@ -37,6 +37,7 @@ from .upsample import labels_to_logits, upsample_scan
 #: Scans with more points than this are subsampled (with a warning) before completion.
 MAX_INPUT_POINTS = 1_000_000
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
+STAGES = ("full", "no-diffusion", "no-refine", "input")
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -220,9 +221,10 @@ class Pipeline:
         guidance: float | None = None,
         seed: int = 0,
         labels: np.ndarray | None = None,
-        diffusion: bool = True,
-        refine: bool = True,
+        stages: str = "full",
         progress: Callable[[int, int], None] | None = None,
+        num_points: int | None = None,
+        repeats: int | None = None,
     ) -> Completion:
         """Complete one scan.
 
@@ -234,9 +236,15 @@ class Pipeline:
             seed: noise seed (same seed, same inputs -> same output).
             labels: external per-point labels ``[N]`` or logits ``[N, C]`` replacing the
                 segmenter (rows must match ``points`` before cropping).
-            diffusion / refine: run those stages (ablations B and C of the paper).
+            stages: ``full``; ``no-diffusion`` (segmentation + refinement, paper ablation B);
+                ``no-refine`` (diffusion without refinement, C); ``input`` (the segmented input
+                scan only, the completion baseline).
             progress: ``progress(step, total)`` after every denoiser call.
+            num_points / repeats: upsampling override (default: the manifest's, as trained).
         """
+        if stages not in STAGES:
+            raise InputError(f"unknown stages {stages!r}; choose one of {', '.join(STAGES)}")
+        diffusion, refine = stages in ("full", "no-refine"), stages in ("full", "no-diffusion")
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
         raw = np.asarray(points)
@@ -249,10 +257,18 @@ class Pipeline:
         else:
             logits = self.segment(scan)
         timings["segmentation_s"] = time.perf_counter() - t0
+        input_labels = logits.argmax(axis=1).astype(np.int64)
+        if stages == "input":
+            timings["total_s"] = time.perf_counter() - t0
+            return Completion(scan[:, :3].copy(), input_labels, softmax(logits), scan[:, :3], input_labels, None,
+                              timings, {"seed": seed, "stages": stages, "points_in": int(scan.shape[0])})
         sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)  # [N, 3 + C]
         up = self.manifest["upsample"]
-        anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)  # [N*, 3 + C]
-        settings: dict[str, Any] = {"seed": seed, "diffusion": diffusion, "refine": refine, "points_in": int(scan.shape[0])}
+        num_points = int(up["num_points"] if num_points is None else num_points)
+        repeats = int(up["repeats"] if repeats is None else repeats)
+        anchor = upsample_scan(sem, num_points, repeats, seed)  # [N*, 3 + C]
+        settings: dict[str, Any] = {"seed": seed, "stages": stages, "points_in": int(scan.shape[0]),
+                                    "num_points": num_points, "repeats": repeats}
         y0_xyz, y0_logits, diffusion_points = anchor[:, :3], anchor[:, 3:], None
         if diffusion:
             smp = self.sampler(sampler, steps)
@@ -275,6 +291,6 @@ class Pipeline:
         timings["total_s"] = time.perf_counter() - t0
         return Completion(
             points=out_pts, labels=probs.argmax(axis=1).astype(np.int64), probs=probs,
-            input_points=scan[:, :3], input_labels=logits.argmax(axis=1).astype(np.int64),
+            input_points=scan[:, :3], input_labels=input_labels,
             diffusion_points=diffusion_points, timings=timings, settings=settings,
         )

@@ -64,7 +64,7 @@ def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
 
 
 def test_full_chain_s_equals_t(pipe):
-    res = pipe.complete(_scan(), steps=1000, sampler="ddpm", seed=0, refine=False)
+    res = pipe.complete(_scan(), steps=1000, sampler="ddpm", seed=0, stages="no-refine")
     assert res.settings["steps"] == 1000 and np.isfinite(res.points).all()
 
 
@@ -164,3 +164,19 @@ def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     assert main(["complete", str(scan), "--model", model, "--out", str(blocker / "out")]) == 2
     assert "not writable" in capsys.readouterr().err
     assert main(["complete", str(scan), "--model", model, "--steps", "0", "--out", str(tmp_path / "o")]) == 2
+
+
+def test_ablation_stages(pipe):
+    scan = _scan()
+    up = pipe.manifest["upsample"]
+    n_anchor, k = up["num_points"] * up["repeats"], pipe.manifest["refiner"]["k"]
+    only = pipe.complete(scan, stages="input")
+    assert only.points.shape[0] == only.input_points.shape[0] and only.diffusion_points is None
+    b = pipe.complete(scan, stages="no-diffusion")
+    assert b.points.shape == (n_anchor * k, 3) and b.diffusion_points is None
+    c = pipe.complete(scan, steps=2, stages="no-refine")
+    assert c.points.shape == (n_anchor, 3) and np.array_equal(c.points, c.diffusion_points)
+    more = pipe.complete(scan, steps=2, stages="no-refine", num_points=300, repeats=3)
+    assert more.points.shape == (900, 3)
+    with pytest.raises(InputError, match="unknown stages"):
+        pipe.complete(scan, stages="half")
