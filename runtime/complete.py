@@ -129,7 +129,10 @@ def _check_writable(out: Path) -> None:
 
 def complete_main(args: argparse.Namespace) -> int:
     src, out = Path(args.scan), Path(args.out)
-    scans = list_scans(src)
+    every = int(getattr(args, "every", 1) or 1)
+    if every < 1:
+        raise InputError(f"--every must be >= 1, got {every}")
+    scans = list_scans(src)[::every]
     _check_writable(out)
     pipe = Pipeline.from_dir(args.model, threads=args.threads)
     external = None
