@@ -212,6 +212,7 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
     text = json.dumps(manifest, indent=2, sort_keys=True)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    tmp.chmod(0o755)  # mkdtemp makes 0700; a model folder is meant to be shared
     try:
         for name, (module, _, leading) in graphs.items():
             spec = specs[name]

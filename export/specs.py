@@ -139,7 +139,7 @@ def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
     levels = den.unet.levels
     axes = {
         "y_t": {0: "num_points"}, "t": {0: "num_scans"}, "cond_feats": {0: "num_cond_voxels"},
-        **pyramid_axes(levels), **_fusion_axes(levels),
+        **pyramid_axes(levels), **_fusion_axes(levels), "cond_offset": {0: "num_points"},
     }
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:

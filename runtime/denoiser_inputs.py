@@ -82,6 +82,22 @@ class ConditionIndex:
     num_rows: int
 
 
+def _point_offsets(points: np.ndarray, cond: ConditionIndex, voxel_size: float, batch: np.ndarray | None,
+                   copies: int, null_copies: tuple[bool, ...], drop: np.ndarray | None) -> np.ndarray:
+    """``[copies N, 3]`` float32 offsets of the points to their closest condition voxel centre."""
+    grid = np.asarray(points, dtype=np.float64)[:, :3] / voxel_size  # [N, 3] base-voxel units
+    if batch is not None:
+        grid[:, 0] += np.asarray(batch, dtype=np.int64) * BATCH_STRIDE
+    idx, _ = cond.index.query(2.0 * grid + TIE_BREAK)  # doubled units, like the voxel queries
+    centres = (cond.pyramid.coords[0][idx] + 0.5).astype(np.float64)  # [N, 3] voxel units
+    off = ((grid - centres) * voxel_size).astype(np.float32)  # [N, 3] metres
+    if drop is not None:
+        scan = np.zeros(len(off), np.int64) if batch is None else np.asarray(batch, dtype=np.int64)
+        off[np.asarray(drop, dtype=bool)[scan]] = 0.0
+    zeros = np.zeros_like(off)
+    return np.concatenate([zeros if n else off for n in null_copies])
+
+
 def condition_inputs(
     cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None
 ) -> ConditionIndex:
@@ -123,7 +139,11 @@ def denoiser_inputs(
     Returns:
         ``pyramid_names(levels)`` tensors plus ``cond_idx_s{s}`` and ``batch_s{s}`` ``[M_s]``
         int64 for every ``s`` in :func:`fusion_strides` (rows of copy ``c`` follow copy
-        ``c - 1``, as in the tiled pyramid).
+        ``c - 1``, as in the tiled pyramid), and ``cond_offset`` ``[copies N, 3]`` float32: each
+        point's position relative to the centre of its closest condition voxel, in metres
+        (zeros where the condition is NULL / dropped). The closest-voxel alignment of the fusion
+        layers is per voxel; this per-point offset tells the denoiser on which side of the
+        observed surface a point lies, which the unit noise of the xyz channels depends on.
     """
     points = np.asarray(points)
     _check_extent(points, voxel_size)
@@ -134,6 +154,7 @@ def denoiser_inputs(
     pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
     out = dict(pyr.tensors)
     strides = level_strides(levels)
+    out["cond_offset"] = _point_offsets(points, cond, voxel_size, batch, copies, null_copies, drop)
     for s in fusion_strides(levels):
         coords = pyr.coords[strides.index(s)]  # [M_s, 3] (one copy)
         centres = ((2 * coords + 1) * s).astype(np.float64) + TIE_BREAK  # [M_s, 3] doubled units

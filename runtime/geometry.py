@@ -376,7 +376,7 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> 
         count[o] += 1  # unique within a group
     if m and count.min() == 0:
         raise InputError("conv plan: an output row has no input pair (every active site needs one)")
-    rowperm = np.argsort(count, kind="stable")  # rows by pair count, ascending
+    rowperm = np.argsort(count.astype(np.uint8), kind="stable")  # rows by pair count (<= 27): radix sort
     unperm = np.empty(m, dtype=np.int64)
     unperm[rowperm] = np.arange(m, dtype=np.int64)
     start = np.zeros(m, dtype=np.int64)

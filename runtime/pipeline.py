@@ -225,6 +225,7 @@ class Pipeline:
         progress: Callable[[int, int], None] | None = None,
         num_points: int | None = None,
         repeats: int | None = None,
+        merge_input: bool = False,
     ) -> Completion:
         """Complete one scan.
 
@@ -241,6 +242,8 @@ class Pipeline:
                 scan only, the completion baseline).
             progress: ``progress(step, total)`` after every denoiser call.
             num_points / repeats: upsampling override (default: the manifest's, as trained).
+            merge_input: also return the observed (cropped) scan points with their segmenter
+                labels: completion = observation + generated points.
         """
         if stages not in STAGES:
             raise InputError(f"unknown stages {stages!r}; choose one of {', '.join(STAGES)}")
@@ -288,6 +291,10 @@ class Pipeline:
             t3 = time.perf_counter()
             out_pts, probs = self.refine(out_pts, probs)
             timings["refinement_s"] = time.perf_counter() - t3
+        settings["merge_input"] = bool(merge_input)
+        if merge_input:
+            out_pts = np.concatenate([scan[:, :3], out_pts]).astype(np.float32)  # [N + M, 3]
+            probs = np.concatenate([softmax(logits), probs]).astype(np.float32)  # [N + M, C]
         timings["total_s"] = time.perf_counter() - t0
         return Completion(
             points=out_pts, labels=probs.argmax(axis=1).astype(np.int64), probs=probs,

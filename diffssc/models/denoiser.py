@@ -44,6 +44,8 @@ def stage_fusion_strides(levels: int) -> list[int]:
 
 #: Semantic preconditioning features are clamped to this range (Clip in the graph).
 PRECOND_CLAMP = 6.0
+#: Point -> closest condition voxel offsets (metres) are clamped to this range.
+OFFSET_CLAMP = 3.0
 
 
 class Denoiser(nn.Module):
@@ -78,7 +80,7 @@ class Denoiser(nn.Module):
             l_on, l_off = l_on - mean, l_off - mean
         self.l_on, self.l_off, self.sigma_s = float(l_on), float(l_off), float(diffusion.sigma_s)
         self.net = PointVoxelNet(
-            3 * num_classes, 3 + num_classes, config.unet.enc, config.unet.dec,
+            3 * num_classes + 3, 3 + num_classes, config.unet.enc, config.unet.dec,
             config.voxel_size, config.point_hidden, config.xyz_scale,
         )
         stages = self.net.unet.stage_inputs()  # (name, stride label, input width)
@@ -100,7 +102,8 @@ class Denoiser(nn.Module):
             cond_feats: ``[M_c, D]`` float32 condition encoder output.
             maps: int64 tensors from ``denoiser_inputs``: ``p2v_order``, ``p2v_offsets``,
                 ``p2v_index``, every ``subm_s*`` / ``down_s*`` / ``up_s*`` plan, and
-                ``cond_idx_s{s}``, ``batch_s{s}`` ``[M_s]`` for every level ``s``.
+                ``cond_idx_s{s}``, ``batch_s{s}`` ``[M_s]`` for every level ``s``, and ``cond_offset``
+                ``[N, 3]`` float32 (point minus closest condition voxel centre, metres).
 
         Returns:
             ``[N, 3 + C]`` float32 predicted unit noise ``eps_theta``.
@@ -119,7 +122,8 @@ class Denoiser(nn.Module):
         scale = (1.0 / (self.sigma_s * sig_b.index_select(0, point_batch))).unsqueeze(1)  # [N, 1]
         u = torch.clamp((s_t - self.l_off) * scale, -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, C]
         v = torch.clamp((s_t - self.l_on) * scale, -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, C]
-        return self.net(torch.cat([s_t, u, v], dim=1), y_t[:, :3], maps, modulate)  # [N, 3 + C]
+        rel = torch.clamp(maps["cond_offset"], -OFFSET_CLAMP, OFFSET_CLAMP)  # [N, 3] m to closest cond voxel
+        return self.net(torch.cat([s_t, u, v, rel], dim=1), y_t[:, :3], maps, modulate)  # [N, 3 + C]
 
 
 class DiffusionModel(nn.Module):

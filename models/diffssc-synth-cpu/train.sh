@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Reproduces the shipped synth-cpu model and the ablation nets (README "Results"): the shipped
-# diffusion net trains 300 steps; the schedule / regularisation ablations (linear, sigmoid,
-# noreg) and their cosine reference (short) train 120 steps each.
+# diffusion net trains 240 steps; the schedule / regularisation ablations (linear, sigmoid,
+# noreg) and their cosine reference (short) train 100 steps each.
 # Resumable: re-running continues every run from its last checkpoint (--resume).
 # Usage: models/diffssc-synth-cpu/train.sh DATA_ROOT RUNS_ROOT   (2 queues, 1 thread each)
 set -euo pipefail
@@ -17,7 +17,7 @@ train() {  # net config
 }
 ( train segmenter synth-cpu; train diffusion synth-cpu; train diffusion synth-cpu-linear ) &
 q1=$!
-( train refiner synth-cpu; train diffusion synth-cpu-sigmoid; train diffusion synth-cpu-noreg;
-  train diffusion synth-cpu-short ) &
+( train refiner synth-cpu; train diffusion synth-cpu-short; train diffusion synth-cpu-sigmoid;
+  train diffusion synth-cpu-noreg ) &
 q2=$!
 wait $q1 $q2

@@ -1,0 +1,97 @@
+"""Markdown tables of the README "Results" from the JSON files of evaluate.sh.
+
+Usage: python models/diffssc-synth-cpu/tables.py OUT [PLOT.png]   (OUT = evaluate.sh's output
+folder; with PLOT.png also draws IoU / mIoU / seconds against the step count)
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+from pathlib import Path
+
+ROWS = [
+    ("input", "input scan only (segmented)", "--stages input"),
+    ("B_no_diffusion", "B: segmentation + refinement, no diffusion", "--stages no-diffusion"),
+    ("C_no_refine", "C: diffusion, no refinement", "--stages no-refine"),
+    ("A_full", "A: full pipeline", ""),
+    ("C_short_cosine", "C' (100 steps): cosine, no refinement", "--stages no-refine (model: synth-cpu-short)"),
+    ("D_linear", "D (100 steps): linear schedule", "--stages no-refine (model: synth-cpu-linear)"),
+    ("E_sigmoid", "E (100 steps): sigmoid schedule", "--stages no-refine (model: synth-cpu-sigmoid)"),
+    ("F_no_global_reg", "F (100 steps): no global regularisation", "--stages no-refine (model: synth-cpu-noreg)"),
+]
+
+
+def _load(out: Path, name: str) -> dict | None:
+    try:
+        return {v: json.loads((out / f"{name}.{v}.json").read_text()) for v in ("kitti", "pano")}
+    except FileNotFoundError:
+        return None
+
+
+def _seconds(out: Path, name: str) -> float | None:
+    log = out / f"{name}.log"
+    if not log.is_file():
+        return None
+    times = [float(m) for m in re.findall(r"in ([0-9.]+) s ->", log.read_text())]
+    return sum(times) / len(times) if times else None
+
+
+def main(out: Path) -> None:
+    print("| row | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan | `diffssc complete` flags |")
+    print("|---|---|---|---|---|---|---|")
+    for name, label, flags in ROWS:
+        r = _load(out, name)
+        if r is None:
+            continue
+        s = _seconds(out, name)
+        print(f"| {label} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
+              f"{r['kitti']['miou']:.1f} | {s:.1f} | `{flags}` |" if s is not None else "")
+    print()
+    print("| sampler | S | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan |")
+    print("|---|---|---|---|---|---|---|")
+    for sampler in ("ddim", "dpmsolver++"):
+        for n in (5, 10, 20, 50):
+            name = f"steps_{sampler}_{n}"
+            r = _load(out, name)
+            if r is None:
+                continue
+            print(f"| {sampler} | {n} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
+                  f"{r['kitti']['miou']:.1f} | {_seconds(out, name):.1f} |")
+
+
+def plot(out: Path, path: Path) -> None:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 3.2), dpi=120)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 3)
+    for sampler, marker in (("ddim", "o"), ("dpmsolver++", "s")):
+        steps, iou, miou, sec = [], [], [], []
+        for n in (5, 10, 20, 50):
+            r = _load(out, f"steps_{sampler}_{n}")
+            if r is None:
+                continue
+            steps.append(n)
+            iou.append(r["pano"]["iou"])
+            miou.append(r["pano"]["miou"])
+            sec.append(_seconds(out, f"steps_{sampler}_{n}"))
+        for ax, ys in zip(axes, (iou, miou, sec)):
+            ax.plot(steps, ys, marker=marker, label=sampler)
+    for ax, title in zip(axes, ("V_pano IoU (%)", "V_pano mIoU (%)", "seconds per scan")):
+        ax.set_xscale("log")
+        ax.set_xticks([5, 10, 20, 50], labels=["5", "10", "20", "50"])
+        ax.set_xlabel("sampler steps S")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, format="png", metadata={"Software": None})
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]))
+    if len(sys.argv) > 2:
+        plot(Path(sys.argv[1]), Path(sys.argv[2]))
