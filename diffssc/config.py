@@ -100,6 +100,9 @@ class ConditionConfig(_Section):
 
     unet: UNetConfig = field(default_factory=lambda: UNetConfig([8, 16], [8]))
     point_hidden: int = 16
+    #: the partial scan is subsampled (seeded) to at most this many points, in training and at
+    #: inference alike (``Pipeline.condition_points``)
+    max_points: int = 40000
 
 
 @dataclass

@@ -161,7 +161,7 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
                       diffusion: LocalAnisotropicDiffusion, t: int | None = None) -> dict[str, np.ndarray]:
     """One training example of the diffusion model (Eq. local diffusion), all numpy:
 
-    - condition ``cond_x`` [num_points, 3 + C]: the scan subsampled to ``upsample.num_points``
+    - condition ``cond_x`` [num_points, 3 + C]: the scan subsampled to ``condition.max_points``
       with logits = logit map of its GT labels + N(0, ``cond_logit_noise``^2) (``gt_noisy``,
       a fast stand-in for the segmenter's logits).
     - ``y`` [num_points * repeats, 3 + C]: the GT points resampled to the diffusion count, with
@@ -169,7 +169,8 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
     - ``drop``: classifier-free guidance, True with probability ``guidance.drop_prob``.
     """
     c, lm = config.num_classes, config.diffusion.logit_map
-    scan_idx = subsample_indices(item["scan"].shape[0], config.upsample.num_points, rng)
+    n_scan = item["scan"].shape[0]
+    scan_idx = subsample_indices(n_scan, min(n_scan, config.condition.max_points), rng)
     cond_logits = labels_to_logits(item["labels"][scan_idx], c, lm.smoothing, lm.center)
     cond_logits = cond_logits + rng.normal(0.0, config.guidance.cond_logit_noise, cond_logits.shape)
     cond_x = np.concatenate([item["scan"][scan_idx, :3], cond_logits], axis=1).astype(np.float32)

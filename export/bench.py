@@ -3,7 +3,9 @@
 ``sparse``: one 3x3x3 submanifold conv on the real scan (synthetic fallback) voxelized at
 0.1 m and 0.05 m, C in {32, 64}: onnxruntime (2 threads), torch eager (2 threads), spconv
 2.3.8 CPU (when installed: cached index pairs, and its index build), a dense GEMM doing the
-same useful FLOPs in onnxruntime (the bound), and our numpy kernel-map + plan build. Medians.
+same useful FLOPs in onnxruntime (the bound), and our numpy kernel-map + conv-plan build from
+the voxel keys (``kmap_ms``, the counterpart of spconv's index build, which also starts from
+voxel coordinates) with the point voxelization timed apart (``voxelize_ms``). Medians.
 """
 
 from __future__ import annotations
@@ -123,12 +125,13 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
             export_onnx(convs[c], spec, example, path)
             sessions[c] = _session(path)
         for res in (0.1, 0.05):
-            def build() -> dict[str, np.ndarray]:
-                v = voxelize(scan, res)
-                return conv_plan(submanifold_map(v.keys), SUBM_GROUP_OFFSETS).as_arrays()
-
-            kmap_ms = median_ms(build, repeats)
             vox = voxelize(scan, res)
+
+            def build() -> dict[str, np.ndarray]:  # from voxel keys, like spconv's index build
+                return conv_plan(submanifold_map(vox.keys), SUBM_GROUP_OFFSETS).as_arrays()
+
+            voxelize_ms = median_ms(lambda: voxelize(scan, res), repeats)
+            kmap_ms = median_ms(build, repeats)
             plan = build()
             useful_rows = int(plan["pairs"].shape[0])  # pairs incl. the centre = useful GEMM rows
             for c in (32, 64):
@@ -149,6 +152,7 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
                     "spconv_ms": None if spconv_ms is None else round(spconv_ms, 2),
                     "spconv_kmap_ms": None if spconv_kmap_ms is None else round(spconv_kmap_ms, 2),
                     "gemm_bound_ms": round(gemm_ms, 2), "kmap_ms": round(kmap_ms, 2),
+                    "voxelize_ms": round(voxelize_ms, 2),
                     "source": source, "threads": THREADS,
                 })
     return rows

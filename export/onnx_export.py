@@ -193,39 +193,49 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
 
 
 def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) -> dict:
-    """Export the four graphs + manifest into ``out_dir`` (written to a temporary folder next
-    to it, then renamed: an interrupted export leaves no half model folder)."""
+    """Export the four graphs + manifest into ``out_dir``.
+
+    Everything is written to a temporary folder next to ``out_dir`` first; then each file is
+    moved in with an atomic rename, the manifest last (a reader that catches a half-replaced
+    folder gets a clear weights-hash mismatch, never a silent mix). Other files in ``out_dir``
+    (a model card, scripts) are kept; a non-empty folder that is not a model folder is refused.
+    """
     import json
+    import os
     import shutil
     import tempfile
 
+    from diffssc_runtime.errors import ModelError
     from diffssc_runtime.sessions import MANIFEST_KEY
 
     from .specs import graph_specs
 
     out_dir = Path(out_dir)
+    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file():
+        raise ModelError(f"{out_dir} exists and is not a model folder (no manifest.json); choose another --out")
     trained = load_trained(checkpoints)
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
     sha = weights_sha256([trained[n][0] for n in NETS])
     manifest = build_manifest(graphs, specs, sha)
     text = json.dumps(manifest, indent=2, sort_keys=True)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    tmp.chmod(0o755)  # mkdtemp makes 0700; a model folder is meant to be shared
     try:
+        names = []
         for name, (module, _, leading) in graphs.items():
             spec = specs[name]
             export_onnx(module, spec, spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, leading)
-        (tmp / "manifest.json").write_text(text + "\n")
+            names.append(f"{name}.onnx")
         for net in NETS:  # the training configs travel with the model
             (tmp / f"config_{net}.json").write_text(trained[net][1].to_json())
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        tmp.rename(out_dir)
+            names.append(f"config_{net}.json")
+        (tmp / "manifest.json").write_text(text + "\n")
+        for name in names + ["manifest.json"]:
+            os.chmod(tmp / name, 0o644)
+            os.replace(tmp / name, out_dir / name)
     finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
     return manifest
 
 

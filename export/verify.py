@@ -74,8 +74,9 @@ def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np
     seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
     logits = pipe.sessions["segmenter"].run(seg)["logits"]
     sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)
-    cond = condition_inputs(sem, g["condition"]["voxel_size"], g["condition"]["levels"])
-    cnd = {"cond_x": sem, **cond.pyramid.tensors}
+    cond_x = pipe.condition_points(sem, seed)
+    cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
+    cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
     feats = pipe.sessions["condition"].run(cnd)["cond_feats"]
     up = pipe.manifest["upsample"]
     anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
@@ -119,9 +120,10 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
     sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)
     up = pipe.manifest["upsample"]
     anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed).astype(np.float64)
-    ort_feats, cond = pipe.encode_condition(sem)
+    cond_x = pipe.condition_points(sem, seed)
+    ort_feats, cond = pipe.encode_condition(cond_x)
     with torch.no_grad():
-        t_feats = diff_model.condition(torch.from_numpy(sem), maps_to_torch(cond.pyramid.tensors))
+        t_feats = diff_model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
     g = pipe.graphs["denoiser"]
     adapter = DenoiserAdapter(diff_model.denoiser, t_feats, cond, g["voxel_size"], g["levels"], 1.0)
     start, step_noise = seeded_noise(seed)

@@ -32,7 +32,7 @@ from .pyramid import build_pyramid
 from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample, seeded_noise
 from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
-from .upsample import labels_to_logits, upsample_scan
+from .upsample import labels_to_logits, subsample_indices, upsample_scan
 
 #: Scans with more points than this are subsampled (with a warning) before completion.
 MAX_INPUT_POINTS = 1_000_000
@@ -137,6 +137,13 @@ class Pipeline:
                 raise InputError(f"external logits have {arr.shape[1]} classes, the model {self.num_classes}")
             return arr.astype(np.float32)
         return labels_to_logits(arr.astype(np.int64), self.num_classes, self.logit_map["smoothing"], self.logit_map["center"])
+
+    def condition_points(self, sem: np.ndarray, seed: int = 0) -> np.ndarray:
+        """The partial semantic scan ``[N, 3 + C]`` subsampled to the trained condition size."""
+        cond_max = int(self.manifest["configs"]["diffusion"]["condition"].get("max_points", sem.shape[0]))
+        if sem.shape[0] <= cond_max:
+            return sem
+        return sem[subsample_indices(sem.shape[0], cond_max, seed)]
 
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
@@ -278,7 +285,7 @@ class Pipeline:
             w = float(self.manifest["guidance"]["weight"] if guidance is None else guidance)
             settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
             t1 = time.perf_counter()
-            cond_feats, cond = self.encode_condition(sem)
+            cond_feats, cond = self.encode_condition(self.condition_points(sem, seed))
             timings["condition_s"] = time.perf_counter() - t1
             t2 = time.perf_counter()
             y0 = self.diffuse(anchor, cond_feats, cond, smp, w, seed, timings, progress)

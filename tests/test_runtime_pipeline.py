@@ -180,3 +180,12 @@ def test_ablation_stages(pipe):
     assert more.points.shape == (900, 3)
     with pytest.raises(InputError, match="unknown stages"):
         pipe.complete(scan, stages="half")
+
+
+def test_merge_input_keeps_observation(pipe):
+    scan = _scan()
+    res = pipe.complete(scan, steps=2, merge_input=True)
+    n_in = res.input_points.shape[0]
+    np.testing.assert_array_equal(res.points[:n_in], res.input_points)
+    np.testing.assert_array_equal(res.labels[:n_in], res.input_labels)
+    assert res.settings["merge_input"] is True

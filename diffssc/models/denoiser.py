@@ -79,8 +79,9 @@ class Denoiser(nn.Module):
             mean = (l_on + (c - 1) * l_off) / c
             l_on, l_off = l_on - mean, l_off - mean
         self.l_on, self.l_off, self.sigma_s = float(l_on), float(l_off), float(diffusion.sigma_s)
+        self.sigma_p = float(diffusion.sigma_p)
         self.net = PointVoxelNet(
-            3 * num_classes + 3, 3 + num_classes, config.unet.enc, config.unet.dec,
+            3 * num_classes + 6, 3 + num_classes, config.unet.enc, config.unet.dec,
             config.voxel_size, config.point_hidden, config.xyz_scale,
         )
         stages = self.net.unet.stage_inputs()  # (name, stride label, input width)
@@ -123,7 +124,11 @@ class Denoiser(nn.Module):
         u = torch.clamp((s_t - self.l_off) * scale, -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, C]
         v = torch.clamp((s_t - self.l_on) * scale, -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, C]
         rel = torch.clamp(maps["cond_offset"], -OFFSET_CLAMP, OFFSET_CLAMP)  # [N, 3] m to closest cond voxel
-        return self.net(torch.cat([s_t, u, v, rel], dim=1), y_t[:, :3], maps, modulate)  # [N, 3 + C]
+        # the same preconditioning for xyz: a point displaced from an observed surface by noise
+        # has eps ~ offset / (sigma_p sigma_t) along the surface normal
+        rel_u = torch.clamp(rel * (scale * (self.sigma_s / self.sigma_p)), -PRECOND_CLAMP, PRECOND_CLAMP)  # [N, 3]
+        feats = torch.cat([s_t, u, v, rel, rel_u], dim=1)  # [N, 3 C + 6]
+        return self.net(feats, y_t[:, :3], maps, modulate)  # [N, 3 + C]
 
 
 class DiffusionModel(nn.Module):

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Reproduces the README "Results" tables on the synthetic validation sequence 08 (seed 100):
 # the paper's ablation rows and quality against sampler steps. Resumable (complete skips
-# finished scans). Usage: evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: ablations|steps|all]
+# finished scans). Usage: evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: main|short|steps|all]
+#   main: input-only, B, C, A with the shipped model; short: C', D, E, F (100-step nets);
+#   steps: quality against sampler steps.
 set -euo pipefail
 DATA=$(realpath "${1:?dataset root}")
 RUNS=$(realpath "${2:?training runs root (train.sh)}")
@@ -33,11 +35,13 @@ ablation_model() {  # config name -> exported model with that diffusion net
   echo "$OUT/models/$c"
 }
 
-if [ "$WHAT" = ablations ] || [ "$WHAT" = all ]; then
+if [ "$WHAT" = main ] || [ "$WHAT" = all ]; then
   run input "$MODEL" --stages input
   run B_no_diffusion "$MODEL" --stages no-diffusion
   run C_no_refine "$MODEL" --stages no-refine
   run A_full "$MODEL"
+fi
+if [ "$WHAT" = short ] || [ "$WHAT" = all ]; then
   run C_short_cosine "$(ablation_model synth-cpu-short)" --stages no-refine
   run D_linear "$(ablation_model synth-cpu-linear)" --stages no-refine
   run E_sigmoid "$(ablation_model synth-cpu-sigmoid)" --stages no-refine
