@@ -4,13 +4,13 @@ Ground truth (`--gt`): a dataset root whose `sequences/SS/voxels/` (V_kitti) or
 `sequences/SS/voxels_pano/` (V_pano) hold `FFFFFF.label` (uint16 raw ids) + `FFFFFF.invalid`.
 
 Predictions (`--pred`), looked up per ground-truth frame SS/FFFFFF in this order:
-  1. `PRED/sequences/SS/predictions/FFFFFF.label` (`predictions_pano/` for --volume pano):
-     the semantic-kitti-api submission layout, uint16 raw ids on the volume's grid;
-  2. point predictions `PRED/sequences/SS/predictions/FFFFFF.{npz,ply}`,
+  1. point predictions `PRED/sequences/SS/predictions/FFFFFF.{npz,ply}`,
      `PRED/sequences/SS/FFFFFF.{npz,ply}`, or flat `PRED/FFFFFF.{npz,ply}` (flat files only when
      the ground truth has a single sequence): points [N, 3] float32 in the scan's LiDAR frame and
      labels [N] learning classes 0..19 (NPZ keys `points`, `labels`; PLY vertex x, y, z, label),
-     voxelized into the volume (majority class per voxel).
+     voxelized into the volume (majority class per voxel); they also give the Chamfer distance;
+  2. `PRED/sequences/SS/predictions/FFFFFF.label` (`predictions_pano/` for --volume pano):
+     the semantic-kitti-api submission layout, uint16 raw ids on the volume's grid.
 Frames without a prediction are skipped (listed on stderr); no match at all is an error.
 
 Scores: semantic-kitti-api evaluate_completion.py (see metrics.py), accumulated over all frames in
@@ -63,9 +63,11 @@ def find_prediction(pred_root: Path, f: GTFrame, volume: Volume, flat_ok: bool) 
     """The prediction file of a GT frame (see module doc for the search order), or None."""
     pdir = "predictions" if volume.name == "kitti" else f"predictions_{volume.name}"
     seq = pred_root / "sequences" / f.sequence
-    candidates = [seq / pdir / f"{f.frame}.label"]
+    # point clouds first (they also give the Chamfer distance), then voxel predictions
+    candidates = []
     for ext in ("npz", "ply"):
-        candidates += [seq / pdir / f"{f.frame}.{ext}", seq / f"{f.frame}.{ext}"]
+        candidates += [seq / "predictions" / f"{f.frame}.{ext}", seq / pdir / f"{f.frame}.{ext}", seq / f"{f.frame}.{ext}"]
+    candidates.append(seq / pdir / f"{f.frame}.label")
     if flat_ok:
         candidates += [pred_root / f"{f.frame}.npz", pred_root / f"{f.frame}.ply"]
     return next((c for c in candidates if c.is_file()), None)
