@@ -39,15 +39,17 @@ def _seconds(out: Path, name: str) -> float | None:
 
 
 def main(out: Path) -> None:
-    print("| row | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan | `diffssc complete` flags |")
-    print("|---|---|---|---|---|---|---|")
+    print("| row | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | Chamfer V_pano (m) | s / scan | `diffssc complete` flags |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, label, flags in ROWS:
         r = _load(out, name)
         if r is None:
             continue
         s = _seconds(out, name)
+        cd = r["pano"].get("chamfer")
+        cd_text = "-" if cd is None else f"{cd:.2f}"
         print(f"| {label} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
-              f"{r['kitti']['miou']:.1f} | {s:.1f} | `{flags}` |" if s is not None else "")
+              f"{r['kitti']['miou']:.1f} | {cd_text} | {s:.1f} | `{flags}` |" if s is not None else "")
     print()
     print("| sampler | S | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan |")
     print("|---|---|---|---|---|---|---|")
