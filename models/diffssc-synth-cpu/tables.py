@@ -84,6 +84,7 @@ def plot(out: Path, path: Path) -> None:
             ax.plot(steps, ys, marker=marker, label=sampler)
     for ax, title in zip(axes, ("V_pano IoU (%)", "V_pano mIoU (%)", "seconds per scan")):
         ax.set_xscale("log")
+        ax.minorticks_off()
         ax.set_xticks([5, 10, 20, 50], labels=["5", "10", "20", "50"])
         ax.set_xlabel("sampler steps S")
         ax.set_title(title)
