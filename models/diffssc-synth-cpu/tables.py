@@ -15,7 +15,7 @@ ROWS = [
     ("input", "input scan only (segmented)", "--stages input"),
     ("B_no_diffusion", "B: segmentation + refinement, no diffusion", "--stages no-diffusion"),
     ("C_no_refine", "C: diffusion, no refinement", "--stages no-refine"),
-    ("A_full", "A: full pipeline", ""),
+    ("A_full", "A: full pipeline", "(none: DDIM 20, the manifest default)"),
     ("C_short_cosine", "C' (100 steps): cosine, no refinement", "--stages no-refine (model: synth-cpu-short)"),
     ("D_linear", "D (100 steps): linear schedule", "--stages no-refine (model: synth-cpu-linear)"),
     ("E_sigmoid", "E (100 steps): sigmoid schedule", "--stages no-refine (model: synth-cpu-sigmoid)"),
