@@ -111,7 +111,7 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
     """Step 2 of the module docstring."""
     from diffssc.diffusion import reference_sample
     from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
-    from diffssc_runtime.samplers import seeded_noise
+    from diffssc_runtime.samplers import residual_sample, seeded_noise
     from diffssc_runtime.upsample import upsample_scan
 
     diff_model, cfg = trained["diffusion"]
@@ -140,8 +140,6 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
                 eps = raw(y_t, t)
                 seen.append((y_t.copy(), t, eps))
                 return eps
-
-            from diffssc_runtime.samplers import residual_sample
 
             y_ort = residual_sample(recording, anchor, z, sampler, pipe.w_diag, step_noise)
             step_max = 0.0
@@ -207,10 +205,7 @@ def format_report(report: Report) -> str:
 
 
 def verify_main(args: argparse.Namespace) -> int:
-    try:
-        report = verify_model(args.model_dir, args.checkpoints)
-    except VerifyError:
-        raise
+    report = verify_model(args.model_dir, args.checkpoints)
     if args.json:
         print(json.dumps(report.to_dict()))
     else:

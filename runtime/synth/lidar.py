@@ -11,10 +11,11 @@ few hundred thousand ray/primitive tests instead of rays x primitives.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
-from typing import Any, Mapping
+from dataclasses import dataclass
 
 import numpy as np
+
+from ..config_base import ConfigSection
 
 from .scene import RAW, Scene
 
@@ -39,7 +40,7 @@ REMISSION_LUT: np.ndarray = _remission_lut()
 
 
 @dataclass
-class LidarConfig:
+class LidarConfig(ConfigSection):
     """Simulated sensor (defaults: Velodyne HDL-64E as in KITTI).
 
     Attributes:
@@ -59,13 +60,6 @@ class LidarConfig:
     range_noise: float = 0.02
     remission_noise: float = 0.05
     height: float = 1.73
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "LidarConfig":
-        return cls(**{f.name: d[f.name] for f in fields(cls) if f.name in d})
 
     def elevations(self) -> np.ndarray:
         """[B] beam elevations in radians, descending."""

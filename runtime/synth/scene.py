@@ -12,10 +12,11 @@ Boxes may move (velocity in m/s; raw ids 252+ for moving classes); `Scene.at(t)`
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any, Mapping
+from dataclasses import dataclass, field, replace
 
 import numpy as np
+
+from ..config_base import ConfigSection
 
 # raw SemanticKITTI ids used by the generator
 RAW = {
@@ -161,7 +162,7 @@ class EgoPath:
 
 
 @dataclass
-class SceneConfig:
+class SceneConfig(ConfigSection):
     """Procedural street parameters (ranges are sampled per seed).
 
     Attributes:
@@ -182,18 +183,6 @@ class SceneConfig:
     parked_cars_per_100m: float = 5.0
     people_per_100m: float = 3.0
     moving_cars: int = 2
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "SceneConfig":
-        kw = {}
-        for f in fields(cls):
-            if f.name in d:
-                v = d[f.name]
-                kw[f.name] = tuple(v) if isinstance(v, list) else v
-        return cls(**kw)
 
 
 @dataclass
