@@ -29,7 +29,7 @@ def _step_inputs(pipe, scan: np.ndarray, seed: int = 0):  # noqa: ANN001, ANN202
     up = pipe.manifest["upsample"]
     anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
     feats, cond = pipe.encode_condition(pipe.condition_points(sem, seed))
-    t = pipe.schedule.config.num_train_timesteps // 2
+    t = pipe.schedule.num_train_timesteps // 2
     rng = np.random.default_rng(seed)
     y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)
     return y_t, t, feats, cond

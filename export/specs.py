@@ -149,7 +149,7 @@ def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
         cond = condition_inputs(y, den.voxel_size, config.condition.unet.levels, batch=batch)
         rng = np.random.default_rng(seed)
         feats = rng.normal(size=(cond.num_rows, den.cond_width)).astype(np.float32)
-        t = rng.integers(0, config.diffusion.schedule.num_train_timesteps, size=2).astype(np.int64)
+        t = rng.integers(0, config.diffusion.schedule.num_timesteps, size=2).astype(np.int64)
         return {"y_t": y, "t": t, "cond_feats": feats, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch)}
 
     return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy)

@@ -81,7 +81,7 @@ def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np
     up = pipe.manifest["upsample"]
     anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
     rng = np.random.default_rng(seed)
-    t = int(pipe.schedule.config.num_train_timesteps // 2)
+    t = int(pipe.schedule.num_train_timesteps // 2)
     y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)
     den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": feats,
            **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}

@@ -39,6 +39,16 @@ Schedules (``ScheduleConfig.name``):
 - ``cosine_nichol``: Nichol & Dhariwal's alpha-bar cosine (diffusers ``squaredcos_cap_v2``):
   ``abar(u) = cos^2((u + 0.008) / 1.008 * pi / 2)``, ``betas[t] = min(1 - abar((t+1)/T) /
   abar(t/T), 0.999)``. Increasing betas; it ignores ``beta_start`` / ``beta_end``.
+
+Truncation (``ScheduleConfig.truncation = K``, 0 = off): keep only the first K timesteps of the
+T-step table (betas, abar and sigmas of those steps are unchanged), so training draws
+``t ~ U{0..K-1}`` and sampling starts from ``y_K = anchor + sigma_{K-1} W z`` instead of the
+near-unit noise of step T (truncated diffusion, Zheng et al. 2022, "Truncated Diffusion
+Probabilistic Models"). It fits DiffSSC's local diffusion because the residual origin (the
+upsampled partial scan) is already a coarse sample: with the paper's front-loaded cosine,
+sigma reaches 0.55 at K = 50 and 0.97 at step 500, so the full schedule spends most training
+steps on noise far larger than the gaps it has to fill. Every sampler works unchanged on the
+truncated table (it is just a schedule with K steps).
 """
 
 from __future__ import annotations
@@ -100,12 +110,20 @@ class ScheduleConfig(ConfigSection):
         num_train_timesteps: ``T`` (1000).
         beta_start: ``beta_0`` (3.5e-5).
         beta_end: ``beta_T`` (0.007).
+        truncation: K > 0 keeps the first K of the T timesteps (see the module docstring);
+            0 (default) keeps all T, the paper's setting.
     """
 
     name: str = "cosine"
     num_train_timesteps: int = 1000
     beta_start: float = 3.5e-5
     beta_end: float = 0.007
+    truncation: int = 0
+
+    @property
+    def num_timesteps(self) -> int:
+        """Timesteps in the table: ``truncation`` if set, else ``num_train_timesteps``."""
+        return int(self.truncation) if self.truncation else int(self.num_train_timesteps)
 
     def __post_init__(self) -> None:
         if self.name not in _BUILDERS:
@@ -122,17 +140,27 @@ class ScheduleConfig(ConfigSection):
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and 0.0 < float(value) < 1.0):
                 raise InputError(f"{key} must be a float in (0, 1), got {value!r}")
+        if isinstance(self.truncation, bool) or not isinstance(self.truncation, (int, np.integer)) or not (
+            0 <= self.truncation <= self.num_train_timesteps
+        ):
+            raise InputError(
+                f"schedule truncation must be an integer in [0, num_train_timesteps = "
+                f"{self.num_train_timesteps}] (0 = no truncation), got {self.truncation!r}"
+            )
 
 
 def make_betas(config: ScheduleConfig) -> np.ndarray:
-    """``betas[t]`` for t = 0..T-1 (float64, shape [T]) of the named schedule."""
-    return _BUILDERS[config.name](config).astype(np.float64)
+    """``betas[t]`` for t = 0..K-1 (float64, shape [K], K = ``config.num_timesteps``) of the
+    named T-step schedule, truncated to its first K steps when ``truncation`` is set."""
+    return _BUILDERS[config.name](config).astype(np.float64)[: config.num_timesteps]
 
 
 class NoiseSchedule:
     """Beta / alpha / abar / sigma tables of one schedule, built once in ``__init__``.
 
-    Attributes (all float64 numpy arrays of shape [T], read-only):
+    ``num_train_timesteps`` is the table length K (= T unless the config truncates).
+
+    Attributes (all float64 numpy arrays of shape [K], read-only):
         betas: ``beta_{t+1}``; alphas: ``1 - beta``; alphas_cumprod: ``abar_{t+1}``;
         sigmas: ``sqrt(1 - abar_{t+1})``, the std of the local noise of Eq. (local diffusion)
         before the anisotropic scale W.
@@ -140,7 +168,7 @@ class NoiseSchedule:
 
     def __init__(self, config: ScheduleConfig | None = None) -> None:
         self.config: ScheduleConfig = config if config is not None else ScheduleConfig()
-        self.num_train_timesteps: int = int(self.config.num_train_timesteps)
+        self.num_train_timesteps: int = self.config.num_timesteps
         betas = make_betas(self.config)  # [T]
         alphas = 1.0 - betas  # [T]
         alphas_cumprod = np.cumprod(alphas)  # [T]
@@ -171,7 +199,7 @@ class NoiseSchedule:
     def __repr__(self) -> str:
         c = self.config
         return (
-            f"NoiseSchedule(name={c.name!r}, T={c.num_train_timesteps}, "
+            f"NoiseSchedule(name={c.name!r}, T={c.num_train_timesteps}, K={c.num_timesteps}, "
             f"beta_start={c.beta_start}, beta_end={c.beta_end}, "
             f"sigma_max={math.sqrt(1.0 - float(self.alphas_cumprod[-1])):.4f})"
         )

@@ -91,6 +91,28 @@ def test_oracle_recovers_y(schedule: str, steps: int, case: dict[str, Any]) -> N
     assert np.abs(adapter.from_whitened(x_0) - y).max() < 1e-9
 
 
+@pytest.mark.parametrize("steps", [1, 10, 50])
+@pytest.mark.parametrize("case", CASES, ids=_ids)
+def test_oracle_recovers_y_truncated(steps: int, case: dict[str, Any]) -> None:
+    """Truncated diffusion (K = 50 of T = 1000): every sampler starts at sigma_{K-1} and still
+    inverts Eq. (local diffusion) exactly; S > K is refused."""
+    sched = NoiseSchedule(ScheduleConfig("cosine", truncation=50))
+    y, anchor, w = _toy_scene()
+    adapter = ResidualAdapter(anchor, w)
+    sampler = make_sampler(sched, SamplerConfig(steps=steps, **case))
+    assert sampler.init_noise_sigma == pytest.approx(sched.sigma(49), rel=1e-12)
+    assert int(np.max(sampler.timesteps)) == 49
+
+    def raw_oracle(y_t: np.ndarray, t: int) -> np.ndarray:
+        return (y_t - y) / (sched.sigma(t) * w)
+
+    z = np.random.default_rng(1).standard_normal(y.shape)
+    x_0 = sample_loop(adapter.wrap(raw_oracle), initial_sample(sampler.init_noise_sigma, z), sampler, _noise_fn(2))
+    assert np.abs(adapter.from_whitened(x_0) - y).max() < 1e-9
+    with pytest.raises(InputError, match="steps"):
+        make_sampler(sched, SamplerConfig(steps=51, **case))
+
+
 @pytest.mark.parametrize("schedule", SCHEDULE_NAMES)
 def test_ddim_oracle_trajectory_stays_on_the_marginal(schedule: str) -> None:
     """DDIM(eta=0) with the oracle keeps x_t = x_0 + sigma_t eps_0 at every step."""

@@ -87,6 +87,28 @@ def test_bad_config() -> None:
         NoiseSchedule().sigma(1000)
 
 
+@pytest.mark.parametrize("name", SCHEDULE_NAMES)
+def test_truncation_keeps_the_first_k_steps(name: str) -> None:
+    """Truncated diffusion: the K-step table IS the first K rows of the T-step table."""
+    full = NoiseSchedule(ScheduleConfig(name))
+    cut = NoiseSchedule(ScheduleConfig(name, truncation=50))
+    assert cut.num_train_timesteps == 50 and cut.config.num_timesteps == 50
+    for a, b in ((cut.betas, full.betas), (cut.alphas_cumprod, full.alphas_cumprod), (cut.sigmas, full.sigmas)):
+        assert a.shape == (50,)
+        np.testing.assert_array_equal(a, b[:50])
+    assert cut.sigma(49) == full.sigma(49)
+    with pytest.raises(InputError, match="out of range"):
+        cut.sigma(50)
+    assert ScheduleConfig.from_dict(cut.config.to_dict()) == cut.config
+    assert ScheduleConfig.from_dict({"name": name}).truncation == 0  # old configs load untruncated
+
+
+def test_truncation_bad_values() -> None:
+    for bad in (-1, 1001, 2.5, True):
+        with pytest.raises(InputError, match="truncation"):
+            ScheduleConfig("cosine", truncation=bad)
+
+
 def test_runtime_imports_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None\n"
