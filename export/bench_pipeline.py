@@ -25,7 +25,7 @@ def _step_inputs(pipe, scan: np.ndarray, seed: int = 0):  # noqa: ANN001, ANN202
     from diffssc_runtime.upsample import upsample_scan
 
     scan, _ = pipe.prepare_scan(scan, seed)
-    sem = np.concatenate([scan[:, :3], pipe.segment(scan)], axis=1).astype(np.float32)
+    sem = pipe.semantic_scan(scan, pipe.segment(scan))
     up = pipe.manifest["upsample"]
     anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
     feats, cond = pipe.encode_condition(pipe.condition_points(sem, seed))

@@ -73,7 +73,7 @@ def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np
     scan, _ = pipe.prepare_scan(scan, seed)
     seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
     logits = pipe.sessions["segmenter"].run(seg)["logits"]
-    sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)
+    sem = pipe.semantic_scan(scan, logits)
     cond_x = pipe.condition_points(sem, seed)
     cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
     cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
@@ -117,7 +117,7 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
     diff_model, cfg = trained["diffusion"]
     scan, _ = pipe.prepare_scan(scan, seed)
     logits = pipe.segment(scan)
-    sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)
+    sem = pipe.semantic_scan(scan, logits)
     up = pipe.manifest["upsample"]
     anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed).astype(np.float64)
     cond_x = pipe.condition_points(sem, seed)

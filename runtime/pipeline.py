@@ -138,6 +138,15 @@ class Pipeline:
             return arr.astype(np.float32)
         return labels_to_logits(arr.astype(np.int64), self.num_classes, self.logit_map["smoothing"], self.logit_map["center"])
 
+    def semantic_scan(self, scan: np.ndarray, logits: np.ndarray) -> np.ndarray:
+        """The partial semantic scan ``[N, 3 + C]``: xyz + the one-hot of the segmenter's class
+        scaled into the logit domain (paper Sec. Method; the configured logit map, as in
+        training). Raw segmenter logits have another scale than the logit map the diffusion
+        net was trained on, so both the condition and the anchor use the mapped one-hot."""
+        labels = np.asarray(logits).argmax(axis=1).astype(np.int64)  # [N]
+        mapped = labels_to_logits(labels, self.num_classes, self.logit_map["smoothing"], self.logit_map["center"])
+        return np.concatenate([scan[:, :3], mapped], axis=1).astype(np.float32)  # [N, 3 + C]
+
     def condition_points(self, sem: np.ndarray, seed: int = 0) -> np.ndarray:
         """The partial semantic scan ``[N, 3 + C]`` subsampled to the trained condition size."""
         cond_max = int(self.manifest["configs"]["diffusion"]["condition"].get("max_points", sem.shape[0]))
@@ -272,7 +281,7 @@ class Pipeline:
             timings["total_s"] = time.perf_counter() - t0
             return Completion(scan[:, :3].copy(), input_labels, softmax(logits), scan[:, :3], input_labels, None,
                               timings, {"seed": seed, "stages": stages, "points_in": int(scan.shape[0])})
-        sem = np.concatenate([scan[:, :3], logits], axis=1).astype(np.float32)  # [N, 3 + C]
+        sem = self.semantic_scan(scan, logits)  # [N, 3 + C]
         up = self.manifest["upsample"]
         num_points = int(up["num_points"] if num_points is None else num_points)
         repeats = int(up["repeats"] if repeats is None else repeats)

@@ -189,3 +189,19 @@ def test_merge_input_keeps_observation(pipe):
     np.testing.assert_array_equal(res.points[:n_in], res.input_points)
     np.testing.assert_array_equal(res.labels[:n_in], res.input_labels)
     assert res.settings["merge_input"] is True
+
+
+def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe):
+    """Condition and anchor carry the logit map of the segmenter's class (as in training),
+    never the raw segmenter logits, whose scale the diffusion net never saw."""
+    from diffssc_runtime.upsample import labels_to_logits
+
+    scan, _ = pipe.prepare_scan(_scan(), 0)
+    logits = pipe.segment(scan)
+    sem = pipe.semantic_scan(scan, logits)
+    lm = pipe.logit_map
+    expect = labels_to_logits(logits.argmax(axis=1), pipe.num_classes, lm["smoothing"], lm["center"])
+    np.testing.assert_array_equal(sem[:, :3], scan[:, :3])
+    np.testing.assert_allclose(sem[:, 3:], expect, rtol=0, atol=1e-6)
+    assert np.unique(sem[:, 3:]).size == 2  # l_on / l_off only
+    assert (sem[:, 3:].argmax(axis=1) == logits.argmax(axis=1)).all()
