@@ -101,8 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--stages", choices=["full", "no-diffusion", "no-refine", "input"], default="full",
                    help="ablations: no-diffusion = segmentation + refinement (paper B), no-refine = "
                         "diffusion without refinement (C), input = the segmented input scan only")
-    c.add_argument("--merge-input", action="store_true",
-                   help="include the observed scan points (segmenter labels) in the output cloud")
+    c.add_argument("--generated-only", action="store_true",
+                   help="output the generated points only (default: the completed scene = observed "
+                        "scan points with segmenter labels + generated points)")
+    c.add_argument("--no-carve", action="store_true",
+                   help="keep generated points that lie in space the scan saw as free "
+                        "(default: visibility carving drops them)")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
     c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")

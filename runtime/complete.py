@@ -153,7 +153,8 @@ def complete_main(args: argparse.Namespace) -> int:
         result = pipe.complete(points, steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed,
                                labels=external, progress=_progress(path.name), stages=stages,
                                num_points=getattr(args, "points", None), repeats=getattr(args, "repeats", None),
-                               merge_input=getattr(args, "merge_input", False))
+                               merge_input=not getattr(args, "generated_only", False),
+                               carve=not getattr(args, "no_carve", False))
         write_outputs(result, paths)
         done += 1
         t = result.timings

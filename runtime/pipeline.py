@@ -33,6 +33,7 @@ from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample,
 from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
 from .upsample import labels_to_logits, subsample_indices, upsample_scan
+from .visibility import VisibilityConfig, free_space_mask
 
 #: Scans with more points than this are subsampled (with a warning) before completion.
 MAX_INPUT_POINTS = 1_000_000
@@ -241,7 +242,9 @@ class Pipeline:
         progress: Callable[[int, int], None] | None = None,
         num_points: int | None = None,
         repeats: int | None = None,
-        merge_input: bool = False,
+        merge_input: bool = True,
+        carve: bool = True,
+        visibility: VisibilityConfig | None = None,
     ) -> Completion:
         """Complete one scan.
 
@@ -258,8 +261,12 @@ class Pipeline:
                 scan only, the completion baseline).
             progress: ``progress(step, total)`` after every denoiser call.
             num_points / repeats: upsampling override (default: the manifest's, as trained).
-            merge_input: also return the observed (cropped) scan points with their segmenter
-                labels: completion = observation + generated points.
+            merge_input: the completed scene = the observed (cropped) scan points with their
+                segmenter labels, then the generated points (default); False returns the
+                generated points only.
+            carve: drop generated points lying in space the scan saw as free (visibility
+                carving, :mod:`diffssc_runtime.visibility`; default on).
+            visibility: range-image resolution and margin of the carving (defaults).
         """
         if stages not in STAGES:
             raise InputError(f"unknown stages {stages!r}; choose one of {', '.join(STAGES)}")
@@ -307,6 +314,13 @@ class Pipeline:
             t3 = time.perf_counter()
             out_pts, probs = self.refine(out_pts, probs)
             timings["refinement_s"] = time.perf_counter() - t3
+        settings["carve"] = bool(carve)
+        if carve:
+            t4 = time.perf_counter()
+            keep = ~free_space_mask(scan[:, :3], out_pts, visibility)  # [M]
+            out_pts, probs = out_pts[keep], probs[keep]
+            settings["carved_points"] = int(keep.size - keep.sum())
+            timings["carving_s"] = time.perf_counter() - t4
         settings["merge_input"] = bool(merge_input)
         if merge_input:
             out_pts = np.concatenate([scan[:, :3], out_pts]).astype(np.float32)  # [N + M, 3]

@@ -57,7 +57,7 @@ def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
     scan = _scan()
     n_out = pipe.manifest["upsample"]["num_points"] * pipe.manifest["upsample"]["repeats"] * pipe.manifest["refiner"]["k"]
     for steps in (1, 7):
-        res = pipe.complete(scan, steps=steps, sampler=sampler, seed=3)
+        res = pipe.complete(scan, steps=steps, sampler=sampler, seed=3, merge_input=False, carve=False)
         assert res.settings["steps"] == steps and res.settings["sampler"] == sampler
         assert res.points.shape == (n_out, 3) and np.isfinite(res.points).all()
         assert res.probs.shape == (n_out, 20) and np.allclose(res.probs.sum(1), 1, atol=1e-4)
@@ -170,25 +170,35 @@ def test_ablation_stages(pipe):
     scan = _scan()
     up = pipe.manifest["upsample"]
     n_anchor, k = up["num_points"] * up["repeats"], pipe.manifest["refiner"]["k"]
+    gen = {"merge_input": False, "carve": False}
     only = pipe.complete(scan, stages="input")
     assert only.points.shape[0] == only.input_points.shape[0] and only.diffusion_points is None
-    b = pipe.complete(scan, stages="no-diffusion")
+    b = pipe.complete(scan, stages="no-diffusion", **gen)
     assert b.points.shape == (n_anchor * k, 3) and b.diffusion_points is None
-    c = pipe.complete(scan, steps=2, stages="no-refine")
+    c = pipe.complete(scan, steps=2, stages="no-refine", **gen)
     assert c.points.shape == (n_anchor, 3) and np.array_equal(c.points, c.diffusion_points)
-    more = pipe.complete(scan, steps=2, stages="no-refine", num_points=300, repeats=3)
+    more = pipe.complete(scan, steps=2, stages="no-refine", num_points=300, repeats=3, **gen)
     assert more.points.shape == (900, 3)
     with pytest.raises(InputError, match="unknown stages"):
         pipe.complete(scan, stages="half")
 
 
-def test_merge_input_keeps_observation(pipe):
+def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
+    """Default output: the observed scan first (segmenter labels), then the generated points
+    that survive visibility carving; none of those lies in the scan's observed free space."""
+    from diffssc_runtime.visibility import free_space_mask
+
     scan = _scan()
-    res = pipe.complete(scan, steps=2, merge_input=True)
+    res = pipe.complete(scan, steps=2)
     n_in = res.input_points.shape[0]
     np.testing.assert_array_equal(res.points[:n_in], res.input_points)
     np.testing.assert_array_equal(res.labels[:n_in], res.input_labels)
-    assert res.settings["merge_input"] is True
+    assert res.settings["merge_input"] is True and res.settings["carve"] is True
+    assert not free_space_mask(res.input_points, res.points[n_in:]).any()
+    raw = pipe.complete(scan, steps=2, merge_input=False, carve=False)
+    assert res.points.shape[0] - n_in == raw.points.shape[0] - res.settings["carved_points"]
+    keep = ~free_space_mask(res.input_points, raw.points)
+    np.testing.assert_array_equal(res.points[n_in:], raw.points[keep])
 
 
 def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe):

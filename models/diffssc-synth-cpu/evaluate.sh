@@ -2,9 +2,10 @@
 # Reproduces the README "Results" tables on the synthetic validation sequence 08 (seed 100):
 # the paper's ablation rows and quality against sampler steps. Resumable (complete skips
 # finished scans). Usage: evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: main|short|steps|all]
-#   main: input-only, B, C, A with the shipped model (completed scene = observed scan + generated
-#   points, `--merge-input`), and B, C, A with the generated points only; short: C', D, E, F
-#   (100-step nets); steps: quality against sampler steps. Every row but *_generated merges.
+#   main: input-only, B, C, A with the shipped model (the default output: completed scene =
+#   observed scan + generated points after visibility carving), A without carving, and A / B
+#   with the generated points only; short: C', D, E, F (100-step nets); steps: quality against
+#   sampler steps.
 set -euo pipefail
 DATA=$(realpath "${1:?dataset root}")
 RUNS=$(realpath "${2:?training runs root (train.sh)}")
@@ -21,13 +22,10 @@ score() {  # name -> name.kitti.json, name.pano.json
     $DIFFSSC evaluate --pred "$OUT/$1" --gt "$OUT/gt" --volume $v --json > "$OUT/$1.$v.json"
   done
 }
-gen() {  # name model [complete args...]: the generated points only
+run() {  # name model [complete args...]
   local name=$1 model=$2; shift 2
   $DIFFSSC complete "$VAL" --every 5 --model "$model" --out "$OUT/$name" --threads 2 "$@" > "$OUT/$name.log"
   score "$name"
-}
-run() {  # name model [complete args...]: the completed scene (observed scan + generated points)
-  gen "$@" --merge-input
 }
 ablation_model() {  # config name -> exported model with that diffusion net
   local c=$1 ck="$OUT/ckpt/$1"
@@ -44,9 +42,9 @@ if [ "$WHAT" = main ] || [ "$WHAT" = all ]; then
   run B_no_diffusion "$MODEL" --stages no-diffusion
   run C_no_refine "$MODEL" --stages no-refine
   run A_full "$MODEL"
-  gen B_generated "$MODEL" --stages no-diffusion
-  gen C_generated "$MODEL" --stages no-refine
-  gen A_generated "$MODEL"
+  run A_no_carve "$MODEL" --no-carve
+  run A_generated "$MODEL" --generated-only
+  run B_generated "$MODEL" --stages no-diffusion --generated-only
 fi
 if [ "$WHAT" = short ] || [ "$WHAT" = all ]; then
   run C_short_cosine "$(ablation_model synth-cpu-short)" --stages no-refine
