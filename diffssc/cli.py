@@ -107,6 +107,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--no-carve", action="store_true",
                    help="keep generated points that lie in space the scan saw as free "
                         "(default: visibility carving drops them)")
+    c.add_argument("--semantics", choices=["diffusion", "nearest-observed"], default="diffusion",
+                   help="class of a generated point: its sampled semantic channels (default) or the "
+                        "segmenter class of the closest observed point")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
     c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")

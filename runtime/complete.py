@@ -154,7 +154,8 @@ def complete_main(args: argparse.Namespace) -> int:
                                labels=external, progress=_progress(path.name), stages=stages,
                                num_points=getattr(args, "points", None), repeats=getattr(args, "repeats", None),
                                merge_input=not getattr(args, "generated_only", False),
-                               carve=not getattr(args, "no_carve", False))
+                               carve=not getattr(args, "no_carve", False),
+                               semantics=getattr(args, "semantics", "diffusion"))
         write_outputs(result, paths)
         done += 1
         t = result.timings

@@ -28,6 +28,7 @@ import numpy as np
 
 from .denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
 from .errors import InputError
+from .geometry import NearestIndex
 from .pyramid import build_pyramid
 from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample, seeded_noise
 from .schedules import NoiseSchedule, ScheduleConfig
@@ -39,6 +40,8 @@ from .visibility import VisibilityConfig, free_space_mask
 MAX_INPUT_POINTS = 1_000_000
 SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 STAGES = ("full", "no-diffusion", "no-refine", "input")
+#: How generated points get their class (``Pipeline.complete(semantics=...)``).
+SEMANTICS = ("diffusion", "nearest-observed")
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -245,6 +248,7 @@ class Pipeline:
         merge_input: bool = True,
         carve: bool = True,
         visibility: VisibilityConfig | None = None,
+        semantics: str = "diffusion",
     ) -> Completion:
         """Complete one scan.
 
@@ -267,9 +271,14 @@ class Pipeline:
             carve: drop generated points lying in space the scan saw as free (visibility
                 carving, :mod:`diffssc_runtime.visibility`; default on).
             visibility: range-image resolution and margin of the carving (defaults).
+            semantics: class of a generated point: ``diffusion`` (the sampled semantic
+                channels) or ``nearest-observed`` (the segmenter class of the closest observed
+                point, label transfer after the points moved).
         """
         if stages not in STAGES:
             raise InputError(f"unknown stages {stages!r}; choose one of {', '.join(STAGES)}")
+        if semantics not in SEMANTICS:
+            raise InputError(f"unknown semantics {semantics!r}; choose one of {', '.join(SEMANTICS)}")
         diffusion, refine = stages in ("full", "no-refine"), stages in ("full", "no-diffusion")
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
@@ -321,6 +330,10 @@ class Pipeline:
             out_pts, probs = out_pts[keep], probs[keep]
             settings["carved_points"] = int(keep.size - keep.sum())
             timings["carving_s"] = time.perf_counter() - t4
+        settings["semantics"] = semantics
+        if semantics == "nearest-observed" and out_pts.shape[0]:
+            nearest, _ = NearestIndex(scan[:, :3]).query(out_pts)  # [M]
+            probs = softmax(logits)[nearest]  # [M, C]
         settings["merge_input"] = bool(merge_input)
         if merge_input:
             out_pts = np.concatenate([scan[:, :3], out_pts]).astype(np.float32)  # [N + M, 3]

@@ -215,3 +215,19 @@ def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe
     np.testing.assert_allclose(sem[:, 3:], expect, rtol=0, atol=1e-6)
     assert np.unique(sem[:, 3:]).size == 2  # l_on / l_off only
     assert (sem[:, 3:].argmax(axis=1) == logits.argmax(axis=1)).all()
+
+
+def test_nearest_observed_semantics(pipe):
+    """``semantics="nearest-observed"``: every generated point takes the segmenter class of the
+    closest observed point; geometry is unchanged."""
+    from scipy.spatial import cKDTree
+
+    scan = _scan()
+    a = pipe.complete(scan, steps=2, merge_input=False)
+    b = pipe.complete(scan, steps=2, merge_input=False, semantics="nearest-observed")
+    np.testing.assert_array_equal(a.points, b.points)
+    nearest = cKDTree(b.input_points).query(b.points)[1]
+    np.testing.assert_array_equal(b.labels, b.input_labels[nearest])
+    assert b.settings["semantics"] == "nearest-observed"
+    with pytest.raises(InputError, match="unknown semantics"):
+        pipe.complete(scan, semantics="knn")
