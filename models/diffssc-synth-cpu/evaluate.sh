@@ -12,6 +12,7 @@ RUNS=$(realpath "${2:?training runs root (train.sh)}")
 OUT=${3:?output folder}
 WHAT=${4:-all}
 DIFFSSC=${DIFFSSC:-diffssc}
+THREADS=${THREADS:-2}
 MODEL=$(dirname "$(realpath "$0")")
 mkdir -p "$OUT/gt/sequences" "$OUT/models" "$OUT/ckpt"
 ln -sfn "$DATA/sequences/08" "$OUT/gt/sequences/08"   # score the val sequence only
@@ -24,7 +25,7 @@ score() {  # name -> name.kitti.json, name.pano.json
 }
 run() {  # name model [complete args...]
   local name=$1 model=$2; shift 2
-  $DIFFSSC complete "$VAL" --every 5 --model "$model" --out "$OUT/$name" --threads 2 "$@" > "$OUT/$name.log"
+  $DIFFSSC complete "$VAL" --every 5 --model "$model" --out "$OUT/$name" --threads "$THREADS" "$@" > "$OUT/$name.log"
   score "$name"
 }
 ablation_model() {  # config name -> exported model with that diffusion net
@@ -42,6 +43,7 @@ if [ "$WHAT" = main ] || [ "$WHAT" = all ]; then
   run B_no_diffusion "$MODEL" --stages no-diffusion
   run C_no_refine "$MODEL" --stages no-refine
   run A_full "$MODEL"
+  run A_nearest "$MODEL" --semantics nearest-observed
   run A_no_carve "$MODEL" --no-carve
   run A_generated "$MODEL" --generated-only
   run B_generated "$MODEL" --stages no-diffusion --generated-only

@@ -16,6 +16,7 @@ ROWS = [
     ("B_no_diffusion", "B: segmentation + refinement, no diffusion", "--stages no-diffusion"),
     ("C_no_refine", "C: diffusion, no refinement", "--stages no-refine"),
     ("A_full", "A: full pipeline", "(none: DDIM 20, the manifest default)"),
+    ("A_nearest", "A, classes from the nearest observed point", "--semantics nearest-observed"),
     ("A_no_carve", "A without visibility carving", "--no-carve"),
     ("A_generated", "A, generated points only (no observed points)", "--generated-only"),
     ("B_generated", "B, generated points only", "--stages no-diffusion --generated-only"),
