@@ -4,7 +4,7 @@
 # finished scans). Usage: evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: main|short|steps|all]
 #   main: input-only, B, C, A with the shipped model (the default output: completed scene =
 #   observed scan + generated points after visibility carving), A without carving, and A / B
-#   with the generated points only; short: C', D, E, F (100-step nets); steps: quality against
+#   with the generated points only; short: C', D, E, F (60-step nets); steps: quality against
 #   sampler steps.
 set -euo pipefail
 DATA=$(realpath "${1:?dataset root}")

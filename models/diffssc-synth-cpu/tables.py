@@ -20,10 +20,10 @@ ROWS = [
     ("A_no_carve", "A without visibility carving", "--no-carve"),
     ("A_generated", "A, generated points only (no observed points)", "--generated-only"),
     ("B_generated", "B, generated points only", "--stages no-diffusion --generated-only"),
-    ("C_short_cosine", "C' (100 steps): cosine, no refinement", "--stages no-refine (model: synth-cpu-short)"),
-    ("D_linear", "D (100 steps): linear schedule", "--stages no-refine (model: synth-cpu-linear)"),
-    ("E_sigmoid", "E (100 steps): sigmoid schedule", "--stages no-refine (model: synth-cpu-sigmoid)"),
-    ("F_no_global_reg", "F (100 steps): no global regularisation", "--stages no-refine (model: synth-cpu-noreg)"),
+    ("C_short_cosine", "C' (60 steps): cosine, no refinement", "--stages no-refine (model: synth-cpu-short)"),
+    ("D_linear", "D (60 steps): linear schedule", "--stages no-refine (model: synth-cpu-linear)"),
+    ("E_sigmoid", "E (60 steps): sigmoid schedule", "--stages no-refine (model: synth-cpu-sigmoid)"),
+    ("F_no_global_reg", "F (60 steps): no global regularisation", "--stages no-refine (model: synth-cpu-noreg)"),
 ]
 
 

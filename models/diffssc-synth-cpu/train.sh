@@ -2,7 +2,7 @@
 # Reproduces the shipped synth-cpu model and the ablation nets (README "Results"): segmenter
 # 400 steps, the shipped diffusion net 1600 steps (truncated cosine, K = 50), refiner 250 steps;
 # the schedule / regularisation ablations (linear, sigmoid, noreg) and their cosine reference
-# (short) train 100 steps each, all truncated at the same sigma_max ~= 0.55.
+# (short) train 60 steps each, all truncated at the same sigma_max ~= 0.55.
 # Resumable: re-running continues every run from its last checkpoint (--resume).
 # Usage: models/diffssc-synth-cpu/train.sh DATA_ROOT RUNS_ROOT   (2 queues, 1 thread each)
 set -euo pipefail
