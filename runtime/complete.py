@@ -3,7 +3,9 @@
 For every scan (a velodyne ``.bin``, a ``.ply`` or an ``.npz`` with ``points``) it writes, under
 ``OUT/sequences/SS/`` (``SS`` read off a ``sequences/SS/velodyne/`` input path, else ``00``):
 
-* ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32, ``labels`` [M] learning classes,
+* ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32 (by default the completed scene: the
+  observed scan, then the generated points that survive visibility carving; ``--generated-only``
+  and ``--no-carve`` change that), ``labels`` [M] learning classes,
   ``probs`` [M, C] float16, ``input_points``, ``input_labels``, and the run settings;
 * ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
 * ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` - the completion voxelized
