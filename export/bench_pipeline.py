@@ -22,13 +22,9 @@ DEFAULT_MODEL = Path("models/diffssc-synth-cpu")
 
 
 def _step_inputs(pipe, scan: np.ndarray, seed: int = 0):  # noqa: ANN001, ANN202
-    from diffssc_runtime.upsample import upsample_scan
-
     scan, _ = pipe.prepare_scan(scan, seed)
-    sem = pipe.semantic_scan(scan, pipe.segment(scan))
-    up = pipe.manifest["upsample"]
-    anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
-    feats, cond = pipe.encode_condition(pipe.condition_points(sem, seed))
+    anchor, cond_x = pipe.diffusion_inputs(scan, pipe.segment(scan), seed)
+    feats, cond = pipe.encode_condition(cond_x)
     t = pipe.schedule.num_train_timesteps // 2
     rng = np.random.default_rng(seed)
     y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)

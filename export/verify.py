@@ -67,19 +67,15 @@ def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np
     from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
     from diffssc_runtime.pipeline import softmax
     from diffssc_runtime.pyramid import build_pyramid
-    from diffssc_runtime.upsample import upsample_scan
 
     g = pipe.graphs
     scan, _ = pipe.prepare_scan(scan, seed)
     seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
     logits = pipe.sessions["segmenter"].run(seg)["logits"]
-    sem = pipe.semantic_scan(scan, logits)
-    cond_x = pipe.condition_points(sem, seed)
+    anchor, cond_x = pipe.diffusion_inputs(scan, logits, seed)
     cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
     cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
     feats = pipe.sessions["condition"].run(cnd)["cond_feats"]
-    up = pipe.manifest["upsample"]
-    anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed)
     rng = np.random.default_rng(seed)
     t = int(pipe.schedule.num_train_timesteps // 2)
     y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)
@@ -112,15 +108,12 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
     from diffssc.diffusion import reference_sample
     from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
     from diffssc_runtime.samplers import residual_sample, seeded_noise
-    from diffssc_runtime.upsample import upsample_scan
 
     diff_model, cfg = trained["diffusion"]
     scan, _ = pipe.prepare_scan(scan, seed)
     logits = pipe.segment(scan)
-    sem = pipe.semantic_scan(scan, logits)
-    up = pipe.manifest["upsample"]
-    anchor = upsample_scan(sem, int(up["num_points"]), int(up["repeats"]), seed).astype(np.float64)
-    cond_x = pipe.condition_points(sem, seed)
+    anchor, cond_x = pipe.diffusion_inputs(scan, logits, seed)
+    anchor = anchor.astype(np.float64)
     ort_feats, cond = pipe.encode_condition(cond_x)
     with torch.no_grad():
         t_feats = diff_model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))

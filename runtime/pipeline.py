@@ -158,6 +158,19 @@ class Pipeline:
             return sem
         return sem[subsample_indices(sem.shape[0], cond_max, seed)]
 
+    def diffusion_inputs(
+        self, scan: np.ndarray, logits: np.ndarray, seed: int = 0,
+        num_points: int | None = None, repeats: int | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The anchor ``[N*, 3 + C]`` (the semantic scan upsampled, the residual origin of the
+        reverse process) and the condition points ``[N_c, 3 + C]`` of a prepared scan with its
+        segmenter logits; ``num_points`` / ``repeats`` default to the manifest's (as trained)."""
+        sem = self.semantic_scan(scan, logits)  # [N, 3 + C]
+        up = self.manifest["upsample"]
+        n = int(up["num_points"] if num_points is None else num_points)
+        r = int(up["repeats"] if repeats is None else repeats)
+        return upsample_scan(sem, n, r, seed), self.condition_points(sem, seed)
+
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
         g = self.graphs["condition"]
@@ -293,15 +306,15 @@ class Pipeline:
             logits = self.segment(scan)
         timings["segmentation_s"] = time.perf_counter() - t0
         input_labels = logits.argmax(axis=1).astype(np.int64)
+        input_probs = softmax(logits)  # [N, C]
         if stages == "input":
             timings["total_s"] = time.perf_counter() - t0
-            return Completion(scan[:, :3].copy(), input_labels, softmax(logits), scan[:, :3], input_labels, None,
+            return Completion(scan[:, :3].copy(), input_labels, input_probs, scan[:, :3], input_labels, None,
                               timings, {"seed": seed, "stages": stages, "points_in": int(scan.shape[0])})
-        sem = self.semantic_scan(scan, logits)  # [N, 3 + C]
         up = self.manifest["upsample"]
         num_points = int(up["num_points"] if num_points is None else num_points)
         repeats = int(up["repeats"] if repeats is None else repeats)
-        anchor = upsample_scan(sem, num_points, repeats, seed)  # [N*, 3 + C]
+        anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)  # [N*, 3 + C], [N_c, 3 + C]
         settings: dict[str, Any] = {"seed": seed, "stages": stages, "points_in": int(scan.shape[0]),
                                     "num_points": num_points, "repeats": repeats}
         y0_xyz, y0_logits, diffusion_points = anchor[:, :3], anchor[:, 3:], None
@@ -310,7 +323,7 @@ class Pipeline:
             w = float(self.manifest["guidance"]["weight"] if guidance is None else guidance)
             settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
             t1 = time.perf_counter()
-            cond_feats, cond = self.encode_condition(self.condition_points(sem, seed))
+            cond_feats, cond = self.encode_condition(cond_x)
             timings["condition_s"] = time.perf_counter() - t1
             t2 = time.perf_counter()
             y0 = self.diffuse(anchor, cond_feats, cond, smp, w, seed, timings, progress)
@@ -333,11 +346,11 @@ class Pipeline:
         settings["semantics"] = semantics
         if semantics == "nearest-observed" and out_pts.shape[0]:
             nearest, _ = NearestIndex(scan[:, :3]).query(out_pts)  # [M]
-            probs = softmax(logits)[nearest]  # [M, C]
+            probs = input_probs[nearest]  # [M, C]
         settings["merge_input"] = bool(merge_input)
         if merge_input:
             out_pts = np.concatenate([scan[:, :3], out_pts]).astype(np.float32)  # [N + M, 3]
-            probs = np.concatenate([softmax(logits), probs]).astype(np.float32)  # [N + M, C]
+            probs = np.concatenate([input_probs, probs]).astype(np.float32)  # [N + M, C]
         timings["total_s"] = time.perf_counter() - t0
         return Completion(
             points=out_pts, labels=probs.argmax(axis=1).astype(np.int64), probs=probs,
