@@ -21,6 +21,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "verify": ("diffssc_export.verify", "verify_main", "export"),
     "complete": ("diffssc_runtime.complete", "complete_main", None),
     "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
+    "calibrate": ("diffssc_runtime.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
     "info": ("diffssc_runtime.sessions", "info_main", None),
     "demo": ("diffssc_runtime.demo", "demo_main", None),
@@ -110,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--semantics", choices=["diffusion", "nearest-observed"], default="diffusion",
                    help="class of a generated point: its sampled semantic channels (default) or the "
                         "segmenter class of the closest observed point")
+    c.add_argument("--no-gate", action="store_true",
+                   help="keep generated points however far from the observation (default: the model's "
+                        "calibrated per-class support gate, support_gate.json, drops them)")
+    c.add_argument("--support-gate", default=None, metavar="JSON",
+                   help="use this support gate (from `diffssc calibrate --out`) instead of the model's")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
     c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
@@ -122,6 +128,19 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--volume", choices=["pano", "kitti"], default="kitti")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(target="evaluate")
+
+    cal = sub.add_parser("calibrate", help="fit the per-class support gate on training ground truth")
+    cal.add_argument("model_dir")
+    cal.add_argument("--data", required=True, help="dataset root with sequences/SS/velodyne and voxels_pano/")
+    cal.add_argument("--sequences", nargs="+", required=True, help="calibration (training) sequences, e.g. 00 01")
+    cal.add_argument("--volume", choices=["pano", "kitti"], default="pano")
+    cal.add_argument("--stages", choices=["full", "no-diffusion", "no-refine"], default="full")
+    cal.add_argument("--steps", type=int, default=None)
+    cal.add_argument("--sampler", choices=["ddpm", "ddim", "dpmsolver++"], default=None)
+    cal.add_argument("--seed", type=int, default=0)
+    cal.add_argument("--threads", type=int, default=None)
+    cal.add_argument("--out", default=None, help="gate JSON to write (default: MODEL_DIR/support_gate.json)")
+    cal.set_defaults(target="calibrate")
 
     b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
     b.add_argument("what", choices=["sparse", "step", "pipeline"])

@@ -4,8 +4,8 @@ For every scan (a velodyne ``.bin``, a ``.ply`` or an ``.npz`` with ``points``) 
 ``OUT/sequences/SS/`` (``SS`` read off a ``sequences/SS/velodyne/`` input path, else ``00``):
 
 * ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32 (by default the completed scene: the
-  observed scan, then the generated points that survive visibility carving; ``--generated-only``
-  and ``--no-carve`` change that), ``labels`` [M] learning classes,
+  observed scan, then the generated points that survive visibility carving and the model's
+  per-class support gate; ``--generated-only``, ``--no-carve`` and ``--no-gate`` change that), ``labels`` [M] learning classes,
   ``probs`` [M, C] float16, ``input_points``, ``input_labels``, and the run settings;
 * ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
 * ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` - the completion voxelized
@@ -32,6 +32,7 @@ from . import classes, formats
 from .errors import DiffsscError, InputError
 from .metrics import voxelize_prediction
 from .pipeline import Completion, Pipeline
+from .support_gate import read_gate
 
 SCAN_SUFFIXES = (".bin", ".ply", ".npz")
 
@@ -137,6 +138,8 @@ def complete_main(args: argparse.Namespace) -> int:
     scans = list_scans(src)[::every]
     _check_writable(out)
     pipe = Pipeline.from_dir(args.model, threads=args.threads)
+    if getattr(args, "support_gate", None):
+        pipe.support_gate = read_gate(args.support_gate, str(pipe.manifest.get("weights_sha256", "")))
     external = None
     if args.labels is not None:
         if len(scans) != 1:
@@ -157,7 +160,8 @@ def complete_main(args: argparse.Namespace) -> int:
                                num_points=getattr(args, "points", None), repeats=getattr(args, "repeats", None),
                                merge_input=not getattr(args, "generated_only", False),
                                carve=not getattr(args, "no_carve", False),
-                               semantics=getattr(args, "semantics", "diffusion"))
+                               semantics=getattr(args, "semantics", "diffusion"),
+                               gate=not getattr(args, "no_gate", False))
         write_outputs(result, paths)
         done += 1
         t = result.timings

@@ -459,6 +459,36 @@ def read_npz(path: PathLike, required: Iterable[str] = ()) -> dict[str, np.ndarr
 # --------------------------------------------------------------------------- voxelization
 
 
+def volume_flat_indices(points: np.ndarray, volume: Volume) -> tuple[np.ndarray, np.ndarray]:
+    """Flat (C-order) voxel index ``[M]`` of the points of ``points [N, >=3]`` inside ``volume``,
+    and the inside mask ``[N]``."""
+    ijk, inside = volume.voxel_indices(points)
+    ijk = ijk[inside]
+    _, ny, nz = volume.shape
+    return (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2], inside  # [M]
+
+
+def majority_vote(flat: np.ndarray, labels: np.ndarray, unlabeled: int | None = 0
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse majority vote: the distinct voxels ``[U]`` (sorted) of ``flat [M]`` and the winning
+    label ``[U]`` of each (highest count, ties -> smallest label; points labelled ``unlabeled``
+    only win a voxel without any other label; None: they vote normally)."""
+    flat = np.asarray(flat, np.int64)
+    labels = np.asarray(labels, np.int64)
+    if flat.size == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    prio = np.zeros_like(labels) if unlabeled is None else (labels == unlabeled).astype(np.int64)
+    key = (flat << 17) | (prio << 16) | labels  # [M] voxel, then priority, then label
+    ukey, counts = np.unique(key, return_counts=True)  # sorted by voxel, prio, label
+    vox, uprio, ulab = ukey >> 17, (ukey >> 16) & 1, ukey & 0xFFFF
+    # best per voxel: lowest priority flag, then highest count, then smallest label
+    order = np.lexsort((ulab, -counts, uprio, vox))
+    vox_sorted = vox[order]
+    first = np.ones(len(order), bool)
+    first[1:] = vox_sorted[1:] != vox_sorted[:-1]
+    return vox_sorted[first], ulab[order][first]
+
+
 def voxelize_labels(points: np.ndarray, labels: np.ndarray, volume: Volume,
                     unlabeled: int | None = 0) -> tuple[np.ndarray, np.ndarray]:
     """Majority-vote labels of points per voxel of `volume`.
@@ -476,24 +506,12 @@ def voxelize_labels(points: np.ndarray, labels: np.ndarray, volume: Volume,
          occupied [X, Y, Z] bool, True where at least one point fell).
     """
     labels = np.asarray(labels).astype(np.int64).reshape(-1)  # [N]
-    ijk, inside = volume.voxel_indices(points)
-    ijk, labels = ijk[inside], labels[inside]
-    nx, ny, nz = volume.shape
-    flat = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]  # [M]
+    flat, inside = volume_flat_indices(points, volume)  # [M], [N]
     grid = np.zeros(volume.num_voxels, np.uint16)
     occupied = np.zeros(volume.num_voxels, bool)
     occupied[flat] = True
-    if len(flat):
-        prio = np.zeros_like(labels) if unlabeled is None else (labels == unlabeled).astype(np.int64)
-        key = (flat << 17) | (prio << 16) | labels  # [M] voxel, then priority, then label
-        ukey, counts = np.unique(key, return_counts=True)  # sorted by voxel, prio, label
-        vox, uprio, ulab = ukey >> 17, (ukey >> 16) & 1, ukey & 0xFFFF
-        # best per voxel: lowest priority flag, then highest count, then smallest label
-        order = np.lexsort((ulab, -counts, uprio, vox))
-        vox_sorted = vox[order]
-        first = np.ones(len(order), bool)
-        first[1:] = vox_sorted[1:] != vox_sorted[:-1]
-        grid[vox_sorted[first]] = ulab[order][first]
+    vox, winner = majority_vote(flat, labels[inside], unlabeled)
+    grid[vox] = winner
     return grid.reshape(volume.shape), occupied.reshape(volume.shape)
 
 

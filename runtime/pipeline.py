@@ -11,6 +11,10 @@
    share one kernel-map build.
 4. Refinement: the refiner predicts ``k`` offsets per point; semantics propagate to the new
    points.
+5. Output: visibility carving drops generated points in space the scan saw as free
+   (:mod:`.visibility`); the per-class support gate drops generated points too far from the
+   observation for their class (:mod:`.support_gate`, calibrated by ``diffssc calibrate``);
+   the observed scan is merged in.
 
 The sampler loop is ``diffssc_runtime.samplers.residual_sample``, the same function the torch
 reference runs.
@@ -33,6 +37,7 @@ from .pyramid import build_pyramid
 from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample, seeded_noise
 from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
+from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
 from .upsample import labels_to_logits, subsample_indices, upsample_scan
 from .visibility import VisibilityConfig, free_space_mask
 
@@ -77,8 +82,11 @@ class Completion:
 class Pipeline:
     """Scan completion with an exported model folder (``diffssc export``)."""
 
-    def __init__(self, manifest: dict[str, Any], sessions: dict[str, GraphSession]) -> None:
+    def __init__(self, manifest: dict[str, Any], sessions: dict[str, GraphSession],
+                 support_gate: SupportGateConfig | None = None) -> None:
         self.manifest = manifest
+        #: the calibrated per-class support gate (``support_gate.json`` of the model folder)
+        self.support_gate = support_gate
         self.sessions = sessions
         self.num_classes = int(manifest["num_classes"])
         diff = manifest["diffusion"]
@@ -89,9 +97,12 @@ class Pipeline:
 
     @classmethod
     def from_dir(cls, model_dir: str | Path, threads: int | None = None, providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> "Pipeline":
-        """Load ``model_dir`` (checks files, format version, manifest and class counts)."""
+        """Load ``model_dir`` (checks files, format version, manifest and class counts) and its
+        support gate when the folder has one (``diffssc calibrate``)."""
         manifest, sessions = load_sessions(model_dir, SessionOptions(threads, providers))
-        return cls(manifest, sessions)
+        gate_path = Path(model_dir) / GATE_FILE
+        gate = read_gate(gate_path, str(manifest.get("weights_sha256", ""))) if gate_path.is_file() else None
+        return cls(manifest, sessions, gate)
 
     # -- stages --------------------------------------------------------------------------
 
@@ -262,6 +273,7 @@ class Pipeline:
         carve: bool = True,
         visibility: VisibilityConfig | None = None,
         semantics: str = "diffusion",
+        gate: bool = True,
     ) -> Completion:
         """Complete one scan.
 
@@ -287,6 +299,8 @@ class Pipeline:
             semantics: class of a generated point: ``diffusion`` (the sampled semantic
                 channels) or ``nearest-observed`` (the segmenter class of the closest observed
                 point, label transfer after the points moved).
+            gate: apply the model's per-class support gate (``self.support_gate``; nothing
+                happens when the model folder has none) after carving and semantics.
         """
         if stages not in STAGES:
             raise InputError(f"unknown stages {stages!r}; choose one of {', '.join(STAGES)}")
@@ -344,9 +358,18 @@ class Pipeline:
             settings["carved_points"] = int(keep.size - keep.sum())
             timings["carving_s"] = time.perf_counter() - t4
         settings["semantics"] = semantics
-        if semantics == "nearest-observed" and out_pts.shape[0]:
-            nearest, _ = NearestIndex(scan[:, :3]).query(out_pts)  # [M]
-            probs = input_probs[nearest]  # [M, C]
+        use_gate = bool(gate) and self.support_gate is not None
+        settings["gate"] = use_gate
+        if (semantics == "nearest-observed" or use_gate) and out_pts.shape[0]:
+            nearest, dist = NearestIndex(scan[:, :3]).query(out_pts)  # [M] closest observed point, metres
+            if semantics == "nearest-observed":
+                probs = input_probs[nearest]  # [M, C]
+        if use_gate and out_pts.shape[0]:
+            t5 = time.perf_counter()
+            keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
+            out_pts, probs = out_pts[keep], probs[keep]
+            settings["gated_points"] = int(keep.size - keep.sum())
+            timings["gate_s"] = time.perf_counter() - t5
         settings["merge_input"] = bool(merge_input)
         if merge_input:
             out_pts = np.concatenate([scan[:, :3], out_pts]).astype(np.float32)  # [N + M, 3]
