@@ -360,12 +360,12 @@ class Pipeline:
         settings["semantics"] = semantics
         use_gate = bool(gate) and self.support_gate is not None
         settings["gate"] = use_gate
+        t5 = time.perf_counter()
         if (semantics == "nearest-observed" or use_gate) and out_pts.shape[0]:
             nearest, dist = NearestIndex(scan[:, :3]).query(out_pts)  # [M] closest observed point, metres
             if semantics == "nearest-observed":
                 probs = input_probs[nearest]  # [M, C]
         if use_gate and out_pts.shape[0]:
-            t5 = time.perf_counter()
             keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
             out_pts, probs = out_pts[keep], probs[keep]
             settings["gated_points"] = int(keep.size - keep.sum())

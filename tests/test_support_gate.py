@@ -159,3 +159,12 @@ def test_calibrate_cli_writes_a_gate_the_model_loads(tiny_model: dict[str, Path]
         Pipeline.from_dir(model, threads=1)
     assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "07",
                  "--volume", "kitti"]) == 2
+
+
+def test_shipped_gate_belongs_to_the_shipped_export() -> None:
+    """The shipped model folder's gate was calibrated for its own export, on training sequences."""
+    model = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
+    manifest = json.loads((model / "manifest.json").read_text())
+    gate = read_gate(model / GATE_FILE, manifest["weights_sha256"])
+    assert gate.calibration["sequences"] == ["00", "01"]  # training sequences, never val 08
+    assert set(gate.radii) == set(CLASS_NAMES[1:])

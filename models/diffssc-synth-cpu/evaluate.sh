@@ -1,9 +1,13 @@
 #!/usr/bin/env bash
 # Reproduces the README "Results" tables on the synthetic validation sequence 08 (seed 100):
 # the paper's ablation rows and quality against sampler steps. Resumable (complete skips
-# finished scans). Usage: evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: main|short|steps|all]
-#   main: input-only, B, C, A with the shipped model (the default output: completed scene =
-#   observed scan + generated points after visibility carving), A without carving, and A / B
+# finished scans, calibrate skips existing gates). Usage:
+#   evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: main|short|steps|all]
+# Every row that generates points gets the same output steps: visibility carving, then a
+# per-class support gate that `diffssc calibrate` fits for THAT row's model and stages on the
+# training sequences 00 and 01 (never on 08); OUT/gates/ keeps the gates.
+#   main: input-only, B, C, A (the shipped default: observed scan + carved, gated generated
+#   points), A without the gate, A without carving, A with nearest-observed classes, and A / B
 #   with the generated points only; short: C', D, E, F (60-step nets); steps: quality against
 #   sampler steps.
 set -euo pipefail
@@ -14,7 +18,7 @@ WHAT=${4:-all}
 DIFFSSC=${DIFFSSC:-diffssc}
 THREADS=${THREADS:-2}
 MODEL=$(dirname "$(realpath "$0")")
-mkdir -p "$OUT/gt/sequences" "$OUT/models" "$OUT/ckpt"
+mkdir -p "$OUT/gt/sequences" "$OUT/models" "$OUT/ckpt" "$OUT/gates"
 ln -sfn "$DATA/sequences/08" "$OUT/gt/sequences/08"   # score the val sequence only
 VAL="$DATA/sequences/08"
 
@@ -28,6 +32,11 @@ run() {  # name model [complete args...]
   $DIFFSSC complete "$VAL" --every 5 --model "$model" --out "$OUT/$name" --threads "$THREADS" "$@" > "$OUT/$name.log"
   score "$name"
 }
+gate() {  # name model stages -> OUT/gates/name.json, fitted on the training sequences 00 01
+  local g="$OUT/gates/$1.json"
+  [ -f "$g" ] || $DIFFSSC calibrate "$2" --data "$DATA" --sequences 00 01 --stages "$3" --threads "$THREADS" --out "$g" > "$OUT/gates/$1.log"
+  echo "$g"
+}
 ablation_model() {  # config name -> exported model with that diffusion net
   local c=$1 ck="$OUT/ckpt/$1"
   mkdir -p "$ck"
@@ -39,25 +48,27 @@ ablation_model() {  # config name -> exported model with that diffusion net
 }
 
 if [ "$WHAT" = main ] || [ "$WHAT" = all ]; then
+  GA=$(gate A "$MODEL" full); GB=$(gate B "$MODEL" no-diffusion); GC=$(gate C "$MODEL" no-refine)
   run input "$MODEL" --stages input
-  run B_no_diffusion "$MODEL" --stages no-diffusion
-  run C_no_refine "$MODEL" --stages no-refine
-  run A_full "$MODEL"
-  run A_nearest "$MODEL" --semantics nearest-observed
-  run A_no_carve "$MODEL" --no-carve
-  run A_generated "$MODEL" --generated-only
-  run B_generated "$MODEL" --stages no-diffusion --generated-only
+  run B_no_diffusion "$MODEL" --stages no-diffusion --support-gate "$GB"
+  run C_no_refine "$MODEL" --stages no-refine --support-gate "$GC"
+  run A_full "$MODEL" --support-gate "$GA"
+  run A_no_gate "$MODEL" --no-gate
+  run A_no_carve "$MODEL" --no-carve --support-gate "$GA"
+  run A_nearest "$MODEL" --semantics nearest-observed --support-gate "$GA"
+  run A_generated "$MODEL" --generated-only --support-gate "$GA"
+  run B_generated "$MODEL" --stages no-diffusion --generated-only --support-gate "$GB"
 fi
 if [ "$WHAT" = short ] || [ "$WHAT" = all ]; then
-  run C_short_cosine "$(ablation_model synth-cpu-short)" --stages no-refine
-  run D_linear "$(ablation_model synth-cpu-linear)" --stages no-refine
-  run E_sigmoid "$(ablation_model synth-cpu-sigmoid)" --stages no-refine
-  run F_no_global_reg "$(ablation_model synth-cpu-noreg)" --stages no-refine
+  for c in short:C_short_cosine linear:D_linear sigmoid:E_sigmoid noreg:F_no_global_reg; do
+    m=$(ablation_model "synth-cpu-${c%%:*}")
+    run "${c#*:}" "$m" --stages no-refine --support-gate "$(gate "${c#*:}" "$m" no-refine)"
+  done
 fi
 if [ "$WHAT" = steps ] || [ "$WHAT" = all ]; then
   for s in ddim dpmsolver++; do
     for n in 5 10 20 50; do
-      run "steps_${s}_$n" "$MODEL" --sampler $s --steps $n
+      run "steps_${s}_$n" "$MODEL" --sampler $s --steps $n --support-gate "$(gate A "$MODEL" full)"
     done
   done
 fi

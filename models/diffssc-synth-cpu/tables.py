@@ -11,19 +11,23 @@ import re
 import sys
 from pathlib import Path
 
+G = "--support-gate gates/{}.json"  # each row's own gate: `diffssc calibrate` on train seqs 00 01
 ROWS = [
     ("input", "input scan only (segmented)", "--stages input"),
-    ("B_no_diffusion", "B: segmentation + refinement, no diffusion", "--stages no-diffusion"),
-    ("C_no_refine", "C: diffusion, no refinement", "--stages no-refine"),
-    ("A_full", "A: full pipeline", "(none: DDIM 20, the manifest default)"),
-    ("A_nearest", "A, classes from the nearest observed point", "--semantics nearest-observed"),
-    ("A_no_carve", "A without visibility carving", "--no-carve"),
-    ("A_generated", "A, generated points only (no observed points)", "--generated-only"),
-    ("B_generated", "B, generated points only", "--stages no-diffusion --generated-only"),
-    ("C_short_cosine", "C' (60 steps): cosine, no refinement", "--stages no-refine (model: synth-cpu-short)"),
-    ("D_linear", "D (60 steps): linear schedule", "--stages no-refine (model: synth-cpu-linear)"),
-    ("E_sigmoid", "E (60 steps): sigmoid schedule", "--stages no-refine (model: synth-cpu-sigmoid)"),
-    ("F_no_global_reg", "F (60 steps): no global regularisation", "--stages no-refine (model: synth-cpu-noreg)"),
+    ("B_no_diffusion", "B: segmentation + refinement, no diffusion", "--stages no-diffusion " + G.format("B")),
+    ("C_no_refine", "C: diffusion, no refinement", "--stages no-refine " + G.format("C")),
+    ("A_full", "**A: full pipeline**", G.format("A") + " (= the shipped support_gate.json; DDIM 20)"),
+    ("A_no_gate", "A without the support gate", "--no-gate"),
+    ("A_no_carve", "A without visibility carving", "--no-carve " + G.format("A")),
+    ("A_nearest", "A, classes from the nearest observed point", "--semantics nearest-observed " + G.format("A")),
+    ("A_generated", "A, generated points only (no observed points)", "--generated-only " + G.format("A")),
+    ("B_generated", "B, generated points only", "--stages no-diffusion --generated-only " + G.format("B")),
+    ("C_short_cosine", "C' (60 steps): cosine, no refinement",
+     "--stages no-refine " + G.format("C_short_cosine") + " (model: synth-cpu-short)"),
+    ("D_linear", "D (60 steps): linear schedule", "--stages no-refine " + G.format("D_linear") + " (model: synth-cpu-linear)"),
+    ("E_sigmoid", "E (60 steps): sigmoid schedule", "--stages no-refine " + G.format("E_sigmoid") + " (model: synth-cpu-sigmoid)"),
+    ("F_no_global_reg", "F (60 steps): no global regularisation",
+     "--stages no-refine " + G.format("F_no_global_reg") + " (model: synth-cpu-noreg)"),
 ]
 
 
