@@ -160,7 +160,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
 def calibrate_main(args: argparse.Namespace) -> int:
     """Entry point of ``diffssc calibrate``."""
     out = Path(args.out) if args.out else Path(args.model_dir) / GATE_FILE
-    pipe = Pipeline.from_dir(args.model_dir, threads=args.threads)
+    pipe = Pipeline.from_dir(args.model_dir, threads=args.threads, load_gate=False)  # it fits a new one
     gate = calibrate(pipe, args.data, list(args.sequences), args.volume, args.stages, args.steps, args.sampler,
                      args.seed)
     write_gate(out, gate)

@@ -137,9 +137,11 @@ def complete_main(args: argparse.Namespace) -> int:
         raise InputError(f"--every must be >= 1, got {every}")
     scans = list_scans(src)[::every]
     _check_writable(out)
-    pipe = Pipeline.from_dir(args.model, threads=args.threads)
-    if getattr(args, "support_gate", None):
-        pipe.support_gate = read_gate(args.support_gate, str(pipe.manifest.get("weights_sha256", "")))
+    own_gate = getattr(args, "support_gate", None)
+    no_gate = bool(getattr(args, "no_gate", False))
+    pipe = Pipeline.from_dir(args.model, threads=args.threads, load_gate=not (no_gate or own_gate))
+    if own_gate and not no_gate:
+        pipe.support_gate = read_gate(own_gate, str(pipe.manifest.get("weights_sha256", "")))
     external = None
     if args.labels is not None:
         if len(scans) != 1:
@@ -161,7 +163,7 @@ def complete_main(args: argparse.Namespace) -> int:
                                merge_input=not getattr(args, "generated_only", False),
                                carve=not getattr(args, "no_carve", False),
                                semantics=getattr(args, "semantics", "diffusion"),
-                               gate=not getattr(args, "no_gate", False))
+                               gate=not no_gate)
         write_outputs(result, paths)
         done += 1
         t = result.timings

@@ -96,12 +96,17 @@ class Pipeline:
         self.graphs = manifest["graphs"]
 
     @classmethod
-    def from_dir(cls, model_dir: str | Path, threads: int | None = None, providers: tuple[str, ...] = ("CPUExecutionProvider",)) -> "Pipeline":
-        """Load ``model_dir`` (checks files, format version, manifest and class counts) and its
-        support gate when the folder has one (``diffssc calibrate``)."""
+    def from_dir(cls, model_dir: str | Path, threads: int | None = None,
+                 providers: tuple[str, ...] = ("CPUExecutionProvider",), load_gate: bool = True) -> "Pipeline":
+        """Load ``model_dir`` (checks files, format version, manifest and class counts) and, with
+        ``load_gate``, its support gate when the folder has one (``diffssc calibrate``; a gate
+        of another export is refused). ``load_gate=False`` ignores the file (calibration, or
+        runs that bring their own gate or none)."""
         manifest, sessions = load_sessions(model_dir, SessionOptions(threads, providers))
         gate_path = Path(model_dir) / GATE_FILE
-        gate = read_gate(gate_path, str(manifest.get("weights_sha256", ""))) if gate_path.is_file() else None
+        gate = None
+        if load_gate and gate_path.is_file():
+            gate = read_gate(gate_path, str(manifest.get("weights_sha256", "")))
         return cls(manifest, sessions, gate)
 
     # -- stages --------------------------------------------------------------------------

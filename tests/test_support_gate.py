@@ -157,6 +157,13 @@ def test_calibrate_cli_writes_a_gate_the_model_loads(tiny_model: dict[str, Path]
     write_gate(model / GATE_FILE, SupportGateConfig(gate.radii, "0" * 64))
     with pytest.raises(InputError, match=f"{GATE_FILE}.*another export"):
         Pipeline.from_dir(model, threads=1)
+    # ... but `complete --no-gate` runs, and `calibrate` replaces the stale gate
+    scan = tiny_model["data"] / "sequences" / "00" / "velodyne" / "000000.bin"
+    assert main(["complete", str(scan), "--model", str(model), "--steps", "1", "--no-gate",
+                 "--out", str(tmp_path / "out")]) == 0
+    assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "00",
+                 "--volume", "kitti", "--steps", "2", "--threads", "1"]) == 0
+    assert Pipeline.from_dir(model, threads=1).support_gate.radii == gate.radii
     assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "07",
                  "--volume", "kitti"]) == 2
 
