@@ -111,10 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--semantics", choices=["diffusion", "nearest-observed"], default="diffusion",
                    help="class of a generated point: its sampled semantic channels (default) or the "
                         "segmenter class of the closest observed point")
-    c.add_argument("--no-gate", action="store_true",
+    gate_group = c.add_mutually_exclusive_group()
+    gate_group.add_argument("--no-gate", action="store_true",
                    help="keep generated points however far from the observation (default: the model's "
                         "calibrated per-class support gate, support_gate.json, drops them)")
-    c.add_argument("--support-gate", default=None, metavar="JSON",
+    gate_group.add_argument("--support-gate", default=None, metavar="JSON",
                    help="use this support gate (from `diffssc calibrate --out`) instead of the model's")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")

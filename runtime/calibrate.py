@@ -24,13 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import classes, formats, metrics
-from .classes import IGNORE_INDEX, NUM_CLASSES
+from . import formats, metrics
+from .classes import NUM_CLASSES
 from .errors import InputError
-from .evaluate import find_gt_frames
+from .evaluate import find_gt_frames, load_gt
 from .formats import Volume
 from .pipeline import Pipeline
-from .support_gate import GATE_FILE, SupportGateConfig, support_distances, write_gate
+from .io_utils import check_writable_dir
+from .support_gate import GATE_FILE, SupportGateConfig, write_gate
 
 #: Candidate support radii (metres); ``inf`` = unlimited.
 RADIUS_GRID = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, float("inf"))
@@ -63,10 +64,10 @@ def gate_frame(observed: np.ndarray, observed_labels: np.ndarray, generated: np.
                generated_labels: np.ndarray, target: np.ndarray, invalid: np.ndarray, volume: Volume) -> GateFrame:
     """A :class:`GateFrame` from points ``[N, 3]`` / ``[M, 3]`` with classes and the frame's
     SSC target grid ``[X, Y, Z]`` (0 empty, 1..19, 255 ignore) and invalid mask."""
-    dist = support_distances(observed, generated) if len(observed) else np.full(len(generated), np.inf)
+    dist = metrics.nearest_distances(generated, observed)  # [M]; inf when nothing was observed
     obs_flat, obs_in = formats.volume_flat_indices(observed, volume)
     gen_flat, gen_in = formats.volume_flat_indices(generated, volume)
-    scored = (target != IGNORE_INDEX) & ~np.asarray(invalid, bool)  # [X, Y, Z]
+    scored = metrics.eval_mask(target, invalid)  # [X, Y, Z]
     tflat = np.where(scored, np.asarray(target, np.int64), -1).reshape(-1)  # [V]
     touched = np.unique(np.concatenate([obs_flat, gen_flat]))  # [U]
     counts = np.bincount(tflat[tflat >= 0], minlength=NUM_CLASSES)
@@ -125,7 +126,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
     volume = formats.get_volume(volume_name)
     root = Path(data_root)
     wanted = set(sequences)
-    gt = [f for f in find_gt_frames(root, volume) if f.sequence in wanted]
+    gt = [f for f in find_gt_frames(root, volume, "--data") if f.sequence in wanted]
     missing = sorted(wanted - {f.sequence for f in gt})
     if missing:
         raise InputError(f"--data {root}: sequences {missing} have no {formats.VOXEL_DIRS[volume.name]}/ ground "
@@ -137,11 +138,11 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
         if not scan_path.is_file():
             raise InputError(f"{scan_path}: scan of ground-truth frame {f.sequence}/{f.frame} missing")
         res = pipe.complete(formats.read_scan(scan_path), steps=steps, sampler=sampler, seed=seed, stages=stages,
-                            merge_input=False, gate=False)
-        target = classes.ssc_map(formats.read_voxel_label(f.label_path, volume))
-        invalid = formats.read_voxel_bits(f.label_path.with_suffix(".invalid"), volume)
-        frames.append(gate_frame(res.input_points, res.input_labels, res.points, res.labels, target, invalid, volume))
-        log(f"calibrate: {f.sequence}/{f.frame}: {len(res.points)} generated points")
+                            gate=False)
+        n = len(res.input_points)  # the completed scene: observed points first, labelled as evaluate reads them
+        target, invalid = load_gt(f, volume)
+        frames.append(gate_frame(res.points[:n], res.labels[:n], res.points[n:], res.labels[n:], target, invalid, volume))
+        log(f"calibrate: {f.sequence}/{f.frame}: {len(res.points) - n} generated points")
     t1 = time.perf_counter()
     radius = fit_radii(frames)
     before, after = gated_scores(frames, np.full(NUM_CLASSES, np.inf)), gated_scores(frames, radius)
@@ -160,6 +161,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
 def calibrate_main(args: argparse.Namespace) -> int:
     """Entry point of ``diffssc calibrate``."""
     out = Path(args.out) if args.out else Path(args.model_dir) / GATE_FILE
+    check_writable_dir(out.parent, "--out" if args.out else "MODEL_DIR")  # before the long run
     pipe = Pipeline.from_dir(args.model_dir, threads=args.threads, load_gate=False)  # it fits a new one
     gate = calibrate(pipe, args.data, list(args.sequences), args.volume, args.stages, args.steps, args.sampler,
                      args.seed)

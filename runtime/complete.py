@@ -31,6 +31,7 @@ import numpy as np
 from . import classes, formats
 from .errors import DiffsscError, InputError
 from .metrics import voxelize_prediction
+from .io_utils import check_writable_dir
 from .pipeline import Completion, Pipeline
 from .support_gate import read_gate
 
@@ -120,23 +121,13 @@ def _progress(name: str):  # noqa: ANN202
     return show
 
 
-def _check_writable(out: Path) -> None:
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".diffssc_write_test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise InputError(f"output folder {out} is not writable ({exc.strerror}); choose another --out") from exc
-
-
 def complete_main(args: argparse.Namespace) -> int:
     src, out = Path(args.scan), Path(args.out)
     every = int(getattr(args, "every", 1) or 1)
     if every < 1:
         raise InputError(f"--every must be >= 1, got {every}")
     scans = list_scans(src)[::every]
-    _check_writable(out)
+    check_writable_dir(out, "--out")
     own_gate = getattr(args, "support_gate", None)
     no_gate = bool(getattr(args, "no_gate", False))
     pipe = Pipeline.from_dir(args.model, threads=args.threads, load_gate=not (no_gate or own_gate))

@@ -44,19 +44,26 @@ class GTFrame:
     label_path: Path
 
 
-def find_gt_frames(gt_root: Path, volume: Volume) -> list[GTFrame]:
-    """All `sequences/SS/<voxel dir>/FFFFFF.label` under the dataset root, sorted."""
+def find_gt_frames(gt_root: Path, volume: Volume, flag: str = "--gt") -> list[GTFrame]:
+    """All `sequences/SS/<voxel dir>/FFFFFF.label` under the dataset root, sorted (``flag``:
+    the option that named the root, for the error message)."""
     seq_root = gt_root / "sequences"
     if not seq_root.is_dir():
-        raise InputError(f"--gt {gt_root}: no sequences/ folder (expected a dataset root with "
+        raise InputError(f"{flag} {gt_root}: no sequences/ folder (expected a dataset root with "
                          f"sequences/SS/{formats.VOXEL_DIRS[volume.name]}/FFFFFF.label)")
     vdir = formats.VOXEL_DIRS[volume.name]
     frames = [GTFrame(p.parent.parent.name, p.stem, p)
               for p in sorted(seq_root.glob(f"*/{vdir}/*.label"))]
     if not frames:
-        raise InputError(f"--gt {gt_root}: no sequences/SS/{vdir}/*.label files (run "
+        raise InputError(f"{flag} {gt_root}: no sequences/SS/{vdir}/*.label files (run "
                          f"`diffssc data gt --root {gt_root} --sequence SS --volume {volume.name}`)")
     return frames
+
+
+def load_gt(f: GTFrame, volume: Volume) -> tuple[np.ndarray, np.ndarray]:
+    """(SSC target ``[X, Y, Z]`` 0 empty / 1..19 / 255 ignore, invalid mask ``[X, Y, Z]``) of a frame."""
+    target = classes.ssc_map(formats.read_voxel_label(f.label_path, volume))
+    return target, formats.read_voxel_bits(f.label_path.with_suffix(".invalid"), volume)
 
 
 def find_prediction(pred_root: Path, f: GTFrame, volume: Volume, flat_ok: bool) -> Path | None:
@@ -112,8 +119,7 @@ def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kit
         if ppath is None:
             missing.append(f"{f.sequence}/{f.frame}")
             continue
-        target = classes.ssc_map(formats.read_voxel_label(f.label_path, volume))
-        invalid = formats.read_voxel_bits(f.label_path.with_suffix(".invalid"), volume)
+        target, invalid = load_gt(f, volume)
         if ppath.suffix == ".label":
             pred = metrics.raw_to_ssc_prediction(formats.read_voxel_label(ppath, volume))
         else:

@@ -39,6 +39,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def check_writable_dir(folder: str | os.PathLike, flag: str) -> None:
+    """Create ``folder`` if needed and prove it writable, before any long job writes there;
+    raises ``InputError`` naming ``flag`` (the option that chose the folder) otherwise."""
+    from .errors import InputError
+
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".diffssc_write_test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise InputError(f"{flag} {folder} is not writable ({exc.strerror}); choose another {flag}") from exc
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `path` atomically."""
     with atomic_path(path) as tmp:

@@ -35,6 +35,14 @@ from .formats import Volume, voxelize_labels
 _EPS = float(np.finfo(np.float32).eps)
 
 
+def eval_mask(target: np.ndarray, invalid: np.ndarray | None = None) -> np.ndarray:
+    """Scored voxels (semantic-kitti-api ``get_eval_mask``): target not 255 and not invalid."""
+    mask = np.asarray(target) != IGNORE_INDEX
+    if invalid is not None:
+        mask &= ~np.asarray(invalid, dtype=bool).reshape(mask.shape)
+    return mask
+
+
 def confusion_matrix(pred: np.ndarray, target: np.ndarray, invalid: np.ndarray | None = None,
                      num_classes: int = NUM_CLASSES) -> np.ndarray:
     """Confusion matrix conf[pred, target] over scored voxels.
@@ -50,9 +58,7 @@ def confusion_matrix(pred: np.ndarray, target: np.ndarray, invalid: np.ndarray |
     target = np.asarray(target).reshape(-1).astype(np.int64)  # [V]
     if pred.shape != target.shape:
         raise InputError(f"prediction has {pred.size} voxels, ground truth {target.size}")
-    mask = target != IGNORE_INDEX
-    if invalid is not None:
-        mask &= ~np.asarray(invalid, dtype=bool).reshape(-1)
+    mask = eval_mask(target, invalid).reshape(-1)
     pred = np.where(pred == IGNORE_INDEX, 0, pred)[mask]
     target = target[mask]
     if pred.size and (pred.max() >= num_classes or pred.min() < 0):

@@ -370,9 +370,11 @@ class Pipeline:
             nearest, dist = NearestIndex(scan[:, :3]).query(out_pts)  # [M] closest observed point, metres
             if semantics == "nearest-observed":
                 probs = input_probs[nearest]  # [M, C]
-        if use_gate and out_pts.shape[0]:
-            keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
-            out_pts, probs = out_pts[keep], probs[keep]
+        if use_gate:
+            keep = np.ones(0, bool)
+            if out_pts.shape[0]:
+                keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
+                out_pts, probs = out_pts[keep], probs[keep]
             settings["gated_points"] = int(keep.size - keep.sum())
             timings["gate_s"] = time.perf_counter() - t5
         settings["merge_input"] = bool(merge_input)

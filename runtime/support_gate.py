@@ -9,7 +9,8 @@ are road in the ground truth, 11 % of the generated car voxels are car). mIoU we
 equally, so one blurred car costs as much as a whole road gained.
 
 The gate keeps a generated point of class ``c`` only where its distance to the nearest observed
-point is at most ``r_c`` metres (``None``: no limit; ``0``: the class is never added). The radii
+point is at most ``r_c`` metres (``None``: no limit; ``0``: the class is never added; distances are
+``metrics.nearest_distances``, exact). The radii
 are not chosen by hand: ``diffssc calibrate`` picks, per class, the radius that maximises that
 class's SSC IoU on ground-truth frames of the *training* sequences (:mod:`.calibrate`) and writes
 them, with their provenance, to ``support_gate.json`` in the model folder. The pipeline applies
@@ -29,10 +30,9 @@ import numpy as np
 from .classes import CLASS_NAMES
 from .config_base import ConfigSection
 from .errors import InputError
-from .geometry import NearestIndex
 from .io_utils import atomic_write_bytes
 
-__all__ = ["SupportGateConfig", "GATE_FILE", "support_distances", "support_mask", "read_gate", "write_gate"]
+__all__ = ["SupportGateConfig", "GATE_FILE", "support_mask", "read_gate", "write_gate"]
 
 #: File name of the calibrated gate inside a model folder.
 GATE_FILE = "support_gate.json"
@@ -55,6 +55,10 @@ class SupportGateConfig(ConfigSection):
     calibration: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.weights_sha256, str):
+            raise InputError(f"SupportGateConfig.weights_sha256 must be a string, got {self.weights_sha256!r}")
+        if not isinstance(self.calibration, dict):
+            raise InputError(f"SupportGateConfig.calibration must be an object, got {type(self.calibration).__name__}")
         if not isinstance(self.radii, dict):
             raise InputError(f"SupportGateConfig.radii must be an object {{class name: metres}}, got {self.radii!r}")
         unknown = sorted(set(self.radii) - set(CLASS_NAMES[1:]))
@@ -81,14 +85,6 @@ class SupportGateConfig(ConfigSection):
         radii = {CLASS_NAMES[c]: (None if not np.isfinite(table[c]) else float(table[c]))
                  for c in range(1, len(CLASS_NAMES))}
         return cls(radii, weights_sha256, dict(calibration or {}))
-
-
-def support_distances(observed: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``[M]`` distance (metres) of each of ``points [M, >=3]`` to the nearest ``observed [N, >=3]``."""
-    if len(points) == 0:
-        return np.zeros(0)
-    _, dist = NearestIndex(np.asarray(observed)[:, :3]).query(np.asarray(points)[:, :3])
-    return dist
 
 
 def support_mask(distances: np.ndarray, labels: np.ndarray, gate: SupportGateConfig) -> np.ndarray:

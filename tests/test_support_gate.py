@@ -60,6 +60,12 @@ def test_table_round_trip_and_file(tmp_path: Path) -> None:
     path.write_text(json.dumps({"radii": {"car": -1}}))
     with pytest.raises(InputError, match=f"{path}.*>= 0"):
         read_gate(path)
+    path.write_text(json.dumps({"radii": {}, "weights_sha256": 5}))
+    with pytest.raises(InputError, match=f"{path}.*weights_sha256 must be a string"):
+        read_gate(path, "abc")
+    path.write_text(json.dumps({"radii": {}, "calibration": [1]}))
+    with pytest.raises(InputError, match="calibration must be an object"):
+        read_gate(path)
     with pytest.raises(InputError, match="not found"):
         read_gate(tmp_path / "none.json")
 
@@ -67,11 +73,12 @@ def test_table_round_trip_and_file(tmp_path: Path) -> None:
 def _random_frame(rng: np.random.Generator):
     """Random observed / generated points and a target grid with ignore and invalid voxels."""
     lo, hi = -0.5, np.array(SMALL.shape) * SMALL.voxel_size + 0.5  # some points fall outside
-    obs = rng.uniform(lo, hi, (rng.integers(1, 60), 3)).astype(np.float32)
+    obs = rng.uniform(lo, hi, (rng.integers(0, 60), 3)).astype(np.float32)  # may be empty
     gen = rng.uniform(lo, hi, (rng.integers(0, 120), 3)).astype(np.float32)
-    obs_l = rng.integers(0, 5, len(obs))
-    gen_l = rng.integers(0, 5, len(gen))
-    target = rng.integers(0, 5, SMALL.shape).astype(np.uint8)
+    k = int(rng.choice([3, NUM_CLASSES]))  # few classes (many ties and mixed voxels) or all 20
+    obs_l = rng.integers(0, k, len(obs))
+    gen_l = rng.integers(0, k, len(gen))
+    target = rng.integers(0, k, SMALL.shape).astype(np.uint8)
     target[rng.random(SMALL.shape) < 0.5] = 0
     target[rng.random(SMALL.shape) < 0.1] = 255
     invalid = rng.random(SMALL.shape) < 0.1
@@ -87,7 +94,7 @@ def test_sparse_confusion_equals_dense_evaluation(seed: int, radius: list[float]
     obs, obs_l, gen, gen_l, target, invalid = _random_frame(np.random.default_rng(seed))
     r = np.array(radius)
     frame = gate_frame(obs, obs_l, gen, gen_l, target, invalid, SMALL)
-    dist = cKDTree(obs).query(gen)[0] if len(gen) else np.zeros(0)
+    dist = cKDTree(obs).query(gen)[0] if len(gen) and len(obs) else np.full(len(gen), np.inf)
     keep = dist <= r[gen_l]
     pred = metrics.voxelize_prediction(np.concatenate([obs, gen[keep]]), np.concatenate([obs_l, gen_l[keep]]), SMALL)
     np.testing.assert_array_equal(frame_confusion(frame, r), metrics.confusion_matrix(pred, target, invalid))
@@ -166,6 +173,11 @@ def test_calibrate_cli_writes_a_gate_the_model_loads(tiny_model: dict[str, Path]
     assert Pipeline.from_dir(model, threads=1).support_gate.radii == gate.radii
     assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "07",
                  "--volume", "kitti"]) == 2
+    (tmp_path / "a_file").write_text("")  # an --out below a file: refused before any completion runs
+    assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "00",
+                 "--volume", "kitti", "--out", str(tmp_path / "a_file" / "gate.json")]) == 2
+    with pytest.raises(SystemExit):  # --no-gate and --support-gate exclude each other
+        main(["complete", str(scan), "--model", str(model), "--no-gate", "--support-gate", "g.json", "--out", "o"])
 
 
 def test_shipped_gate_belongs_to_the_shipped_export() -> None:

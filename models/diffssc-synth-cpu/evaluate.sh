@@ -1,16 +1,21 @@
 #!/usr/bin/env bash
 # Reproduces the README "Results" tables on the synthetic validation sequence 08 (seed 100):
 # the paper's ablation rows and quality against sampler steps. Resumable (complete skips
-# finished scans, calibrate skips existing gates). Usage:
+# finished scans, calibrate skips existing gates: use a fresh OUT after the model or a gate
+# changed, or stale rows are reused). Usage:
 #   evaluate.sh DATA_ROOT RUNS_ROOT OUT [what: main|short|steps|all]
 # Every row that generates points gets the same output steps: visibility carving, then a
 # per-class support gate that `diffssc calibrate` fits for THAT row's model and stages on the
-# training sequences 00 and 01 (never on 08); OUT/gates/ keeps the gates.
+# training sequences 00 and 01 (never on 08), with the default output settings (DDIM 20,
+# carving, diffusion semantics, completed scene); the A variants that change one of those
+# settings (no carving, nearest-observed, generated only, other samplers / steps) use the A
+# gate. OUT/gates/ keeps the gates.
 #   main: input-only, B, C, A (the shipped default: observed scan + carved, gated generated
 #   points), A without the gate, A without carving, A with nearest-observed classes, and A / B
 #   with the generated points only; short: C', D, E, F (60-step nets); steps: quality against
 #   sampler steps.
 set -euo pipefail
+shopt -s inherit_errexit
 DATA=$(realpath "${1:?dataset root}")
 RUNS=$(realpath "${2:?training runs root (train.sh)}")
 OUT=${3:?output folder}
@@ -34,7 +39,7 @@ run() {  # name model [complete args...]
 }
 gate() {  # name model stages -> OUT/gates/name.json, fitted on the training sequences 00 01
   local g="$OUT/gates/$1.json"
-  [ -f "$g" ] || $DIFFSSC calibrate "$2" --data "$DATA" --sequences 00 01 --stages "$3" --threads "$THREADS" --out "$g" > "$OUT/gates/$1.log"
+  [ -f "$g" ] || $DIFFSSC calibrate "$2" --data "$DATA" --sequences 00 01 --stages "$3" --threads "$THREADS" --out "$g" > "$OUT/gates/$1.log" || return 1
   echo "$g"
 }
 ablation_model() {  # config name -> exported model with that diffusion net
@@ -43,7 +48,7 @@ ablation_model() {  # config name -> exported model with that diffusion net
   ln -sfn "$RUNS/synth-cpu/segmenter" "$ck/segmenter"
   ln -sfn "$RUNS/$c/diffusion" "$ck/diffusion"
   ln -sfn "$RUNS/synth-cpu/refiner" "$ck/refiner"
-  [ -f "$OUT/models/$c/manifest.json" ] || $DIFFSSC export --checkpoints "$ck" --out "$OUT/models/$c" > /dev/null
+  [ -f "$OUT/models/$c/manifest.json" ] || $DIFFSSC export --checkpoints "$ck" --out "$OUT/models/$c" > /dev/null || return 1
   echo "$OUT/models/$c"
 }
 
@@ -62,13 +67,15 @@ fi
 if [ "$WHAT" = short ] || [ "$WHAT" = all ]; then
   for c in short:C_short_cosine linear:D_linear sigmoid:E_sigmoid noreg:F_no_global_reg; do
     m=$(ablation_model "synth-cpu-${c%%:*}")
-    run "${c#*:}" "$m" --stages no-refine --support-gate "$(gate "${c#*:}" "$m" no-refine)"
+    g=$(gate "${c#*:}" "$m" no-refine)
+    run "${c#*:}" "$m" --stages no-refine --support-gate "$g"
   done
 fi
 if [ "$WHAT" = steps ] || [ "$WHAT" = all ]; then
+  GA=$(gate A "$MODEL" full)
   for s in ddim dpmsolver++; do
     for n in 5 10 20 50; do
-      run "steps_${s}_$n" "$MODEL" --sampler $s --steps $n --support-gate "$(gate A "$MODEL" full)"
+      run "steps_${s}_$n" "$MODEL" --sampler $s --steps $n --support-gate "$GA"
     done
   done
 fi
