@@ -114,11 +114,6 @@ def fit_radii(frames: list[GateFrame], grid: tuple[float, ...] = RADIUS_GRID) ->
     return radius
 
 
-def _scores_dict(s: metrics.SSCScores) -> dict[str, object]:
-    return {"iou": 100 * s.iou, "miou": 100 * s.miou, "precision": 100 * s.precision,
-            "per_class": {k: 100 * v for k, v in s.per_class().items()}}
-
-
 def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volume_name: str = "pano",
               stages: str = "full", steps: int | None = None, sampler: str | None = None, seed: int = 0,
               log=print) -> SupportGateConfig:  # noqa: ANN001
@@ -152,7 +147,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
         "volume": volume.name, "stages": stages, "sampler": settings.get("sampler"), "steps": settings.get("steps"),
         "seed": seed, "radius_grid": [None if not np.isfinite(r) else r for r in RADIUS_GRID],
         "objective": "per-class SSC IoU, coordinate ascent in class order, ties -> smaller radius",
-        "ungated": _scores_dict(before), "gated": _scores_dict(after),
+        "ungated": before.percent(), "gated": after.percent(),
         "completion_s": round(t1 - t0, 1), "fit_s": round(time.perf_counter() - t1, 1),
     }
     return SupportGateConfig.from_table(radius, str(pipe.manifest.get("weights_sha256", "")), provenance)

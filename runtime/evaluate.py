@@ -143,11 +143,8 @@ def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kit
               f"skipped: {', '.join(missing[:10])}{' ...' if len(missing) > 10 else ''}",
               file=sys.stderr)
     s = metrics.ssc_scores(conf)
-    pct = 100.0
     return {
-        "iou": s.iou * pct, "miou": s.miou * pct, "precision": s.precision * pct,
-        "recall": s.recall * pct,
-        "per_class": {k: v * pct for k, v in s.per_class().items()},
+        **s.percent(),
         "chamfer": float(np.mean(chamfers)) if chamfers else None,
         "frames": n, "volume": volume.name,
     }

@@ -88,6 +88,11 @@ class SSCScores:
         """{class name: IoU} for classes 1..C-1."""
         return {names[c]: float(self.per_class_iou[c]) for c in range(1, len(self.per_class_iou))}
 
+    def percent(self) -> dict[str, object]:
+        """The JSON-ready scores in percent: iou, miou, precision, recall, per_class."""
+        return {"iou": 100.0 * self.iou, "miou": 100.0 * self.miou, "precision": 100.0 * self.precision,
+                "recall": 100.0 * self.recall, "per_class": {k: 100.0 * v for k, v in self.per_class().items()}}
+
 
 def ssc_scores(conf: np.ndarray) -> SSCScores:
     """Completion IoU, precision, recall, per-class IoU and mIoU (evaluate_completion.py)."""

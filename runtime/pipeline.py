@@ -182,10 +182,14 @@ class Pipeline:
         reverse process) and the condition points ``[N_c, 3 + C]`` of a prepared scan with its
         segmenter logits; ``num_points`` / ``repeats`` default to the manifest's (as trained)."""
         sem = self.semantic_scan(scan, logits)  # [N, 3 + C]
-        up = self.manifest["upsample"]
-        n = int(up["num_points"] if num_points is None else num_points)
-        r = int(up["repeats"] if repeats is None else repeats)
+        n, r = self.upsample_size(num_points, repeats)
         return upsample_scan(sem, n, r, seed), self.condition_points(sem, seed)
+
+    def upsample_size(self, num_points: int | None = None, repeats: int | None = None) -> tuple[int, int]:
+        """``(num_points, repeats)`` of the anchor: the arguments, else the manifest's (as trained)."""
+        up = self.manifest["upsample"]
+        return (int(up["num_points"] if num_points is None else num_points),
+                int(up["repeats"] if repeats is None else repeats))
 
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
@@ -330,9 +334,7 @@ class Pipeline:
             timings["total_s"] = time.perf_counter() - t0
             return Completion(scan[:, :3].copy(), input_labels, input_probs, scan[:, :3], input_labels, None,
                               timings, {"seed": seed, "stages": stages, "points_in": int(scan.shape[0])})
-        up = self.manifest["upsample"]
-        num_points = int(up["num_points"] if num_points is None else num_points)
-        repeats = int(up["repeats"] if repeats is None else repeats)
+        num_points, repeats = self.upsample_size(num_points, repeats)
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)  # [N*, 3 + C], [N_c, 3 + C]
         settings: dict[str, Any] = {"seed": seed, "stages": stages, "points_in": int(scan.shape[0]),
                                     "num_points": num_points, "repeats": repeats}
