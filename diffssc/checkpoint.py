@@ -1,4 +1,5 @@
-"""Checkpoints: safetensors weights (config in the metadata) + config JSON + training state.
+"""Checkpoints: safetensors weights (config in the metadata) + config JSON + training state,
+all on the CPU whatever device trained them (they load and resume anywhere).
 
 Layout of a run folder ``OUT``::
 
@@ -46,6 +47,17 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
 
 
+def _to_cpu(obj: Any) -> Any:
+    """Every tensor of a (nested) state dict on the CPU, so checkpoints load on any device."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(
     run_dir: str | Path,
     net: str,
@@ -65,7 +77,7 @@ def save_checkpoint(
     atomic_write_bytes(folder / "model.safetensors", st_save(tensors, metadata=meta))
     atomic_write_bytes(folder / "config.json", config.to_json().encode())
     buf = io.BytesIO()
-    torch.save({"step": step, "net": net, "optimizer": optimizer.state_dict(), "rng": rng_state(), "extra": extra or {}}, buf)
+    torch.save({"step": step, "net": net, "optimizer": _to_cpu(optimizer.state_dict()), "rng": rng_state(), "extra": extra or {}}, buf)
     atomic_write_bytes(folder / "train_state.pt", buf.getvalue())
     atomic_write_bytes(ckpt_root / "latest.json", (json.dumps({"step": step, "dir": name}) + "\n").encode())
     return folder
@@ -106,5 +118,5 @@ def load_checkpoint(folder: str | Path, with_state: bool = True) -> Checkpoint:
     config = Config.from_dict(json.loads(meta["config"])) if "config" in meta else Config.from_json((folder / "config.json").read_text())
     state = None
     if with_state:
-        state = torch.load(folder / "train_state.pt", weights_only=False)
+        state = torch.load(folder / "train_state.pt", weights_only=False, map_location="cpu")
     return Checkpoint(weights, config, meta.get("net", ""), int(meta.get("step", -1)), state)

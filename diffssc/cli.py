@@ -47,6 +47,16 @@ def _resolve(name: str) -> Callable[[argparse.Namespace], int | None]:
     return getattr(mod, func)
 
 
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -77,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="run folder: checkpoints, config, metrics.jsonl")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    t.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: the config's, auto)")
+    t.add_argument("--precision", choices=["fp32", "bf16"], default=None, help="bf16 autocast (CUDA only); default: the config's")
+    t.add_argument("--workers", type=_nonneg_int, default=None, help="DataLoader workers building batches (default: the config's)")
     t.set_defaults(target="train")
 
     e = sub.add_parser("export", help="export the four ONNX graphs + manifest")

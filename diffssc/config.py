@@ -207,6 +207,10 @@ class TrainConfig(_Section):
         lr_schedule: ``constant`` or ``cosine`` (to ``lr * min_lr_ratio``).
         val_interval / ckpt_interval / log_interval: in steps (0 = never; final step always).
         val_sampler_steps: DDIM steps of the quick validation completion.
+        device: ``auto`` (CUDA when present), ``cpu``, ``cuda`` or ``cuda:N`` (``diffssc.devices``).
+        precision: ``fp32`` or ``bf16`` (autocast of the forward pass, CUDA only).
+        workers: ``DataLoader`` worker processes building the batches (0 = in the training
+            process); ``prefetch`` batches are built ahead by each worker.
     """
 
     lr: float = 1e-3
@@ -223,8 +227,16 @@ class TrainConfig(_Section):
     ckpt_interval: int = 20
     log_interval: int = 1
     val_sampler_steps: int = 5
+    device: str = "auto"
+    precision: str = "fp32"
+    workers: int = 0
+    prefetch: int = 2
 
     def __post_init__(self) -> None:
+        if self.precision not in ("fp32", "bf16"):
+            raise InputError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
+        if self.workers < 0 or self.prefetch < 1:
+            raise InputError(f"need workers >= 0 and prefetch >= 1, got {self.workers} and {self.prefetch}")
         if self.lr_schedule not in ("constant", "cosine"):
             raise InputError(f"lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.batch_size < 1:

@@ -30,6 +30,7 @@ from diffssc_runtime.upsample import labels_to_logits, subsample, subsample_indi
 
 from .config import Config
 from .diffusion import LocalAnisotropicDiffusion
+from .sparse import training_maps
 
 __all__ = [
     "FrameRef",
@@ -152,8 +153,9 @@ def segmenter_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
         labels.append(item["labels"][idx])
     batch = _cat_batch([s.shape[0] for s in scans])
     scan = np.concatenate(scans).astype(np.float32)
-    pyr = build_pyramid(scan, config.segmenter.voxel_size, config.segmenter.unet.levels, batch=batch)
-    return {"scan": scan, "labels": np.concatenate(labels), "batch": batch, "maps": pyr.tensors,
+    levels = config.segmenter.unet.levels
+    pyr = build_pyramid(scan, config.segmenter.voxel_size, levels, batch=batch)
+    return {"scan": scan, "labels": np.concatenate(labels), "batch": batch, "maps": training_maps(pyr.tensors, levels),
             "sizes": [s.shape[0] for s in scans]}
 
 
@@ -204,8 +206,10 @@ def diffusion_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
     drop = np.array([bool(e["drop"]) for e in ex])
     maps = denoiser_inputs(y_t, cond, vs, config.denoiser.unet.levels, batch=batch, drop=drop)
     return {
-        "cond_x": cond_x, "cond_maps": cond.pyramid.tensors, "y_t": y_t, "eps": np.concatenate([e["eps"] for e in ex]),
-        "t": np.array([e["t"] for e in ex], np.int64), "drop": drop, "batch": batch, "maps": maps,
+        "cond_x": cond_x, "cond_maps": training_maps(cond.pyramid.tensors, config.condition.unet.levels),
+        "y_t": y_t, "eps": np.concatenate([e["eps"] for e in ex]),
+        "t": np.array([e["t"] for e in ex], np.int64), "drop": drop, "batch": batch,
+        "maps": training_maps(maps, config.denoiser.unet.levels),
         "sizes": [e["y_t"].shape[0] for e in ex],
     }
 
@@ -229,4 +233,4 @@ def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
     batch = _cat_batch([x.shape[0] for x in xs])
     x = np.concatenate(xs)
     pyr = build_pyramid(x, rc.voxel_size, rc.unet.levels, batch=batch)
-    return {"x": x, "batch": batch, "maps": pyr.tensors, "targets": targets, "sizes": [v.shape[0] for v in xs]}
+    return {"x": x, "batch": batch, "maps": training_maps(pyr.tensors, rc.unet.levels), "targets": targets, "sizes": [v.shape[0] for v in xs]}

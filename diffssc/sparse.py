@@ -86,9 +86,56 @@ def sparse_conv(
     return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, unperm)
 
 
+def sparse_conv_train(
+    x: Tensor,  # [N_in, C_in]
+    weight: Tensor,  # [K, C_in, C_out]
+    gather: Tensor,  # [S / chunk, chunk]
+    chunks: Tensor,  # [S / chunk]
+    slots: Tensor,  # [S] output row of each pair slot (N_out = padding), geometry.slot_rows
+    num_out: int,
+) -> Tensor:
+    """The training path of the same conv: gather -> batched GEMM -> ONE ``index_add_`` of the
+    pair contributions into their output rows.
+
+    Equal to :func:`sparse_conv_eager` up to the float summation order (a test holds them
+    equal, values and gradients). Why it exists (torch.profiler, cpu config, batch 2): the
+    plan's per-block gathers have one backward each that zero-fills and accumulates the whole
+    ``[S, C_out]`` contribution gradient, 73 % of a training step; here the backward is one
+    gather. ``index_add_`` exports to ScatterND(add), which onnxruntime sums wrongly on 2+
+    threads, so export and inference never take this path (their maps carry no ``*_slots``).
+    Deterministic on CPU; on CUDA ``index_add_`` accumulates with atomics (run-to-run float
+    differences).
+    """
+    cin, cout = weight.shape[1], weight.shape[2]
+    xg = x.index_select(0, gather.reshape(-1)).reshape(gather.shape[0], gather.shape[1], cin)  # [S/ch, ch, C_in]
+    contrib = torch.bmm(xg, weight.index_select(0, chunks)).reshape(-1, cout)  # [S, C_out]
+    out = contrib.new_zeros((num_out + 1, cout)).index_add_(0, slots, contrib)  # [N_out + 1, C_out]
+    return out[:num_out]
+
+
 def conv_with_plan(x: Tensor, weight: Tensor, maps: Maps, prefix: str) -> Tensor:
-    """``sparse_conv`` with the plan tensors ``{prefix}_{gather,chunks,pairs,blocks,unperm}``."""
+    """The conv ``prefix`` over ``maps``: :func:`sparse_conv_train` when the maps carry the
+    training index ``{prefix}_slots`` (``diffssc.data`` adds it), else :func:`sparse_conv` with
+    the plan tensors ``{prefix}_{gather,chunks,pairs,blocks,unperm}`` (export, inference,
+    reference sampler)."""
+    slots = maps.get(f"{prefix}_slots")
+    if slots is not None and not torch.compiler.is_exporting():
+        gather, chunks, unperm = (maps[f"{prefix}_{part}"] for part in ("gather", "chunks", "unperm"))
+        return sparse_conv_train(x, weight, gather, chunks, slots, unperm.shape[0])
     return sparse_conv(x, weight, *(maps[f"{prefix}_{part}"] for part in ConvPlan.PARTS))
+
+
+def training_maps(maps: dict, levels: int) -> dict:
+    """``maps`` (numpy plan tensors of a ``levels``-level pyramid) plus ``{conv}_slots`` for every
+    conv, which switches :func:`conv_with_plan` to the training path."""
+    from diffssc_runtime.geometry import slot_rows
+    from diffssc_runtime.pyramid import conv_names
+
+    out = dict(maps)
+    for prefix in conv_names(levels):
+        g = maps[f"{prefix}_gather"]
+        out[f"{prefix}_slots"] = slot_rows(maps[f"{prefix}_pairs"], maps[f"{prefix}_blocks"], maps[f"{prefix}_unperm"], g.size)
+    return out
 
 
 def voxel_mean(
@@ -119,38 +166,19 @@ def _init_weight(k: int, cin: int, cout: int) -> nn.Parameter:
     return nn.Parameter(w)
 
 
-class SubMConv3d(nn.Module):
-    """3x3x3 submanifold conv at one stride: active sites in = active sites out."""
+class SparseConv3d(nn.Module):
+    """A sparse conv with weight ``[K, C_in, C_out]`` evaluated over the plan ``key`` of the maps.
 
-    def __init__(self, cin: int, cout: int, stride_name: str) -> None:
+    The key says which conv it is (``diffssc_runtime.pyramid.conv_names``): ``subm_sS`` the
+    3x3x3 submanifold conv at stride S (K = 27), ``down_sFsC`` the 2x2x2 stride-2 encoder conv
+    (K = 8), ``up_sCsF`` the decoder's transposed conv (K = 8, planned from the transpose of the
+    encoder's down map).
+    """
+
+    def __init__(self, cin: int, cout: int, key: str) -> None:
         super().__init__()
-        self.cin, self.cout, self.key = cin, cout, f"subm_{stride_name}"
-        self.weight = _init_weight(27, cin, cout)  # [27, C_in, C_out]
-
-    def forward(self, x: Tensor, maps: Maps) -> Tensor:
-        return conv_with_plan(x, self.weight, maps, self.key)
-
-
-class StridedConv3d(nn.Module):
-    """2x2x2 stride-2 conv (encoder downsampling) from ``fine`` to ``coarse`` stride."""
-
-    def __init__(self, cin: int, cout: int, fine: int, coarse: int) -> None:
-        super().__init__()
-        self.key = f"down_s{fine}s{coarse}"
-        self.weight = _init_weight(8, cin, cout)  # [8, C_in, C_out]
-
-    def forward(self, x: Tensor, maps: Maps) -> Tensor:
-        return conv_with_plan(x, self.weight, maps, self.key)
-
-
-class TransposedConv3d(nn.Module):
-    """2x2x2 stride-2 transposed conv (decoder upsampling) ``coarse -> fine``; its plan
-    ``up_sCsF`` is built from the encoder's down map with input and output swapped."""
-
-    def __init__(self, cin: int, cout: int, coarse: int, fine: int) -> None:
-        super().__init__()
-        self.key = f"up_s{coarse}s{fine}"
-        self.weight = _init_weight(8, cin, cout)  # [8, C_in, C_out]
+        self.cin, self.cout, self.key = cin, cout, key
+        self.weight = _init_weight(27 if key.startswith("subm_") else 8, cin, cout)  # [K, C_in, C_out]
 
     def forward(self, x: Tensor, maps: Maps) -> Tensor:
         return conv_with_plan(x, self.weight, maps, self.key)
@@ -174,9 +202,9 @@ class ResBlock(nn.Module):
 
     def __init__(self, cin: int, cout: int, stride_name: str) -> None:
         super().__init__()
-        self.conv1 = SubMConv3d(cin, cout, stride_name)
+        self.conv1 = SparseConv3d(cin, cout, f"subm_{stride_name}")
         self.na1 = NormAct(cout)
-        self.conv2 = SubMConv3d(cout, cout, stride_name)
+        self.conv2 = SparseConv3d(cout, cout, f"subm_{stride_name}")
         self.norm2 = nn.LayerNorm(cout)
         self.skip = nn.Identity() if cin == cout else nn.Linear(cin, cout, bias=False)
         self.act = nn.SiLU()
@@ -210,14 +238,14 @@ class SparseUNet(nn.Module):
         self.down = nn.ModuleList()
         self.enc = nn.ModuleList()
         for i in range(1, self.levels):
-            self.down.append(StridedConv3d(enc[i - 1], enc[i], strides[i - 1], strides[i]))
+            self.down.append(SparseConv3d(enc[i - 1], enc[i], f"down_s{strides[i - 1]}s{strides[i]}"))
             self.enc.append(ResBlock(enc[i], enc[i], f"s{strides[i]}"))
         self.up = nn.ModuleList()
         self.dec = nn.ModuleList()
         prev = enc[-1]
         for j, width in enumerate(dec):
             lvl = self.levels - 2 - j  # target level index
-            self.up.append(TransposedConv3d(prev, width, strides[lvl + 1], strides[lvl]))
+            self.up.append(SparseConv3d(prev, width, f"up_s{strides[lvl + 1]}s{strides[lvl]}"))
             self.dec.append(ResBlock(width + enc[lvl], width, f"s{strides[lvl]}"))
             prev = width
         self.out_channels = prev

@@ -101,7 +101,7 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     """One submanifold conv at 0.1 m / 0.05 m and C in {32, 64}; see the module docstring."""
     import torch
 
-    from diffssc.sparse import SubMConv3d
+    from diffssc.sparse import SparseConv3d
     from diffssc_export.onnx_export import export_onnx
     from diffssc_export.specs import GraphSpec, pyramid_axes
     from diffssc_runtime.geometry import conv_plan, submanifold_map, voxelize
@@ -117,7 +117,7 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
         convs, sessions = {}, {}
         for c in (32, 64):
             torch.manual_seed(0)
-            convs[c] = SubMConv3d(c, c, "s1").eval()
+            convs[c] = SparseConv3d(c, c, "subm_s1").eval()
             vox = voxelize(scan, 0.2)
             plan = conv_plan(submanifold_map(vox.keys), SUBM_GROUP_OFFSETS).as_arrays()
             example = {"x": np.zeros((vox.num_voxels, c), np.float32), **{f"subm_s1_{k}": v for k, v in plan.items()}}

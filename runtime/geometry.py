@@ -344,6 +344,28 @@ class ConvPlan:
         return dict(zip(self.PARTS, (self.gather, self.chunk_offset, self.pairs, self.blocks, self.unperm)))
 
 
+def slot_rows(pairs: np.ndarray, blocks: np.ndarray, unperm: np.ndarray, num_slots: int) -> np.ndarray:
+    """Output row of every padded pair slot of a :class:`ConvPlan` (``num_out`` = padding).
+
+    The plan's step 3 (gather per pair-count block, ReduceSum, ``unperm``) is the segment sum
+    ``out[slot_rows[s]] += Y[s]`` over the slots; training evaluates it that way with one
+    ``index_add_`` (``diffssc.sparse.sparse_conv_train``), inference keeps the scatter-free plan.
+
+    Args:
+        pairs, blocks, unperm: the plan's tensors.  num_slots: ``gather.size`` (padded slots).
+    Returns:
+        ``[num_slots]`` int64.
+    """
+    m = int(unperm.shape[0])
+    per_block = np.diff(blocks) // np.arange(1, blocks.shape[0], dtype=np.int64)  # [K] rows with c pairs
+    count = np.repeat(np.arange(1, blocks.shape[0], dtype=np.int64), per_block)  # [M] pairs of each block row
+    rowperm = np.empty(m, dtype=np.int64)
+    rowperm[unperm] = np.arange(m, dtype=np.int64)  # block position -> output row
+    out = np.full(num_slots, m, dtype=np.int64)
+    out[pairs] = np.repeat(rowperm, count)  # pairs are grouped by row in block order
+    return out
+
+
 def chunk_size(num_pairs: int, num_groups: int) -> int:
     """Power-of-two chunk size for ``num_pairs`` pairs in ``num_groups`` offset groups."""
     mean = max(1, num_pairs // max(1, num_groups))

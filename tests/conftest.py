@@ -42,10 +42,10 @@ def kitti_sample() -> Path:
 def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """Tiny checkpoints (a few training steps per net on a tiny synthetic dataset) and their
     export: {"data": dataset root, "checkpoints": folder of the three runs, "model": model dir}."""
-    from test_train import small_config, synth_root
+    from helpers import small_config, synth_root
 
     from diffssc.checkpoint import latest_checkpoint
-    from diffssc.train import train
+    from diffssc.train import TrainOptions, train
     from diffssc_export.onnx_export import export_model
 
     base = tmp_path_factory.getbasetemp()
@@ -53,7 +53,7 @@ def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     ckpt = base / "tiny_checkpoints"
     for net in ("segmenter", "diffusion", "refiner"):
         if latest_checkpoint(ckpt / net) is None:
-            train(net, small_config(net, steps=3), data, ckpt / net, progress=False)
+            train(net, small_config(net, steps=3), data, ckpt / net, TrainOptions(progress=False))
     model = base / "tiny_model"
     if not (model / "manifest.json").is_file():
         export_model(ckpt, model)

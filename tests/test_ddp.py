@@ -11,7 +11,8 @@ import torch
 import torch.multiprocessing as mp
 
 from diffssc.checkpoint import latest_checkpoint, load_checkpoint
-from diffssc.train import train
+from diffssc.train import TrainOptions, train
+from helpers import small_config, synth_root
 
 
 def _free_port() -> int:
@@ -27,7 +28,7 @@ def _worker(rank: int, world: int, port: int, net: str, cfg_json: str, root: str
                        "MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
     torch.set_num_threads(1)
     try:
-        train(net, Config.from_json(cfg_json), root, out, progress=False)
+        train(net, Config.from_json(cfg_json), root, out, TrainOptions(progress=False))
     finally:
         if torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
@@ -35,20 +36,16 @@ def _worker(rank: int, world: int, port: int, net: str, cfg_json: str, root: str
 
 @pytest.fixture(scope="session")
 def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from test_train import synth_root
-
     return synth_root(tmp_path_factory.getbasetemp())
 
 
 @pytest.mark.parametrize("net", ["diffusion"])
 def test_ddp_two_ranks_equal_single_process(net: str, data_root: Path, tmp_path: Path) -> None:
-    from test_train import small_config
-
     steps = 3
     cfg_ddp = small_config(net, steps=steps, batch=1)
     cfg_one = small_config(net, steps=steps, batch=2)
     mp.spawn(_worker, args=(2, _free_port(), net, cfg_ddp.to_json(), str(data_root), str(tmp_path / "ddp")), nprocs=2, join=True)
-    train(net, cfg_one, data_root, tmp_path / "one", progress=False)
+    train(net, cfg_one, data_root, tmp_path / "one", TrainOptions(progress=False))
     a = load_checkpoint(latest_checkpoint(tmp_path / "ddp")).weights
     b = load_checkpoint(latest_checkpoint(tmp_path / "one")).weights
     for k in a:

@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from diffssc.sparse import (
-    PointUNet, ResBlock, StridedConv3d, SubMConv3d, TransposedConv3d, sparse_conv_eager, voxel_mean, voxel_to_points,
+    PointUNet, ResBlock, SparseConv3d, SparseUNet, sparse_conv_eager, training_maps, voxel_mean, voxel_to_points,
 )
 from diffssc_runtime.geometry import OFFSETS_2, OFFSETS_3
 from diffssc_runtime.pyramid import build_pyramid
@@ -41,7 +41,7 @@ def _at(grid: torch.Tensor, coords: np.ndarray) -> torch.Tensor:
 def test_submanifold_conv_equals_dense_conv3d(seed):
     maps, coords = _maps(_cloud(seed), 1)
     torch.manual_seed(seed)
-    conv = SubMConv3d(5, 7, "s1")
+    conv = SparseConv3d(5, 7, "subm_s1")
     x = torch.randn(coords[0].shape[0], 5)
     w = torch.zeros(7, 5, 3, 3, 3)
     for k, (dx, dy, dz) in enumerate(OFFSETS_3):
@@ -55,7 +55,7 @@ def test_submanifold_conv_equals_dense_conv3d(seed):
 def test_strided_and_transposed_conv_equal_dense(seed):
     maps, coords = _maps(_cloud(seed, 300, 12), 2)
     torch.manual_seed(seed)
-    down, up = StridedConv3d(4, 6, 1, 2), TransposedConv3d(6, 3, 2, 1)
+    down, up = SparseConv3d(4, 6, "down_s1s2"), SparseConv3d(6, 3, "up_s2s1")
     x = torch.randn(coords[0].shape[0], 4)
     wd = torch.zeros(6, 4, 2, 2, 2)
     wu = torch.zeros(6, 3, 2, 2, 2)
@@ -87,13 +87,13 @@ def test_gradients_match_finite_differences():
     torch.manual_seed(0)
     m1 = coords[0].shape[0]
     x = torch.randn(m1, 2, dtype=torch.float64, requires_grad=True)
-    for module, key in ((SubMConv3d(2, 3, "s1"), None), (StridedConv3d(2, 3, 1, 2), None)):
+    for module in (SparseConv3d(2, 3, "subm_s1"), SparseConv3d(2, 3, "down_s1s2")):
         module = module.double()
         w = module.weight.detach().clone().requires_grad_(True)
         prefix = module.key
         parts = [maps[f"{prefix}_{p}"] for p in ("gather", "chunks", "pairs", "blocks", "unperm")]
         assert torch.autograd.gradcheck(lambda a, b: sparse_conv_eager(a, b, *parts), (x, w))
-    up = TransposedConv3d(2, 3, 2, 1).double()
+    up = SparseConv3d(2, 3, "up_s2s1").double()
     xc = torch.randn(coords[1].shape[0], 2, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda a: up(a, maps), (xc,))
     block = ResBlock(2, 3, "s1").double()
@@ -119,3 +119,42 @@ def test_point_unet_shapes_and_batch_independence():
         both = run(np.concatenate([a, b]), np.repeat([0, 1], [700, 500]))
         np.testing.assert_allclose(both[:700], run(a), atol=1e-5)
         np.testing.assert_allclose(both[700:], run(b), atol=1e-5)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_training_path_equals_plan_values_and_gradients(seed, monkeypatch):
+    """The index_add training conv (maps with ``*_slots``) equals the export plan on the same
+    inputs: UNet outputs and the gradients of input and every weight; the convs really switch."""
+    rng = np.random.default_rng(seed)
+    pts = np.concatenate([rng.normal(size=(900, 3)) * 4, rng.uniform(-2, 2, (300, 3))])
+    batch = np.repeat([0, 1], [700, 500])
+    py = build_pyramid(pts, 0.5, 3, batch=batch)
+    plan = {k: torch.from_numpy(v) for k, v in py.tensors.items()}
+    train = {k: torch.from_numpy(v) for k, v in training_maps(py.tensors, 3).items()}
+    assert {k for k in train if k.endswith("_slots")} == {k[: -len("_gather")] + "_slots" for k in plan if k.endswith("_gather")}
+    torch.manual_seed(seed)
+    net = SparseUNet(5, [6, 8, 12], [8, 6]).double()
+    x = torch.randn(py.num_voxels[0], 5, dtype=torch.float64)
+
+    def run(maps):
+        xi = x.clone().requires_grad_(True)
+        net.zero_grad()
+        y = net(xi, maps)
+        (y * torch.linspace(-1, 1, y.numel(), dtype=y.dtype).reshape(y.shape)).sum().backward()
+        return y.detach(), xi.grad, {n: p.grad.clone() for n, p in net.named_parameters()}
+
+    import diffssc.sparse as sp
+
+    calls = []
+    real = sp.sparse_conv_train
+    monkeypatch.setattr(sp, "sparse_conv_train", lambda *a: calls.append(1) or real(*a))
+    y_p, gx_p, gw_p = run(plan)
+    assert not calls
+    y_t, gx_t, gw_t = run(train)
+    assert len(calls) == 2 * 5 + 2 * 2  # 5 ResBlocks x 2 submanifold convs + 2 down + 2 up
+    torch.testing.assert_close(y_t, y_p, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(gx_t, gx_p, rtol=1e-10, atol=1e-10)
+    for n in gw_p:
+        torch.testing.assert_close(gw_t[n], gw_p[n], rtol=1e-10, atol=1e-10, msg=n)
+    slots = train["subm_s1_slots"]
+    assert slots.shape[0] == plan["subm_s1_gather"].numel() and int((slots < py.num_voxels[0]).sum()) == plan["subm_s1_pairs"].shape[0]

@@ -176,15 +176,16 @@ class DenoiserAdapter:
     @torch.no_grad()
     def __call__(self, y_t: Tensor, t: int) -> Tensor:
         copies = 1 if self.guidance == 1.0 else 2
+        device = self.cond_feats.device  # the net's device; the sampler's tensors may live elsewhere
         pts = y_t[:, :3].detach().cpu().numpy()  # [N, 3]
-        maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.voxel_size, self.levels, self.batch, copies), y_t.device)
-        tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=y_t.device)  # [B]
-        y_in = y_t.to(torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
+        maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.voxel_size, self.levels, self.batch, copies), device)
+        tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=device)  # [B]
+        y_in = y_t.to(device, torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
         eps = self.denoiser(y_in, tt, self.cond_feats, maps)  # [copies N, 3 + C]
         if copies == 2:
             e_c, e_u = eps.chunk(2, dim=0)
             eps = e_u + self.guidance * (e_c - e_u)
-        return eps.to(y_t.dtype)
+        return eps.to(y_t.device, y_t.dtype)
 
 
 def make_adapter(
@@ -192,7 +193,8 @@ def make_adapter(
 ) -> tuple[DenoiserAdapter, ConditionIndex]:
     """Encode the condition of one scan ``cond_x [N_c, 3 + C]`` and wrap the denoiser."""
     cond = condition_inputs(cond_x, config.denoiser.voxel_size, config.condition.unet.levels)
-    cond_feats = model.condition(torch.from_numpy(np.asarray(cond_x, np.float32)), maps_to_torch(cond.pyramid.tensors))
+    device = next(model.parameters()).device
+    cond_feats = model.condition(torch.from_numpy(np.asarray(cond_x, np.float32)).to(device), maps_to_torch(cond.pyramid.tensors, device))
     w = config.guidance.weight if guidance is None else guidance
     return DenoiserAdapter(model.denoiser, cond_feats, cond, config.denoiser.voxel_size, config.denoiser.unet.levels, w), cond
 

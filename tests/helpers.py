@@ -1,0 +1,34 @@
+"""Helpers shared by the test modules (not a test module): the tiny synthetic dataset and the
+small training configs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from diffssc.config import Config, load_config
+
+
+def synth_root(base: Path) -> Path:
+    """Two 6-frame synthetic sequences (GT points for frames 0 and 5), generated once."""
+    from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
+    from diffssc_runtime.synth.lidar import LidarConfig
+    from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
+
+    root = base / "diffssc_synth"
+    if not (root / "done").exists():
+        for k, seq in enumerate(("00", "01")):
+            write_sequence(root, seq, SynthConfig(seed=k, frames=6, lidar=LidarConfig(beams=16, azimuth_steps=400)))
+            build_ground_truth(root, seq, GroundTruthConfig(volumes=("kitti",)))
+        (root / "done").write_text("ok")
+    return root
+
+
+def small_config(net: str, steps: int = 40, batch: int = 1) -> Config:
+    cfg = load_config("tiny")
+    d = cfg.to_dict()
+    d["upsample"] = {"num_points": 200, "repeats": 2}
+    d["refiner"]["num_points"] = 150
+    d["segmenter"]["max_points"] = 800
+    tc = d["training"][net]
+    tc.update({"max_steps": steps, "batch_size": batch, "ckpt_interval": 10, "val_interval": 0, "lr_schedule": "cosine"})
+    return Config.from_dict(d)
