@@ -188,12 +188,25 @@ class DataConfig(_Section):
         train_sequences / val_sequences: folders under ``ROOT/sequences``.
         max_range: V_sphere radius (m, paper 60).
         val_frames: validation frames scored per validation (0 = all).
+        crop_size: side (m) of the square xy box, centred on a random condition point, that the
+            diffusion and refiner examples are cropped to (0 = the whole scene). Points are
+            drawn at the density of the whole scene first (``upsample.total`` per scene, as at
+            inference), so a local net trains at the density it completes at for a fraction of
+            the points.
+        crop_margin: the condition (partial scan) keeps this many metres more around the box, so
+            the closest condition voxel of a point near the box edge is the one of the scene.
     """
 
     train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"])
     val_sequences: list[str] = field(default_factory=lambda: ["08"])
     max_range: float = 60.0
     val_frames: int = 2
+    crop_size: float = 0.0
+    crop_margin: float = 4.0
+
+    def __post_init__(self) -> None:
+        if self.crop_size < 0 or self.crop_margin < 0:
+            raise InputError(f"crop_size and crop_margin must be >= 0 m, got {self.crop_size} and {self.crop_margin}")
 
 
 @dataclass

@@ -159,6 +159,30 @@ def segmenter_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
             "sizes": [s.shape[0] for s in scans]}
 
 
+#: A crop with fewer points than this falls back to the whole scene.
+MIN_CROP_POINTS = 16
+
+
+def crop_centre(scan_xyz: np.ndarray, config: Config, rng: np.random.Generator) -> np.ndarray | None:
+    """xy centre ``[2]`` of a training crop (a random condition point), or None without cropping.
+    Draws from ``rng`` only when ``data.crop_size > 0`` (uncropped runs keep their bytes)."""
+    if config.data.crop_size <= 0:
+        return None
+    return np.asarray(scan_xyz[int(rng.integers(scan_xyz.shape[0])), :2], dtype=np.float64)
+
+
+def in_crop(xyz: np.ndarray, centre: np.ndarray | None, half: float) -> np.ndarray:
+    """Rows of ``xyz`` inside the square xy box of half side ``half`` around ``centre``."""
+    if centre is None:
+        return np.ones(xyz.shape[0], dtype=bool)
+    return (np.abs(xyz[:, :2] - centre) <= half).all(axis=1)
+
+
+def _cropped(idx: np.ndarray, xyz: np.ndarray, centre: np.ndarray | None, half: float) -> np.ndarray:
+    keep = idx[in_crop(xyz[idx], centre, half)]
+    return keep if keep.shape[0] >= MIN_CROP_POINTS else idx
+
+
 def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Config,
                       diffusion: LocalAnisotropicDiffusion, t: int | None = None) -> dict[str, np.ndarray]:
     """One training example of the diffusion model (Eq. local diffusion), all numpy:
@@ -167,16 +191,20 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
       with logits = logit map of its GT labels + N(0, ``cond_logit_noise``^2) (``gt_noisy``,
       a fast stand-in for the segmenter's logits).
     - ``y`` [num_points * repeats, 3 + C]: the GT points resampled to the diffusion count, with
-      the logit map of their labels; ``t`` ~ U{0..T-1}; ``eps`` ~ N(0, I); ``y_t = y + sigma_t W eps``.
+      the logit map of their labels; with ``data.crop_size`` both are then cropped to a box
+      around a random condition point (:func:`crop_centre`); ``t`` ~ U{0..T-1}; ``eps`` ~ N(0, I); ``y_t = y + sigma_t W eps``.
     - ``drop``: classifier-free guidance, True with probability ``guidance.drop_prob``.
     """
-    c, lm = config.num_classes, config.diffusion.logit_map
+    c, lm, dc = config.num_classes, config.diffusion.logit_map, config.data
     n_scan = item["scan"].shape[0]
     scan_idx = subsample_indices(n_scan, min(n_scan, config.condition.max_points), rng)
+    centre = crop_centre(item["scan"][scan_idx], config, rng)
+    scan_idx = _cropped(scan_idx, item["scan"], centre, dc.crop_size / 2 + dc.crop_margin)
     cond_logits = labels_to_logits(item["labels"][scan_idx], c, lm.smoothing, lm.center)
     cond_logits = cond_logits + rng.normal(0.0, config.guidance.cond_logit_noise, cond_logits.shape)
     cond_x = np.concatenate([item["scan"][scan_idx, :3], cond_logits], axis=1).astype(np.float32)
     gt_idx = subsample_indices(item["gt_points"].shape[0], config.upsample.total, rng)
+    gt_idx = _cropped(gt_idx, item["gt_points"], centre, dc.crop_size / 2)
     y = np.concatenate(
         [item["gt_points"][gt_idx], labels_to_logits(item["gt_labels"][gt_idx], c, lm.smoothing, lm.center)], axis=1
     ).astype(np.float32)  # [N*, 3 + C]
@@ -216,20 +244,26 @@ def diffusion_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
 
 def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], config: Config) -> dict[str, Any]:
     """Refiner training input: GT points "corrupted like a diffusion output" (fast stand-in for
-    real diffusion outputs): ``refiner.num_points`` GT points + N(0, ``input_noise``^2) metres,
+    real diffusion outputs): ``refiner.num_points`` GT points (cropped runs: ``upsample.total``
+    per scene, then the crop box, the density of a completion) + N(0, ``input_noise``^2) metres,
     probabilities = softmax(logit map + N(0, ``logit_noise``^2)). Target: ``num_points * k``
     GT points (Chamfer). Returns ``x`` [N, 3 + C], ``batch``, ``maps``, ``targets`` (list)."""
     rc, c, lm = config.refiner, config.num_classes, config.diffusion.logit_map
+    crop, half = config.data.crop_size > 0, config.data.crop_size / 2
+    count = config.upsample.total if crop else rc.num_points  # cropped: the inference density
     xs, targets = [], []
     for item, rng in zip(items, rngs):
         gt, gl = item["gt_points"], item["gt_labels"]
-        idx = subsample_indices(gt.shape[0], rc.num_points, rng)
+        centre = crop_centre(item["scan"][:, :3], config, rng)
+        idx = _cropped(subsample_indices(gt.shape[0], count, rng), gt, centre, half)
+        centre = centre if idx.shape[0] < count else None  # fell back to the whole scene
         xyz = gt[idx] + rng.normal(0.0, rc.input_noise, (idx.shape[0], 3))
         logits = labels_to_logits(gl[idx], c, lm.smoothing, lm.center) + rng.normal(0.0, rc.logit_noise, (idx.shape[0], c))
         probs = np.exp(logits - logits.max(axis=1, keepdims=True))
         probs /= probs.sum(axis=1, keepdims=True)
         xs.append(np.concatenate([xyz, probs], axis=1).astype(np.float32))
-        targets.append(subsample(gt, rc.num_points * rc.k, rng).astype(np.float32))
+        tgt = subsample(gt, count * rc.k, rng)
+        targets.append(tgt[in_crop(tgt, centre, half)].astype(np.float32) if crop else tgt.astype(np.float32))
     batch = _cat_batch([x.shape[0] for x in xs])
     x = np.concatenate(xs)
     pyr = build_pyramid(x, rc.voxel_size, rc.unet.levels, batch=batch)
