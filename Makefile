@@ -10,13 +10,13 @@ DEV_VENV := .venv
 $(DEMO_VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(DEMO_VENV)
 	$(DEMO_VENV)/bin/pip install -q --upgrade pip
-	$(DEMO_VENV)/bin/pip install -q ".[viz]"
+	$(DEMO_VENV)/bin/pip install -q -c constraints.txt ".[viz]"
 	touch $@
 
-$(DEV_VENV)/.installed: pyproject.toml
+$(DEV_VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(DEV_VENV)
 	$(DEV_VENV)/bin/pip install -q --upgrade pip
-	$(DEV_VENV)/bin/pip install -q -e ".[dev]"
+	$(DEV_VENV)/bin/pip install -q -c constraints.txt -e ".[dev]"
 	touch $@
 
 demo: $(DEMO_VENV)/.installed

@@ -33,7 +33,8 @@ from diffssc_runtime.io_utils import atomic_write_bytes
 
 from .config import Config
 
-__all__ = ["save_checkpoint", "latest_checkpoint", "load_checkpoint", "Checkpoint", "rng_state", "set_rng_state"]
+__all__ = ["save_checkpoint", "latest_checkpoint", "checkpoint_folder", "load_checkpoint", "Checkpoint", "rng_state",
+           "set_rng_state"]
 
 
 def rng_state() -> dict[str, Any]:
@@ -89,6 +90,19 @@ def latest_checkpoint(run_dir: str | Path) -> Path | None:
     if not pointer.is_file():
         return None
     return pointer.parent / json.loads(pointer.read_text())["dir"]
+
+
+def checkpoint_folder(checkpoints: str | Path, net: str) -> Path:
+    """The checkpoint of ``net`` under ``checkpoints``: the latest one of the run folder
+    ``CHECKPOINTS/net``, or that folder itself when it holds ``model.safetensors`` (a model
+    folder's ``checkpoints/``)."""
+    from diffssc_runtime.errors import ModelError
+
+    run = Path(checkpoints) / net
+    folder = latest_checkpoint(run) or run
+    if not (folder / "model.safetensors").is_file():
+        raise ModelError(f"no {net} checkpoint under {run} (expected a run folder of `diffssc train {net} --out {run}`)")
+    return folder
 
 
 @dataclass

@@ -23,6 +23,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
     "calibrate": ("diffssc_runtime.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
+    "bench train": ("diffssc.bench_train", "bench_train_main", "train"),
     "info": ("diffssc_runtime.sessions", "info_main", None),
     "demo": ("diffssc_runtime.demo", "demo_main", None),
 }
@@ -87,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", required=True, help="run folder: checkpoints, config, metrics.jsonl")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     t.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    t.add_argument("--init", default=None, metavar="DIR",
+                   help="fine-tune: start from these weights (checkpoint, run folder, or MODEL_DIR/checkpoints)")
     t.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: the config's, auto)")
     t.add_argument("--precision", choices=["fp32", "bf16"], default=None, help="bf16 autocast (CUDA only); default: the config's")
     t.add_argument("--workers", type=_nonneg_int, default=None, help="DataLoader workers building batches (default: the config's)")
@@ -157,10 +160,15 @@ def build_parser() -> argparse.ArgumentParser:
     cal.set_defaults(target="calibrate")
 
     b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
-    b.add_argument("what", choices=["sparse", "step", "pipeline"])
+    b.add_argument("what", choices=["sparse", "step", "pipeline", "train"])
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--model", default=None, help="model folder (step/pipeline)")
+    b.add_argument("--config", default=None, help="train: training config (default: cpu)")
+    b.add_argument("--data", default=None, help="train: dataset root (default: a synthetic sequence made on the spot)")
+    b.add_argument("--device", default=None, help="train: auto | cpu | cuda | cuda:N (default: cpu)")
+    b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")
+    b.add_argument("--curve", type=_nonneg_int, default=None, help="train: also N training steps along both paths")
     b.set_defaults(target="bench")
 
     d = sub.add_parser("demo", help="synthesize a scan, complete it with the shipped model, score it (no torch)")
@@ -179,8 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    target = "bench train" if args.target == "bench" and args.what == "train" else args.target
     try:
-        rc = _resolve(args.target)(args)
+        rc = _resolve(target)(args)
     except CliError as exc:
         print(f"diffssc: error: {exc}", file=sys.stderr)
         return 2

@@ -35,7 +35,7 @@ from torch import nn
 
 from diffssc_runtime.errors import InputError
 
-from .checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
+from .checkpoint import checkpoint_folder, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
 from .config import NETS, Config, TrainConfig, load_config
 from .devices import autocast, ddp_backend, dist_env, resolve_device
 from .loader import StepBatches, step_loader
@@ -53,11 +53,14 @@ class TrainOptions:
         max_steps: stop at this global step (the lr schedule still follows the config, so a
             stopped run resumed later equals an uninterrupted one).
         progress: a tqdm bar on stderr (rank 0).
+        init_from: start a fresh run (step 0, new optimizer) from these weights: a checkpoint
+            folder, a run folder, or a model folder's ``checkpoints`` (fine-tuning).
     """
 
     resume: bool = False
     max_steps: int | None = None
     progress: bool = True
+    init_from: str | Path | None = None
 
 
 def with_overrides(config: Config, net: str, **values: Any) -> Config:
@@ -125,11 +128,26 @@ class _Run:
         torch.manual_seed(self.tc.seed)
         self.model = build_model(net, config).to(self.device)  # initialised on the CPU RNG: same weights on any device
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
+        if opts.init_from is not None and not opts.resume:
+            self._init_weights(Path(opts.init_from))
         self.start = self._restore() if opts.resume else self._fresh()
         ids = [self.device.index] if self.device.type == "cuda" else None
         self.ddp: nn.Module = nn.parallel.DistributedDataParallel(self.model, device_ids=ids) if self.world > 1 else self.model
         self.total = total_steps(self.tc, len(self.task.train_set), self.world)
         self.stop = self.total if opts.max_steps is None else min(self.total, int(opts.max_steps))
+
+    def _init_weights(self, source: Path) -> None:
+        if (source / "model.safetensors").is_file():
+            folder = source  # a checkpoint folder
+        else:  # a run folder of this net, or a folder of run folders / MODEL_DIR/checkpoints
+            folder = latest_checkpoint(source) or checkpoint_folder(source, self.net)
+        ck = load_checkpoint(folder, with_state=False)
+        if ck.net and ck.net != self.net:
+            raise InputError(f"--init: {folder} holds a {ck.net!r} checkpoint, not {self.net!r}")
+        try:
+            self.model.load_state_dict(ck.weights)
+        except RuntimeError as exc:
+            raise InputError(f"--init: {folder} does not fit the {self.net} net of this config ({exc})") from None
 
     def _fresh(self) -> int:
         if self.rank == 0:
@@ -233,7 +251,8 @@ def train_main(args: argparse.Namespace) -> int:
     """Entry point of ``diffssc train`` (argparse Namespace from ``diffssc.cli``)."""
     config = with_overrides(load_config(args.config), args.net, device=args.device, precision=args.precision,
                             workers=args.workers)
-    result = train(args.net, config, args.data, args.out, TrainOptions(resume=bool(args.resume), max_steps=args.max_steps))
+    opts = TrainOptions(resume=bool(args.resume), max_steps=args.max_steps, init_from=args.init)
+    result = train(args.net, config, args.data, args.out, opts)
     if dist_env()[0] == 0:
         print(json.dumps({"net": args.net, **result}), file=sys.stderr)
     if torch.distributed.is_initialized():

@@ -89,19 +89,13 @@ NETS = ("segmenter", "diffusion", "refiner")
 def load_trained(checkpoints: str | Path) -> dict[str, tuple[nn.Module, object]]:
     """``{net: (module in eval mode, config)}`` from ``CHECKPOINTS/{segmenter,diffusion,refiner}``
     run folders (their latest checkpoint) or checkpoint folders."""
-    from diffssc.checkpoint import latest_checkpoint, load_checkpoint
+    from diffssc.checkpoint import checkpoint_folder, load_checkpoint
     from diffssc.train import build_model
     from diffssc_runtime.errors import ModelError
 
     out = {}
     for net in NETS:
-        run = Path(checkpoints) / net
-        folder = latest_checkpoint(run) or run
-        if not (folder / "model.safetensors").is_file():
-            raise ModelError(
-                f"no {net} checkpoint under {run} (expected a run folder of `diffssc train {net} --out {run}`)"
-            )
-        ckpt = load_checkpoint(folder, with_state=False)
+        ckpt = load_checkpoint(checkpoint_folder(checkpoints, net), with_state=False)
         model = build_model(net, ckpt.config)
         model.load_state_dict(ckpt.weights)
         out[net] = (model.eval(), ckpt.config)
@@ -193,7 +187,10 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
 
 
 def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) -> dict:
-    """Export the four graphs + manifest into ``out_dir``.
+    """Export the four graphs + manifest into ``out_dir``, with the torch weights of the three
+    nets in ``out_dir/checkpoints/{segmenter,diffusion,refiner}/model.safetensors`` (weights and
+    config only, no optimizer state), so ``diffssc verify MODEL --checkpoints MODEL/checkpoints``
+    and fine-tuning (``diffssc train --init``) work from the model folder alone.
 
     Everything is written to a temporary folder next to ``out_dir`` first; then each file is
     moved in with an atomic rename, the manifest last (a reader that catches a half-replaced
@@ -207,6 +204,8 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
 
     from diffssc_runtime.errors import ModelError
     from diffssc_runtime.sessions import MANIFEST_KEY
+
+    from diffssc.checkpoint import checkpoint_folder
 
     from .specs import graph_specs
 
@@ -227,9 +226,14 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
             spec = specs[name]
             export_onnx(module, spec, spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, leading)
             names.append(f"{name}.onnx")
-        for net in NETS:  # the training configs travel with the model
+        for net in NETS:  # the training configs and the torch weights travel with the model
             (tmp / f"config_{net}.json").write_text(trained[net][1].to_json())
             names.append(f"config_{net}.json")
+            (tmp / "checkpoints" / net).mkdir(parents=True)
+            (out_dir / "checkpoints" / net).mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(checkpoint_folder(checkpoints, net) / "model.safetensors", tmp / "checkpoints" / net / "model.safetensors")
+            (tmp / "checkpoints" / net / "config.json").write_text(trained[net][1].to_json())
+            names += [f"checkpoints/{net}/model.safetensors", f"checkpoints/{net}/config.json"]
         (tmp / "manifest.json").write_text(text + "\n")
         for name in names + ["manifest.json"]:
             os.chmod(tmp / name, 0o644)
