@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -126,3 +127,32 @@ def test_cuda_training_checkpoints_resume_on_cpu(precision: str, data_root: Path
     gpu_first = [json.loads(line) for line in (tmp_path / "gpu" / "metrics.jsonl").read_text().splitlines()][0]
     assert abs(gpu_first["total"] - json.loads((tmp_path / "cpu" / "metrics.jsonl").read_text().splitlines()[0])["total"]) < 0.05 * abs(gpu_first["total"])
     assert cpu["step"] == 2
+
+
+def test_crops_keep_the_scene_density_inside_the_box(data_root: Path) -> None:
+    """data.crop_size: the diffusion target keeps exactly the scene-density draw inside the box
+    around a condition point, the condition keeps the box + margin, the refiner its own box."""
+    from diffssc.data import KittiFrames, diffusion_example, refiner_batch
+    from diffssc.diffusion import LocalAnisotropicDiffusion
+
+    base = small_config("diffusion")
+    d = base.to_dict()
+    d["data"].update({"crop_size": 6.0, "crop_margin": 1.0})
+    d["upsample"] = {"num_points": 2000, "repeats": 2}
+    cropped = Config.from_dict(d)
+    diff = LocalAnisotropicDiffusion(cropped.diffusion)
+    item = KittiFrames(data_root, ["00"])[0]
+    full = diffusion_example(item, np.random.default_rng(3), base, diff)
+    ex = diffusion_example(item, np.random.default_rng(3), cropped, diff)
+    assert full["y"].shape[0] == base.upsample.total and ex["y"].shape[0] < cropped.upsample.total
+    centre = None
+    for c in ex["cond_x"][:, :2]:  # the centre is a condition point: y within 3 m, cond within 4 m
+        if np.all(np.abs(ex["y"][:, :2] - c) <= 3.0 + 1e-6) and np.all(np.abs(ex["cond_x"][:, :2] - c) <= 4.0 + 1e-6):
+            centre = c
+            break
+    assert centre is not None
+    assert ex["y"].shape[0] > 0.5 * cropped.upsample.total * np.mean(np.all(np.abs(item["gt_points"][:, :2] - centre) <= 3.0, 1))
+    rb = refiner_batch([item], [np.random.default_rng(4)], cropped)
+    x, tgt = rb["x"][:, :2], rb["targets"][0][:, :2]
+    assert np.ptp(x, axis=0).max() <= 6.0 + 1.0 and np.ptp(tgt, axis=0).max() <= 6.0 + 1e-6
+    assert tgt.shape[0] > 3 * x.shape[0]  # k = 6 times the input density, same box

@@ -12,7 +12,7 @@
 # gate. OUT/gates/ keeps the gates.
 #   main: input-only, B, C, A (the shipped default: observed scan + carved, gated generated
 #   points), A without the gate, A without carving, A with nearest-observed classes, and A / B
-#   with the generated points only; short: C', D, E, F (60-step nets); steps: quality against
+#   with the generated points only (A also without the gate); short: C', D, E, F (60-step nets); steps: quality against
 #   sampler steps.
 set -euo pipefail
 shopt -s inherit_errexit
@@ -62,6 +62,7 @@ if [ "$WHAT" = main ] || [ "$WHAT" = all ]; then
   run A_no_carve "$MODEL" --no-carve --support-gate "$GA"
   run A_nearest "$MODEL" --semantics nearest-observed --support-gate "$GA"
   run A_generated "$MODEL" --generated-only --support-gate "$GA"
+  run A_generated_no_gate "$MODEL" --generated-only --no-gate
   run B_generated "$MODEL" --stages no-diffusion --generated-only --support-gate "$GB"
 fi
 if [ "$WHAT" = short ] || [ "$WHAT" = all ]; then

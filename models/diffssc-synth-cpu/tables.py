@@ -21,6 +21,7 @@ ROWS = [
     ("A_no_carve", "A without visibility carving", "--no-carve " + G.format("A")),
     ("A_nearest", "A, classes from the nearest observed point", "--semantics nearest-observed " + G.format("A")),
     ("A_generated", "A, generated points only (no observed points)", "--generated-only " + G.format("A")),
+    ("A_generated_no_gate", "A, generated points only, without the support gate", "--generated-only --no-gate"),
     ("B_generated", "B, generated points only", "--stages no-diffusion --generated-only " + G.format("B")),
     ("C_short_cosine", "C' (60 steps): cosine, no refinement",
      "--stages no-refine " + G.format("C_short_cosine") + " (model: synth-cpu-short)"),
