@@ -26,6 +26,7 @@ import torch
 from diffssc_runtime import classes, formats
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.pyramid import build_pyramid
+from diffssc_runtime.samplers import forward_noise
 from diffssc_runtime.upsample import labels_to_logits, subsample, subsample_indices
 
 from .config import Config
@@ -212,8 +213,7 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
     t = t_draw if t is None else int(t)
     eps = rng.standard_normal(y.shape).astype(np.float32)  # [N*, 3 + C]
     drop = bool(rng.random() < config.guidance.drop_prob)
-    sigma = float(diffusion.schedule.sigma(t))
-    y_t = (y + sigma * diffusion.w_diag_np.astype(np.float32) * eps).astype(np.float32)  # Eq. (local diffusion)
+    y_t = forward_noise(y, t, eps, diffusion.schedule, diffusion.w_diag_np.astype(np.float32)).astype(np.float32)  # [N*, 3 + C]
     return {"cond_x": cond_x, "y": y, "y_t": y_t, "eps": eps, "t": np.int64(t), "drop": np.bool_(drop)}
 
 
