@@ -30,7 +30,8 @@ import torch
 from .config import Config, load_config
 from .data import sample_rng
 from .devices import resolve_device
-from .tasks import DiffusionTask, build_model, tensorize
+from .tasks import DiffusionTask, build_model
+from .tensors import tensorize
 
 __all__ = ["bench_train", "bench_train_main", "bench_data"]
 

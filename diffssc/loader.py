@@ -21,7 +21,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from .data import global_batch_indices, sample_rng
-from .tasks import Batch, NetTask, tensorize
+from .tasks import Batch, NetTask
+from .tensors import tensorize
 
 __all__ = ["StepBatches", "step_loader"]
 

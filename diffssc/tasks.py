@@ -30,25 +30,12 @@ from .config import NETS, Config, TrainConfig
 from .data import KittiFrames, diffusion_batch, refiner_batch, segmenter_batch
 from .diffusion import LocalAnisotropicDiffusion
 from .losses import diffusion_loss
+from .tensors import tensorize
 from .models import DiffusionModel, Refiner, Segmenter, chamfer_distance, class_weights, propagate, segmentation_loss
 
-__all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "TASKS", "make_task", "build_model", "tensorize"]
+__all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "TASKS", "make_task", "build_model"]
 
 Batch = dict[str, Any]
-
-
-def tensorize(obj: Any, device: torch.device | str | None = None, non_blocking: bool = False) -> Any:
-    """numpy arrays -> torch tensors (no copy), recursively through dicts / lists / tuples; with
-    ``device`` every tensor is moved there (``non_blocking`` for pinned host memory)."""
-    if isinstance(obj, np.ndarray):
-        obj = torch.from_numpy(np.ascontiguousarray(obj))
-    if isinstance(obj, Tensor):
-        return obj if device is None else obj.to(device, non_blocking=non_blocking)
-    if isinstance(obj, dict):
-        return {k: tensorize(v, device, non_blocking) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return type(obj)(tensorize(v, device, non_blocking) for v in obj)
-    return obj
 
 
 def _per_scan(x: Tensor, sizes: list[int]) -> list[Tensor]:

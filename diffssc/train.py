@@ -39,7 +39,8 @@ from .checkpoint import checkpoint_folder, latest_checkpoint, load_checkpoint, s
 from .config import NETS, Config, TrainConfig, load_config
 from .devices import autocast, ddp_backend, dist_env, resolve_device
 from .loader import StepBatches, step_loader
-from .tasks import NetTask, build_model, make_task, tensorize
+from .tasks import NetTask, build_model, make_task
+from .tensors import tensorize
 
 __all__ = ["TrainOptions", "train_main", "train", "build_model", "lr_at", "total_steps", "with_overrides"]
 

@@ -21,6 +21,7 @@ from diffssc.config import Config, DenoiserConfig
 from diffssc.diffusion import DiffusionConfig
 from diffssc_runtime.schedules import NoiseSchedule
 from diffssc.sparse import Maps
+from diffssc.tensors import tensorize
 from diffssc_runtime.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
 from diffssc_runtime.pyramid import level_strides
 
@@ -33,7 +34,7 @@ __all__ = ["Denoiser", "DiffusionModel", "DenoiserAdapter", "maps_to_torch", "st
 
 def maps_to_torch(arrays: dict[str, np.ndarray], device: torch.device | str | None = None) -> Maps:
     """numpy int64 index arrays -> torch int64 tensors (``torch.from_numpy``, no copy on CPU)."""
-    return {k: torch.from_numpy(np.ascontiguousarray(v)).to(device) for k, v in arrays.items()}
+    return tensorize(arrays, device)
 
 
 def stage_fusion_strides(levels: int) -> list[int]:
