@@ -17,6 +17,7 @@ confusion matrix follows from the per-class counts of scored target voxels.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -128,14 +129,17 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
                          f"truth (run `diffssc data gt --root {root} --sequence SS`)")
     t0 = time.perf_counter()
     frames: list[GateFrame] = []
+    digest = hashlib.sha256()  # identifies the data (scans + ground truth), not where it lay
     for f in gt:
         scan_path = root / "sequences" / f.sequence / "velodyne" / f"{f.frame}.bin"
         if not scan_path.is_file():
             raise InputError(f"{scan_path}: scan of ground-truth frame {f.sequence}/{f.frame} missing")
-        res = pipe.complete(formats.read_scan(scan_path), steps=steps, sampler=sampler, seed=seed, stages=stages,
-                            gate=False)
+        scan = formats.read_scan(scan_path)
+        res = pipe.complete(scan, steps=steps, sampler=sampler, seed=seed, stages=stages, gate=False)
         n = len(res.input_points)  # the completed scene: observed points first, labelled as evaluate reads them
         target, invalid = load_gt(f, volume)
+        for part in (f"{f.sequence}/{f.frame}".encode(), scan.tobytes(), target.tobytes(), invalid.tobytes()):
+            digest.update(part)
         frames.append(gate_frame(res.points[:n], res.labels[:n], res.points[n:], res.labels[n:], target, invalid, volume))
         log(f"calibrate: {f.sequence}/{f.frame}: {len(res.points) - n} generated points")
     t1 = time.perf_counter()
@@ -143,7 +147,8 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
     before, after = gated_scores(frames, np.full(NUM_CLASSES, np.inf)), gated_scores(frames, radius)
     settings = res.settings
     provenance = {
-        "data_root": str(root.resolve()), "sequences": sorted(wanted), "frames": len(frames),
+        "sequences": sorted(wanted), "frames": len(frames), "frame_list": [f"{f.sequence}/{f.frame}" for f in gt],
+        "data_sha256": digest.hexdigest(),
         "volume": volume.name, "stages": stages, "sampler": settings.get("sampler"), "steps": settings.get("steps"),
         "seed": seed, "radius_grid": [None if not np.isfinite(r) else r for r in RADIUS_GRID],
         "objective": "per-class SSC IoU, coordinate ascent in class order, ties -> smaller radius",

@@ -156,6 +156,9 @@ def test_calibrate_cli_writes_a_gate_the_model_loads(tiny_model: dict[str, Path]
     gate = read_gate(model / GATE_FILE)
     cal = gate.calibration
     assert cal["frames"] == 2 and cal["sequences"] == ["00"] and cal["volume"] == "kitti"
+    # provenance names the data by frames and a hash of scans + ground truth, never by a machine path
+    assert cal["frame_list"] == ["00/000000", "00/000005"] and len(cal["data_sha256"]) == 64
+    assert str(tiny_model["data"]) not in (model / GATE_FILE).read_text() and "data_root" not in cal
     grid = {None if not np.isfinite(r) else r for r in RADIUS_GRID}
     assert set(gate.radii) == set(CLASS_NAMES[1:]) and set(gate.radii.values()) <= grid
     assert set(cal["gated"]) >= {"iou", "miou", "precision", "per_class"}
