@@ -12,7 +12,7 @@ gradient average equals the single-process gradient of the whole global batch):
 - diffusion: :func:`diffssc.losses.diffusion_loss` (Eq. regularization) over the scan's points,
   i.e. the global moments are taken per scan (the scene), not over the pooled batch.
 - refiner: symmetric Chamfer distance (sum of the two mean squared nearest distances,
-  :func:`diffssc.models.refiner.chamfer_distance`) between the ``k N`` refined points and the target.
+  :func:`diffssc.models.refiner.squared_chamfer_distance`) between the ``k N`` refined points and the target.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from .data import KittiFrames, diffusion_batch, refiner_batch, segmenter_batch
 from .diffusion import LocalAnisotropicDiffusion
 from .losses import diffusion_loss
 from .tensors import tensorize
-from .models import DiffusionModel, Refiner, Segmenter, chamfer_distance, class_weights, propagate, segmentation_loss
+from .models import DiffusionModel, Refiner, Segmenter, squared_chamfer_distance, class_weights, propagate, segmentation_loss
 
 __all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "TASKS", "make_task", "build_model"]
 
@@ -225,9 +225,9 @@ class RefinerTask(NetTask):
         per = []
         for xs, off, tgt in zip(_per_scan(b["x"], b["sizes"]), _per_scan(out, b["sizes"]), b["targets"]):
             pts, _ = propagate(xs[:, :3], xs[:, 3:], off)  # [N k, 3]
-            per.append(chamfer_distance(pts, tgt))
+            per.append(squared_chamfer_distance(pts, tgt))
         total = torch.stack(per).mean()
-        return total, {"chamfer": total}
+        return total, {"chamfer_sq": total}
 
     @torch.no_grad()
     def validate(self, model: nn.Module, device: torch.device) -> dict[str, float]:

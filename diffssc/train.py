@@ -237,7 +237,7 @@ class _Run:
             val = self.after_step(last) or val
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{last.get('total', last.get('ce', last.get('chamfer', 0.0))):.4f}")
+                bar.set_postfix(loss=f"{last.get('total', last.get('ce', last.get('chamfer_sq', 0.0))):.4f}")
         if bar is not None:
             bar.close()
         return {"step": self.stop, "last": last, "val": val, "device": str(self.device)}

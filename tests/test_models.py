@@ -9,7 +9,7 @@ import torch
 from diffssc.checkpoint import load_checkpoint, save_checkpoint
 from diffssc.config import Config, config_names, load_config
 from diffssc.diffusion import onehot_to_logits
-from diffssc.models import DiffusionModel, Refiner, Segmenter, chamfer_distance, maps_to_torch, propagate
+from diffssc.models import DiffusionModel, Refiner, Segmenter, squared_chamfer_distance, maps_to_torch, propagate
 from diffssc.models.denoiser import DenoiserAdapter
 from diffssc.train import build_model
 from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
@@ -139,10 +139,10 @@ def test_chamfer_matches_bruteforce() -> None:
     a, b = rng.normal(size=(300, 3)), rng.normal(size=(211, 3))
     d = ((a[:, None, :] - b[None, :, :]) ** 2).sum(-1)
     ref = d.min(1).mean() + d.min(0).mean()
-    got = chamfer_distance(torch.from_numpy(a), torch.from_numpy(b), chunk=64)
+    got = squared_chamfer_distance(torch.from_numpy(a), torch.from_numpy(b), chunk=64)
     assert abs(float(got) - ref) < 1e-10
     ta = torch.from_numpy(a).requires_grad_()
-    chamfer_distance(ta, torch.from_numpy(b), chunk=64).backward()
+    squared_chamfer_distance(ta, torch.from_numpy(b), chunk=64).backward()
     assert ta.grad is not None and torch.isfinite(ta.grad).all()
 
 

@@ -62,7 +62,7 @@ def test_refiner_trains_and_validates(data_root: Path, tmp_path: Path) -> None:
     d = cfg.to_dict()
     d["training"]["refiner"]["val_interval"] = 4
     res = train("refiner", Config.from_dict(d), data_root, tmp_path / "ref", TrainOptions(progress=False))
-    assert res["step"] == 4 and res["last"]["chamfer"] > 0 and "iou" in res["val"]
+    assert res["step"] == 4 and res["last"]["chamfer_sq"] > 0 and "iou" in res["val"]
 
 
 def _cli_args(net: str, cfg: Config, path: Path, data_root: Path, out: Path, **kw: object) -> argparse.Namespace:
