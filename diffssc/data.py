@@ -249,8 +249,8 @@ def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
     probabilities = softmax(logit map + N(0, ``logit_noise``^2)). Target: ``num_points * k``
     GT points (Chamfer). Returns ``x`` [N, 3 + C], ``batch``, ``maps``, ``targets`` (list)."""
     rc, c, lm = config.refiner, config.num_classes, config.diffusion.logit_map
-    crop, half = config.data.crop_size > 0, config.data.crop_size / 2
-    count = config.upsample.total if crop else rc.num_points  # cropped: the inference density
+    half = config.data.crop_size / 2
+    count = config.upsample.total if half > 0 else rc.num_points  # cropped: the inference density
     xs, targets = [], []
     for item, rng in zip(items, rngs):
         gt, gl = item["gt_points"], item["gt_labels"]
@@ -263,7 +263,7 @@ def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
         probs /= probs.sum(axis=1, keepdims=True)
         xs.append(np.concatenate([xyz, probs], axis=1).astype(np.float32))
         tgt = subsample(gt, count * rc.k, rng)
-        targets.append(tgt[in_crop(tgt, centre, half)].astype(np.float32) if crop else tgt.astype(np.float32))
+        targets.append(tgt[in_crop(tgt, centre, half)].astype(np.float32))
     batch = _cat_batch([x.shape[0] for x in xs])
     x = np.concatenate(xs)
     pyr = build_pyramid(x, rc.voxel_size, rc.unet.levels, batch=batch)
