@@ -46,7 +46,7 @@ def test_verify_passes_per_graph_and_full_loop(tiny_model):
         (s, n) for s in ("ddpm", "ddim", "dpmsolver++") for n in (1, 10, 50)
     }
     for r in report.loops:
-        assert r["teacher_forced_eps_max_abs"] <= 1e-4
+        assert r["teacher_forced_eps_max_abs"] <= 1e-4 and r["teacher_forced_outlier_fraction"] == 0.0
         assert r["free_points_within_1mm"] >= 0.999 and r["free_class_agreement"] >= 0.999
 
 
