@@ -2,7 +2,8 @@
 
 Everything data-dependent (hashing, neighbour search, voxelization) happens here and enters
 the ONNX graphs as integer index tensors (DESIGN.md, "The export-friendly sparse core"). The
-graphs then only Gather, MatMul, Add, ScatterND (unique indices, no reduction) and CumSum.
+graphs then only Gather, MatMul, ReduceSum, Concat and CumSum (a ``ConvPlan``; no scatter).
+Training evaluates the same plan's segment sum with one ``index_add_`` (``slot_rows``).
 
 Conventions
 -----------
@@ -12,8 +13,7 @@ Conventions
   voxelization is deterministic and independent of the input point order.
 * Kernel maps are **output-centric pair lists grouped by kernel offset**: for offset ``k``
   the slice ``splits[k]:splits[k+1]`` of ``in_idx`` / ``out_idx`` lists the (input row,
-  output row) pairs. Within one offset every output row appears at most once, so the graph can
-  accumulate offset by offset with a gather-add-scatter that has unique indices.
+  output row) pairs. Within one offset every output row appears at most once.
 * "No neighbour" is expressed by absence from the pair list; dense views (``dense_neighbors``)
   use the sentinel ``num_in`` (one past the last row), which graphs map to a zero row.
 * Submanifold maps leave out the centre offset: it is the identity and the conv applies its
