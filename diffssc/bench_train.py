@@ -70,12 +70,18 @@ def _timed_step(task: DiffusionTask, model: torch.nn.Module, opt: torch.optim.Op
     return t1 - t0, t2 - t1, time.perf_counter() - t0, float(loss.detach())
 
 
-def _curve(task: DiffusionTask, config: Config, steps: int, device: torch.device, sync: Any) -> dict[str, Any]:
+def _twin_models(config: Config, device: torch.device) -> tuple[list[torch.nn.Module], list[torch.optim.Optimizer]]:
+    """Two identical freshly initialised diffusion models (today's path, baseline) and their AdamW."""
     tc = config.training.diffusion
     torch.manual_seed(tc.seed)
     models = [build_model("diffusion", config).to(device)]
     models.append(copy.deepcopy(models[0]))
-    opts = [torch.optim.AdamW(m.parameters(), lr=tc.lr, weight_decay=tc.weight_decay) for m in models]
+    return models, [torch.optim.AdamW(m.parameters(), lr=tc.lr, weight_decay=tc.weight_decay) for m in models]
+
+
+def _curve(task: DiffusionTask, config: Config, steps: int, device: torch.device, sync: Any) -> dict[str, Any]:
+    tc = config.training.diffusion
+    models, opts = _twin_models(config, device)
     curves: list[list[float]] = [[], []]
     for g in range(steps):
         items = [task.train_set[(g * tc.batch_size + j) % len(task.train_set)] for j in range(tc.batch_size)]
@@ -103,13 +109,10 @@ def bench_train(config: Config, data_root: Path, repeats: int = 5, device_name: 
         t0 = time.perf_counter()
         batch = task.make_batch(items, rngs())
         data_times.append(time.perf_counter() - t0)
-    torch.manual_seed(tc.seed)
-    models = [build_model("diffusion", config).to(device)]
-    models.append(copy.deepcopy(models[0]))
-    with torch.no_grad():
-        losses = [float(task.loss(m, tensorize(b, device))[0]) for m, b in zip(models, (batch, _plan_only(batch)))]
-    opts = [torch.optim.AdamW(m.parameters(), lr=tc.lr, weight_decay=tc.weight_decay) for m in models]
+    models, opts = _twin_models(config, device)
     feeds = [tensorize(batch, device), tensorize(_plan_only(batch), device)]
+    with torch.no_grad():
+        losses = [float(task.loss(m, f)[0]) for m, f in zip(models, feeds)]
     times: list[list[tuple[float, ...]]] = [[], []]
     for r in range(repeats + 1):
         for k in (0, 1):
