@@ -19,7 +19,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "train": ("diffssc.train", "train_main", "train"),
     "export": ("diffssc_export.onnx_export", "export_main", "export"),
     "verify": ("diffssc_export.verify", "verify_main", "export"),
-    "complete": ("diffssc_runtime.complete", "complete_main", None),
+    "complete": ("diffssc_commands.complete", "complete_main", None),
     "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
     "calibrate": ("diffssc_runtime.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
@@ -27,6 +27,11 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "info": ("diffssc_runtime.sessions", "info_main", None),
     "demo": ("diffssc_runtime.demo", "demo_main", None),
 }
+
+
+#: Sampler names as the runtime spells them (``diffssc_runtime.samplers.SAMPLER_NAMES``; a test
+#: holds the two equal so that this module stays free of numpy at import).
+SAMPLER_CHOICES = ("ddpm", "ddim", "dpmsolver++")
 
 
 class CliError(Exception):
@@ -106,14 +111,15 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true")
     v.set_defaults(target="verify")
 
-    c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG")
-    c.add_argument("scan", help="velodyne .bin / .ply / .npz file, or a folder of them")
+    c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG (a scan, folder or dataset)")
+    c.add_argument("scan", help="velodyne .bin / .ply / .npz file, a folder of them, or a dataset root "
+                                "(sequences/SS/velodyne/)")
     c.add_argument("--model", required=True, help="exported model folder")
     c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
-    c.add_argument("--sampler", choices=["ddpm", "ddim", "dpmsolver++"], default=None)
-    c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    c.add_argument("--sampler", choices=list(SAMPLER_CHOICES), default=None)
+    c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
+    c.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
+    c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (per Ray actor with --ray)")
     c.add_argument("--labels", default=None, help="external per-point labels/logits instead of the segmenter")
     c.add_argument("--stages", choices=["full", "no-diffusion", "no-refine", "input"], default="full",
                    help="ablations: no-diffusion = segmentation + refinement (paper B), no-refine = "
@@ -134,6 +140,17 @@ def build_parser() -> argparse.ArgumentParser:
     gate_group.add_argument("--support-gate", default=None, metavar="JSON",
                    help="use this support gate (from `diffssc calibrate --out`) instead of the model's")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
+    c.add_argument("--sequences", nargs="+", default=None, help="dataset root: only these sequences, e.g. 11 12")
+    c.add_argument("--shard", default=None, metavar="I/N",
+                   help="complete every N-th scan from the I-th (0 <= I < N), e.g. an array job's task I of N")
+    c.add_argument("--overwrite", action="store_true",
+                   help="redo the scans of an --out made with other settings (default: refuse)")
+    c.add_argument("--fail-fast", action="store_true",
+                   help="folder runs: stop at the first scan that fails (default: record it and go on)")
+    c.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="complete on Ray actors: a local instance, or the cluster at ADDRESS ('auto', "
+                        "'ray://head:10001'); needs the 'cluster' extra")
+    c.add_argument("--actors", type=int, default=None, help="--ray: actor count (default: CPUs / --threads)")
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
     c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
     c.add_argument("--out", required=True)
@@ -153,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--volume", choices=["pano", "kitti"], default="pano")
     cal.add_argument("--stages", choices=["full", "no-diffusion", "no-refine"], default="full")
     cal.add_argument("--steps", type=int, default=None)
-    cal.add_argument("--sampler", choices=["ddpm", "ddim", "dpmsolver++"], default=None)
+    cal.add_argument("--sampler", choices=list(SAMPLER_CHOICES), default=None)
     cal.add_argument("--seed", type=int, default=0)
     cal.add_argument("--threads", type=int, default=None)
     cal.add_argument("--out", default=None, help="gate JSON to write (default: MODEL_DIR/support_gate.json)")
@@ -190,6 +207,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     target = "bench train" if args.target == "bench" and args.what == "train" else args.target
     try:
         rc = _resolve(target)(args)
+    except KeyboardInterrupt:
+        print("diffssc: interrupted; files written so far are complete (no partial file is left) - "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
     except CliError as exc:
         print(f"diffssc: error: {exc}", file=sys.stderr)
         return 2

@@ -71,12 +71,13 @@ def bench_step(model_dir: str | None, repeats: int = 10) -> dict:
 _PIPELINE_SCRIPT = """
 import json, resource, sys, time
 import numpy as np
+from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
 from diffssc_export.bench import bench_scan
 scan, source = bench_scan()
 pipe = Pipeline.from_dir(sys.argv[1], threads=int(sys.argv[2]))
 t0 = time.perf_counter()
-res = pipe.complete(scan, steps=int(sys.argv[3]), seed=0)
+res = pipe.complete(scan, CompletionOptions(steps=int(sys.argv[3]), seed=0))
 dt = time.perf_counter() - t0
 rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps({"pipeline_s": round(dt, 2), "peak_rss_mb": round(rss, 1), "steps": int(sys.argv[3]),

@@ -203,7 +203,7 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
     import tempfile
 
     from diffssc_runtime.errors import ModelError
-    from diffssc_runtime.sessions import MANIFEST_KEY
+    from diffssc_runtime.sessions import MANIFEST_KEY, file_sha256
 
     from diffssc.checkpoint import checkpoint_folder
 
@@ -234,7 +234,9 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
             shutil.copyfile(checkpoint_folder(checkpoints, net) / "model.safetensors", tmp / "checkpoints" / net / "model.safetensors")
             (tmp / "checkpoints" / net / "config.json").write_text(trained[net][1].to_json())
             names += [f"checkpoints/{net}/model.safetensors", f"checkpoints/{net}/config.json"]
-        (tmp / "manifest.json").write_text(text + "\n")
+        # manifest.json adds the sha256 of each graph file (they embed the manifest without it)
+        manifest = {**manifest, "files": {n: file_sha256(tmp / n) for n in names if n.endswith(".onnx")}}
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         for name in names + ["manifest.json"]:
             os.chmod(tmp / name, 0o644)
             os.replace(tmp / name, out_dir / name)

@@ -30,6 +30,7 @@ from .classes import NUM_CLASSES
 from .errors import InputError
 from .evaluate import find_gt_frames, load_gt
 from .formats import Volume
+from .options import CompletionOptions
 from .pipeline import Pipeline
 from .io_utils import check_writable_dir
 from .support_gate import GATE_FILE, SupportGateConfig, write_gate
@@ -135,7 +136,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
         if not scan_path.is_file():
             raise InputError(f"{scan_path}: scan of ground-truth frame {f.sequence}/{f.frame} missing")
         scan = formats.read_scan(scan_path)
-        res = pipe.complete(scan, steps=steps, sampler=sampler, seed=seed, stages=stages, gate=False)
+        res = pipe.complete(scan, CompletionOptions(steps=steps, sampler=sampler, seed=seed, stages=stages, gate=False))
         n = len(res.input_points)  # the completed scene: observed points first, labelled as evaluate reads them
         target, invalid = load_gt(f, volume)
         for part in (f"{f.sequence}/{f.frame}".encode(), scan.tobytes(), target.tobytes(), invalid.tobytes()):

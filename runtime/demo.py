@@ -13,11 +13,12 @@ import json
 import time
 from pathlib import Path
 
-from .complete import output_paths, write_outputs
+from .outputs import output_paths, write_outputs
 from .evaluate import evaluate
 from .formats import read_scan
 from .groundtruth import GroundTruthConfig, build_ground_truth
 from .io_utils import atomic_write_bytes
+from .options import CompletionOptions
 from .pipeline import Pipeline
 from .synth import SPLIT_SEEDS
 from .synth.sequence import SynthConfig, write_sequence
@@ -35,7 +36,7 @@ def run_demo(out: Path, model: Path, frames: int = 10, steps: int | None = None,
     t_data = time.perf_counter() - t0
     pipe = Pipeline.from_dir(model)
     scan = read_scan(data / "sequences" / seq / "velodyne" / "000000.bin")
-    result = pipe.complete(scan, steps=steps, seed=seed)
+    result = pipe.complete(scan, CompletionOptions(steps=steps, seed=seed))
     paths = output_paths(out / "prediction", seq, "000000")
     write_outputs(result, paths)
     scores = {vol: evaluate(out / "prediction", data, vol) for vol in ("kitti", "pano")}

@@ -32,6 +32,7 @@ import numpy as np
 
 from . import classes, formats, metrics
 from .errors import InputError
+from .classes import NUM_CLASSES
 from .formats import Volume
 
 
@@ -93,7 +94,13 @@ def load_point_prediction(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) != len(lab):
         raise InputError(f"{path}: need points [N, 3] and labels [N], got {pts.shape} / {lab.shape}")
     formats.check_finite(pts, path)
-    return pts, lab.astype(np.int64)
+    lab = lab.astype(np.int64)
+    bad = (lab < 0) | (lab >= NUM_CLASSES)  # [N]
+    if bad.any():
+        raise InputError(f"{path}: {int(bad.sum())} labels outside the learning classes 0..{NUM_CLASSES - 1} "
+                         f"(e.g. {int(lab[bad][0])}); predictions carry learning classes - map raw SemanticKITTI ids "
+                         "with learning_map (diffssc_runtime.classes.learning_map) first")
+    return pts, lab
 
 
 def _crop(points: np.ndarray, volume: Volume) -> np.ndarray:

@@ -263,7 +263,29 @@ def read_poses(path: PathLike) -> np.ndarray:
         poses = np.array(rows, dtype=np.float64).reshape(-1, 3, 4)  # [M, 3, 4]
     except ValueError:
         raise InputError(f"{path}: non-numeric values in poses") from None
+    check_poses(poses, path)
     return to_homogeneous(poses)
+
+
+#: Pose translations beyond this (metres) are refused: no drive leaves a 1000 km box.
+MAX_POSE_TRANSLATION = 1e6
+
+
+def check_poses(poses: np.ndarray, path: PathLike) -> None:
+    """Refuse poses ``[M, 3|4, 4]`` with NaN/Inf values, translations beyond 1000 km or a
+    rotation block that is not a rotation (orthonormal, det +1, to 1e-3), naming the line."""
+    rot, t = poses[:, :3, :3], poses[:, :3, 3]  # [M, 3, 3], [M, 3]
+    finite = np.isfinite(poses.reshape(len(poses), -1)).all(axis=1)  # [M]
+    with np.errstate(invalid="ignore", over="ignore"):
+        ortho = np.abs(np.einsum("mij,mkj->mik", rot, rot) - np.eye(3)).max(axis=(1, 2)) <= 1e-3
+        ortho &= np.abs(np.linalg.det(np.where(finite[:, None, None], rot, np.eye(3))) - 1.0) <= 1e-3
+        near = np.abs(t).max(axis=1) <= MAX_POSE_TRANSLATION
+    for ok, what in ((finite, "NaN/Inf values"), (near, f"a translation beyond {MAX_POSE_TRANSLATION:g} m"),
+                     (ortho, "a rotation block that is not a rotation matrix")):
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            raise InputError(f"{path}:{bad[0] + 1}: pose with {what} ({bad.size} such line(s)); fix or "
+                             "regenerate the poses (one 3x4 [R | t] row-major per scan)")
 
 
 def write_poses(path: PathLike, poses: np.ndarray) -> None:
@@ -445,6 +467,11 @@ def read_npz(path: PathLike, required: Iterable[str] = ()) -> dict[str, np.ndarr
     p = Path(path)
     if not p.is_file():
         raise InputError(f"NPZ file not found: {p}")
+    with open(p, "rb") as f:
+        magic = f.read(4)
+    if magic != b"PK\x03\x04":
+        raise InputError(f"{p}: not an NPZ archive (an .npz is a zip of .npy arrays, as numpy.savez writes; "
+                         f"this file starts with {magic!r}); write it with np.savez(path, points=...)")
     try:
         with np.load(p, allow_pickle=False) as z:
             out = {k: z[k] for k in z.files}

@@ -22,17 +22,19 @@ reference runs.
 
 from __future__ import annotations
 
+import contextlib
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from .denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
 from .errors import InputError
 from .geometry import NearestIndex
+from .options import CompletionOptions
 from .pyramid import build_pyramid
 from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample, seeded_noise
 from .schedules import NoiseSchedule, ScheduleConfig
@@ -41,12 +43,10 @@ from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
 from .upsample import labels_to_logits, subsample_indices, upsample_scan
 from .visibility import VisibilityConfig, free_space_mask
 
-#: Scans with more points than this are subsampled (with a warning) before completion.
-MAX_INPUT_POINTS = 1_000_000
-SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
-STAGES = ("full", "no-diffusion", "no-refine", "input")
-#: How generated points get their class (``Pipeline.complete(semantics=...)``).
-SEMANTICS = ("diffusion", "nearest-observed")
+#: Scans with more points in range than this are subsampled (with a warning) before completion:
+#: the segmenter needs about 8 KB per point (1M points: 8.2 GB peak), so this keeps a scan of
+#: a 128-beam sensor whole and any larger cloud under about 2.5 GB.
+MAX_INPUT_POINTS = 250_000
 
 
 def softmax(logits: np.ndarray) -> np.ndarray:
@@ -112,34 +112,36 @@ class Pipeline:
     # -- stages --------------------------------------------------------------------------
 
     def prepare_scan(self, scan: np.ndarray, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """Validate a scan ``[N, >=3]`` and crop it to V_sphere; huge scans are subsampled.
+        """Validate a scan ``[N, >=3]`` and crop it to V_sphere; scans with more than
+        ``MAX_INPUT_POINTS`` points in range are subsampled (with a warning) before any
+        per-point work (the segmenter's memory grows with the points: about 8 KB each).
 
-        Returns the scan ``[N', 4]`` and the row of each kept point in the input ``[N']``."""
+        Returns the scan ``[N', 4]`` float32 and the row of each kept point in the input ``[N']``."""
         scan = np.asarray(scan, dtype=np.float32)
         if scan.ndim != 2 or scan.shape[1] < 3:
             raise InputError(f"scan must have shape [N, 3] or [N, 4], got {scan.shape}")
-        if scan.shape[1] == 3:
-            scan = np.concatenate([scan, np.zeros((scan.shape[0], 1), np.float32)], axis=1)
-        scan = scan[:, :4]
         if scan.shape[0] == 0:
             raise InputError("empty scan (0 points): nothing to complete")
-        bad = ~np.isfinite(scan).all(axis=1)
-        if bad.any():
-            raise InputError(f"scan has {int(bad.sum())} points with NaN/Inf values; drop them first")
+        for cols, what in ((slice(0, 3), "x, y, z coordinates"), (slice(3, 4), "remission (4th column)")):
+            bad = int((~np.isfinite(scan[:, cols])).any(axis=1).sum())
+            if bad:
+                raise InputError(f"{bad} of {scan.shape[0]} points have NaN/Inf {what}; drop or fix them first")
         r = float(self.manifest.get("max_range", 60.0))
-        keep = np.linalg.norm(scan[:, :3], axis=1) <= r
-        if not keep.any():
-            raise InputError(f"no point of the scan lies within V_sphere ({r} m of the sensor)")
-        rows = np.flatnonzero(keep)
-        scan = scan[keep]
-        if scan.shape[0] > MAX_INPUT_POINTS:
+        dist = np.linalg.norm(scan[:, :3], axis=1)  # [N]
+        rows = np.flatnonzero(dist <= r)  # [N']
+        if rows.size == 0:
+            far = float(dist.min())
+            raise InputError(f"no point of the scan lies within V_sphere ({r:g} m of the sensor; the closest is "
+                             f"{far:.1f} m away): is it in the LiDAR frame, in metres?")
+        if rows.size > MAX_INPUT_POINTS:
             warnings.warn(
-                f"scan has {scan.shape[0]} points within {r} m; subsampling to {MAX_INPUT_POINTS} "
+                f"scan has {rows.size} points within {r:g} m; subsampling to {MAX_INPUT_POINTS} "
                 "(diffssc_runtime.pipeline.MAX_INPUT_POINTS)", stacklevel=2,
             )
-            idx = np.sort(np.random.default_rng(seed).choice(scan.shape[0], MAX_INPUT_POINTS, replace=False))
-            scan, rows = scan[idx], rows[idx]
-        return scan, rows
+            rows = rows[np.sort(np.random.default_rng(seed).choice(rows.size, MAX_INPUT_POINTS, replace=False))]
+        out = np.zeros((rows.size, 4), np.float32)  # [N', 4]; a scan without remission gets 0
+        out[:, : min(scan.shape[1], 4)] = scan[rows, :4]
+        return out, rows
 
     def segment(self, scan: np.ndarray) -> np.ndarray:
         """Segmenter graph: ``[N, 4]`` -> logits ``[N, C]``."""
@@ -229,8 +231,6 @@ class Pipeline:
         """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""
         cfg = dict(self.manifest["sampler"])
         if name is not None:
-            if name not in SAMPLERS:
-                raise InputError(f"unknown sampler {name!r}; choose one of {', '.join(SAMPLERS)}")
             cfg["name"] = name
         if steps is not None:
             cfg["steps"] = int(steps)
@@ -266,121 +266,41 @@ class Pipeline:
 
     # -- the whole pipeline --------------------------------------------------------------
 
-    def complete(
-        self,
-        points: np.ndarray,
-        steps: int | None = None,
-        sampler: str | None = None,
-        guidance: float | None = None,
-        seed: int = 0,
-        labels: np.ndarray | None = None,
-        stages: str = "full",
-        progress: Callable[[int, int], None] | None = None,
-        num_points: int | None = None,
-        repeats: int | None = None,
-        merge_input: bool = True,
-        carve: bool = True,
-        visibility: VisibilityConfig | None = None,
-        semantics: str = "diffusion",
-        gate: bool = True,
-    ) -> Completion:
-        """Complete one scan.
+    def complete(self, points: np.ndarray, options: CompletionOptions | None = None,
+                 labels: np.ndarray | None = None, progress: Callable[[int, int], None] | None = None,
+                 visibility: VisibilityConfig | None = None) -> Completion:
+        """Complete one scan, stage by stage (paper Fig. 2).
 
         Args:
             points: ``[N, 4]`` (x, y, z, remission) or ``[N, 3]`` in the LiDAR frame, metres.
-            steps: sampler steps S, ``1 <= S <= T`` (default: the manifest's).
-            sampler: ``ddpm``, ``ddim`` or ``dpmsolver++`` (default: the manifest's).
-            guidance: classifier-free guidance weight (default: the manifest's; 1 = off).
-            seed: noise seed (same seed, same inputs -> same output).
+            options: the settings (:class:`CompletionOptions`; default: the manifest's).
             labels: external per-point labels ``[N]`` or logits ``[N, C]`` replacing the
                 segmenter (rows must match ``points`` before cropping).
-            stages: ``full``; ``no-diffusion`` (segmentation + refinement, paper ablation B);
-                ``no-refine`` (diffusion without refinement, C); ``input`` (the segmented input
-                scan only, the completion baseline).
             progress: ``progress(step, total)`` after every denoiser call.
-            num_points / repeats: upsampling override (default: the manifest's, as trained).
-            merge_input: the completed scene = the observed (cropped) scan points with their
-                segmenter labels, then the generated points (default); False returns the
-                generated points only.
-            carve: drop generated points lying in space the scan saw as free (visibility
-                carving, :mod:`diffssc_runtime.visibility`; default on).
             visibility: range-image resolution and margin of the carving (defaults).
-            semantics: class of a generated point: ``diffusion`` (the sampled semantic
-                channels) or ``nearest-observed`` (the segmenter class of the closest observed
-                point, label transfer after the points moved).
-            gate: apply the model's per-class support gate (``self.support_gate``; nothing
-                happens when the model folder has none) after carving and semantics.
         """
-        if stages not in STAGES:
-            raise InputError(f"unknown stages {stages!r}; choose one of {', '.join(STAGES)}")
-        if semantics not in SEMANTICS:
-            raise InputError(f"unknown semantics {semantics!r}; choose one of {', '.join(SEMANTICS)}")
-        diffusion, refine = stages in ("full", "no-refine"), stages in ("full", "no-diffusion")
-        timings: dict[str, float] = {}
+        opts = options or CompletionOptions()
+        trace = _Trace({}, {})
+        timings, settings = trace.timings, trace.settings
         t0 = time.perf_counter()
-        raw = np.asarray(points)
-        scan, rows = self.prepare_scan(raw, seed)
-        if labels is not None:
-            labels = np.asarray(labels)
-            if labels.shape[0] != raw.shape[0]:
-                raise InputError(f"external labels have {labels.shape[0]} rows, the scan has {raw.shape[0]} points")
-            logits = self.external_logits(labels[rows], scan.shape[0])
-        else:
-            logits = self.segment(scan)
-        timings["segmentation_s"] = time.perf_counter() - t0
-        input_labels = logits.argmax(axis=1).astype(np.int64)
+        with _timed(timings, "segmentation_s"):
+            scan, logits = self._observe(points, labels, opts.seed)  # [N, 4], [N, C]
+        input_labels = logits.argmax(axis=1).astype(np.int64)  # [N]
         input_probs = softmax(logits)  # [N, C]
-        if stages == "input":
+        settings.update({"seed": opts.seed, "stages": opts.stages, "points_in": int(scan.shape[0])})
+        if opts.stages == "input":
             timings["total_s"] = time.perf_counter() - t0
             return Completion(scan[:, :3].copy(), input_labels, input_probs, scan[:, :3], input_labels, None,
-                              timings, {"seed": seed, "stages": stages, "points_in": int(scan.shape[0])})
-        num_points, repeats = self.upsample_size(num_points, repeats)
-        anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)  # [N*, 3 + C], [N_c, 3 + C]
-        settings: dict[str, Any] = {"seed": seed, "stages": stages, "points_in": int(scan.shape[0]),
-                                    "num_points": num_points, "repeats": repeats}
-        y0_xyz, y0_logits, diffusion_points = anchor[:, :3], anchor[:, 3:], None
-        if diffusion:
-            smp = self.sampler(sampler, steps)
-            w = float(self.manifest["guidance"]["weight"] if guidance is None else guidance)
-            settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
-            t1 = time.perf_counter()
-            cond_feats, cond = self.encode_condition(cond_x)
-            timings["condition_s"] = time.perf_counter() - t1
-            t2 = time.perf_counter()
-            y0 = self.diffuse(anchor, cond_feats, cond, smp, w, seed, timings, progress)
-            timings["diffusion_s"] = time.perf_counter() - t2
-            y0_xyz, y0_logits = y0[:, :3].astype(np.float32), y0[:, 3:]
-            diffusion_points = y0_xyz
-        probs = softmax(y0_logits)
-        out_pts = y0_xyz.astype(np.float32)
-        if refine:
-            t3 = time.perf_counter()
-            out_pts, probs = self.refine(out_pts, probs)
-            timings["refinement_s"] = time.perf_counter() - t3
-        settings["carve"] = bool(carve)
-        if carve:
-            t4 = time.perf_counter()
-            keep = ~free_space_mask(scan[:, :3], out_pts, visibility)  # [M]
-            out_pts, probs = out_pts[keep], probs[keep]
-            settings["carved_points"] = int(keep.size - keep.sum())
-            timings["carving_s"] = time.perf_counter() - t4
-        settings["semantics"] = semantics
-        use_gate = bool(gate) and self.support_gate is not None
-        settings["gate"] = use_gate
-        t5 = time.perf_counter()
-        if (semantics == "nearest-observed" or use_gate) and out_pts.shape[0]:
-            nearest, dist = NearestIndex(scan[:, :3]).query(out_pts)  # [M] closest observed point, metres
-            if semantics == "nearest-observed":
-                probs = input_probs[nearest]  # [M, C]
-        if use_gate:
-            keep = np.ones(0, bool)
-            if out_pts.shape[0]:
-                keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
-                out_pts, probs = out_pts[keep], probs[keep]
-            settings["gated_points"] = int(keep.size - keep.sum())
-            timings["gate_s"] = time.perf_counter() - t5
-        settings["merge_input"] = bool(merge_input)
-        if merge_input:
+                              timings, settings)
+        y0_xyz, y0_logits, diffusion_points = self._generate(scan, logits, opts, trace, progress)
+        probs = softmax(y0_logits)  # [M, C]
+        out_pts = y0_xyz.astype(np.float32)  # [M, 3]
+        if opts.refine:
+            with _timed(timings, "refinement_s"):
+                out_pts, probs = self.refine(out_pts, probs)  # [M k, 3], [M k, C]
+        out_pts, probs = self._filter(scan, input_probs, out_pts, probs, opts, visibility, trace)
+        settings["merge_input"] = bool(opts.merge_input)
+        if opts.merge_input:
             out_pts = np.concatenate([scan[:, :3], out_pts]).astype(np.float32)  # [N + M, 3]
             probs = np.concatenate([input_probs, probs]).astype(np.float32)  # [N + M, C]
         timings["total_s"] = time.perf_counter() - t0
@@ -389,3 +309,80 @@ class Pipeline:
             input_points=scan[:, :3], input_labels=input_labels,
             diffusion_points=diffusion_points, timings=timings, settings=settings,
         )
+
+    def _observe(self, points: np.ndarray, labels: np.ndarray | None, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """Stage 1: the prepared scan ``[N, 4]`` and its logits ``[N, C]`` (segmenter or external)."""
+        raw = np.asarray(points)
+        scan, rows = self.prepare_scan(raw, seed)
+        if labels is None:
+            return scan, self.segment(scan)
+        labels = np.asarray(labels)
+        if labels.shape[0] != raw.shape[0]:
+            raise InputError(f"external labels have {labels.shape[0]} rows, the scan has {raw.shape[0]} points")
+        return scan, self.external_logits(labels[rows], scan.shape[0])
+
+    def _generate(self, scan: np.ndarray, logits: np.ndarray, opts: CompletionOptions, trace: "_Trace",
+                  progress: Callable[[int, int], None] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Stages 2-3: upsample to the anchor, then (unless skipped) encode the condition and run
+        the reverse process. Returns xyz ``[N*, 3]``, logits ``[N*, C]`` and the diffusion points."""
+        settings, timings = trace.settings, trace.timings
+        num_points, repeats = self.upsample_size(opts.num_points, opts.repeats)
+        anchor, cond_x = self.diffusion_inputs(scan, logits, opts.seed, num_points, repeats)  # [N*, 3 + C], [N_c, 3 + C]
+        settings.update({"num_points": num_points, "repeats": repeats})
+        if not opts.diffusion:
+            return anchor[:, :3], anchor[:, 3:], None
+        smp = self.sampler(opts.sampler, opts.steps)
+        w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
+        settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
+        with _timed(timings, "condition_s"):
+            cond_feats, cond = self.encode_condition(cond_x)
+        with _timed(timings, "diffusion_s"):
+            y0 = self.diffuse(anchor, cond_feats, cond, smp, w, opts.seed, timings, progress)  # [N*, 3 + C]
+        y0_xyz = y0[:, :3].astype(np.float32)
+        return y0_xyz, y0[:, 3:], y0_xyz
+
+    def _filter(self, scan: np.ndarray, input_probs: np.ndarray, out_pts: np.ndarray, probs: np.ndarray,
+                opts: CompletionOptions, visibility: VisibilityConfig | None, trace: "_Trace"
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """Stage 5: visibility carving, then the generated points' semantics and support gate."""
+        settings, timings = trace.settings, trace.timings
+        settings["carve"] = bool(opts.carve)
+        if opts.carve:
+            with _timed(timings, "carving_s"):
+                keep = ~free_space_mask(scan[:, :3], out_pts, visibility)  # [M]
+                out_pts, probs = out_pts[keep], probs[keep]
+            settings["carved_points"] = int(keep.size - keep.sum())
+        settings["semantics"] = opts.semantics
+        use_gate = bool(opts.gate) and self.support_gate is not None
+        settings["gate"] = use_gate
+        t5 = time.perf_counter()
+        if (opts.semantics == "nearest-observed" or use_gate) and out_pts.shape[0]:
+            nearest, dist = NearestIndex(scan[:, :3]).query(out_pts)  # [M] closest observed point, metres
+            if opts.semantics == "nearest-observed":
+                probs = input_probs[nearest]  # [M, C]
+        if use_gate:
+            keep = np.ones(0, bool)
+            if out_pts.shape[0]:
+                keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
+                out_pts, probs = out_pts[keep], probs[keep]
+            settings["gated_points"] = int(keep.size - keep.sum())
+            timings["gate_s"] = time.perf_counter() - t5
+        return out_pts, probs
+
+
+@dataclass
+class _Trace:
+    """What a completion records as it goes: its settings (saved in the NPZ) and stage timings."""
+
+    settings: dict[str, Any]
+    timings: dict[str, float]
+
+
+@contextlib.contextmanager
+def _timed(timings: dict[str, float], key: str) -> Iterator[None]:
+    """Add the seconds spent in the block to ``timings[key]``."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0

@@ -2,26 +2,35 @@
 
 A model folder holds ``segmenter.onnx``, ``condition.onnx``, ``denoiser.onnx``,
 ``refiner.onnx`` and ``manifest.json``; the same manifest is embedded in every ONNX file's
-metadata (key ``diffssc_manifest``), so a single file still says what it is. Loading checks the
-format version, that every file exists, parses as ONNX and carries the same manifest, and
-that the graphs agree on the class count.
+metadata (key ``diffssc_manifest``), so a single file still says what it is. ``manifest.json``
+adds ``files``: the sha256 of every ONNX file. Loading checks the manifest's structure and
+format version, that every file exists with its recorded sha256 (a changed or corrupt file is
+refused, not run), parses as ONNX and carries this very manifest (an edited ``manifest.json``
+is refused), and that the graphs agree on the class count.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .errors import ModelError
+from .errors import InputError, ModelError
 
 FORMAT_VERSION = 1
 MANIFEST_KEY = "diffssc_manifest"
 GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
+#: Top-level manifest entries the runtime reads, with their JSON types.
+REQUIRED: dict[str, type] = {
+    "format_version": int, "weights_sha256": str, "num_classes": int, "diffusion": dict, "sampler": dict,
+    "guidance": dict, "upsample": dict, "refiner": dict, "configs": dict, "graphs": dict, "files": dict,
+}
 
 
 @dataclass(frozen=True)
@@ -30,6 +39,43 @@ class SessionOptions:
 
     threads: int | None = None
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
+
+    def __post_init__(self) -> None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        t = self.threads
+        if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= cpus):
+            raise InputError(f"--threads must be an integer between 1 and {cpus} (the CPUs this process may use; "
+                             f"more threads than CPUs only slow onnxruntime down), got {t!r}")
+
+
+def file_sha256(path: Path) -> str:
+    """sha256 of a file's bytes, read in 4 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_structure(manifest: object, path: Path) -> None:
+    fix = "restore it or re-export the model with `diffssc export`"
+    if not isinstance(manifest, dict):
+        raise ModelError(f"{path}: a manifest is a JSON object, got {type(manifest).__name__}; {fix}")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise ModelError(
+            f"{path}: manifest format version {manifest.get('format_version')!r}, this runtime reads version "
+            f"{FORMAT_VERSION}; re-export the model with this diffssc version"
+        )
+    bad = [f"{k} (expected a JSON {tp.__name__}, got {type(manifest.get(k)).__name__})"
+           for k, tp in REQUIRED.items() if not isinstance(manifest.get(k), tp) or isinstance(manifest.get(k), bool)]
+    if bad:
+        raise ModelError(f"{path}: entries missing or of the wrong type: {', '.join(bad)}; {fix}")
+    graphs = manifest["graphs"]
+    missing = [g for g in GRAPHS if not isinstance(graphs.get(g), dict) or not isinstance(graphs[g].get("file"), str)]
+    if missing:
+        raise ModelError(f"{path}: graphs {missing} missing from the manifest (each needs a 'file'); {fix}")
+    if not isinstance(manifest["configs"].get("diffusion"), dict):
+        raise ModelError(f"{path}: configs.diffusion missing from the manifest; {fix}")
 
 
 def read_manifest(model_dir: str | Path) -> dict[str, Any]:
@@ -43,15 +89,7 @@ def read_manifest(model_dir: str | Path) -> dict[str, Any]:
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ModelError(f"{path} is not valid JSON ({exc}); re-export the model") from exc
-    version = manifest.get("format_version")
-    if version != FORMAT_VERSION:
-        raise ModelError(
-            f"{path}: manifest format version {version!r}, this runtime reads version {FORMAT_VERSION}; "
-            "re-export the model with this diffssc version"
-        )
-    missing = [g for g in GRAPHS if g not in manifest.get("graphs", {})]
-    if missing:
-        raise ModelError(f"{path}: graphs {missing} missing from the manifest; re-export the model")
+    _check_structure(manifest, path)
     return manifest
 
 
@@ -63,6 +101,12 @@ class GraphSession:
 
         if not path.is_file():
             raise ModelError(f"ONNX file missing: {path} (re-export the model folder)")
+        expected = manifest["files"].get(path.name)
+        if expected is None:
+            raise ModelError(f"{path.parent / 'manifest.json'} records no sha256 for {path.name}; re-export the model")
+        if file_sha256(path) != expected:
+            raise ModelError(f"{path} does not match the sha256 in {path.parent / 'manifest.json'}: the file was "
+                             "changed or is corrupt; restore it or re-export the model folder")
         opts = ort.SessionOptions()
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
@@ -75,8 +119,14 @@ class GraphSession:
         embedded = meta.get(MANIFEST_KEY)
         if embedded is None:
             raise ModelError(f"{path} has no embedded diffssc manifest: not exported by `diffssc export`")
-        if json.loads(embedded).get("weights_sha256") != manifest.get("weights_sha256"):
+        embedded = json.loads(embedded)
+        if embedded.get("weights_sha256") != manifest.get("weights_sha256"):
             raise ModelError(f"{path} belongs to another export than {path.parent / 'manifest.json'}; re-export the folder")
+        edited = sorted(k for k in (set(embedded) | set(manifest)) - {"files"} if embedded.get(k) != manifest.get(k))
+        if edited:
+            raise ModelError(f"{path.parent / 'manifest.json'} differs from the manifest embedded in {path.name} "
+                             f"(entries {edited}): it was edited; restore it or re-export the model "
+                             "(sampler, steps and guidance are chosen per run with `diffssc complete` flags)")
         self.path = path
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
@@ -95,6 +145,7 @@ def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) 
     manifest = read_manifest(model_dir)
     sessions = {g: GraphSession(Path(model_dir) / manifest["graphs"][g]["file"], manifest, options) for g in GRAPHS}
     classes = {g: manifest["graphs"][g].get("num_classes") for g in GRAPHS}
+    classes["manifest"] = manifest["num_classes"]
     if len(set(classes.values())) != 1:
         raise ModelError(f"{model_dir}: graphs disagree on the class count {classes}; re-export from one training run")
     for g, sess in sessions.items():

@@ -138,3 +138,17 @@ def test_argparse_namespace_direct(tiny_root: Path) -> None:
 
     with pytest.raises(InputError, match="--every must be >= 1"):
         gt_main(argparse.Namespace(root=str(tiny_root), sequence="00", volume="both", every=0))
+
+
+@pytest.mark.parametrize("bad", ["nan", "inf", "1e30"])
+def test_bad_pose_values_are_refused_by_line(tiny_root: Path, capsys: pytest.CaptureFixture, bad: str) -> None:
+    """A NaN / Inf / absurd translation in poses.txt: named by file and line, exit 2, no output."""
+    poses = tiny_root / "sequences" / "00" / "poses.txt"
+    lines = poses.read_text().splitlines()
+    values = lines[1].split()
+    values[3] = bad  # the x translation of the second scan
+    lines[1] = " ".join(values)
+    poses.write_text("\n".join(lines) + "\n")
+    assert _gt(tiny_root) == 2
+    assert f"{poses}:2: pose with" in capsys.readouterr().err
+    _no_outputs(tiny_root)

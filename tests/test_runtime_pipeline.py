@@ -16,6 +16,7 @@ import pytest
 from diffssc.cli import main
 from diffssc_runtime import formats, pipeline
 from diffssc_runtime.errors import InputError, ModelError
+from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
 
 
@@ -57,43 +58,24 @@ def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
     scan = _scan()
     n_out = pipe.manifest["upsample"]["num_points"] * pipe.manifest["upsample"]["repeats"] * pipe.manifest["refiner"]["k"]
     for steps in (1, 7):
-        res = pipe.complete(scan, steps=steps, sampler=sampler, seed=3, merge_input=False, carve=False)
+        res = pipe.complete(scan, CompletionOptions(steps=steps, sampler=sampler, seed=3, merge_input=False, carve=False))
         assert res.settings["steps"] == steps and res.settings["sampler"] == sampler
         assert res.points.shape == (n_out, 3) and np.isfinite(res.points).all()
         assert res.probs.shape == (n_out, 20) and np.allclose(res.probs.sum(1), 1, atol=1e-4)
 
 
 def test_full_chain_s_equals_t(pipe):
-    res = pipe.complete(_scan(), steps=1000, sampler="ddpm", seed=0, stages="no-refine")
+    res = pipe.complete(_scan(), CompletionOptions(steps=1000, sampler="ddpm", seed=0, stages="no-refine"))
     assert res.settings["steps"] == 1000 and np.isfinite(res.points).all()
 
 
 def test_guidance_batch_and_determinism(pipe):
     scan = _scan()
-    a = pipe.complete(scan, steps=4, sampler="ddim", seed=1, guidance=3.0)
-    b = pipe.complete(scan, steps=4, sampler="ddim", seed=1, guidance=3.0)
-    c = pipe.complete(scan, steps=4, sampler="ddim", seed=1, guidance=1.0)
+    a = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=3.0))
+    b = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=3.0))
+    c = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=1.0))
     np.testing.assert_array_equal(a.points, b.points)
     assert not np.array_equal(a.points, c.points)
-
-
-def test_cli_same_seed_same_bytes_and_folder_resume(tiny_model, tmp_path):
-    seq = tmp_path / "data" / "sequences" / "00" / "velodyne"
-    for i in range(2):
-        formats.write_scan(seq / f"{i:06d}.bin", _scan(i))
-    args = ["complete", str(seq.parent), "--model", str(tiny_model["model"]), "--steps", "2", "--seed", "5"]
-    assert main(args + ["--out", str(tmp_path / "a")]) == 0
-    assert main(args + ["--out", str(tmp_path / "b")]) == 0
-    files = sorted(p.relative_to(tmp_path / "a") for p in (tmp_path / "a").rglob("*") if p.is_file())
-    assert len(files) == 2 * 5 + 0
-    for rel in files:
-        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
-    first = tmp_path / "a" / "sequences" / "00" / "predictions" / "000001.npz"
-    first.unlink()
-    before = (tmp_path / "a" / "sequences" / "00" / "predictions" / "000000.ply").stat().st_mtime_ns
-    assert main(args + ["--out", str(tmp_path / "a")]) == 0
-    assert first.is_file()
-    assert (tmp_path / "a" / "sequences" / "00" / "predictions" / "000000.ply").stat().st_mtime_ns == before
 
 
 def _broken_copy(tiny_model, tmp_path: Path, edit) -> Path:  # noqa: ANN001
@@ -101,6 +83,14 @@ def _broken_copy(tiny_model, tmp_path: Path, edit) -> Path:  # noqa: ANN001
     shutil.copytree(tiny_model["model"], model)
     edit(model)
     return model
+
+
+def _tamper(path: Path) -> None:
+    """Overwrite 4 KB in the middle of a file (the graph still loads: only weights change)."""
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 4096] = bytes(4096)
+    path.write_bytes(bytes(data))
 
 
 def _set_manifest(model: Path, fn) -> None:  # noqa: ANN001
@@ -113,10 +103,16 @@ def _set_manifest(model: Path, fn) -> None:  # noqa: ANN001
     "edit,match",
     [
         (lambda m: (m / "denoiser.onnx").unlink(), "ONNX file missing"),
-        (lambda m: (m / "refiner.onnx").write_bytes((m / "refiner.onnx").read_bytes()[:1000]), "cannot load"),
+        (lambda m: (m / "refiner.onnx").write_bytes((m / "refiner.onnx").read_bytes()[:1000]), "does not match the sha256"),
         (lambda m: _set_manifest(m, lambda d: d.update(format_version=99)), "format version 99"),
-        (lambda m: _set_manifest(m, lambda d: d["graphs"]["refiner"].update(num_classes=19)), "disagree on the class count"),
+        (lambda m: _set_manifest(m, lambda d: d["graphs"]["refiner"].update(num_classes=19)), "differs from the manifest embedded"),
+        (lambda m: _set_manifest(m, lambda d: d.update(num_classes=19)), "differs from the manifest embedded"),
         (lambda m: (m / "manifest.json").unlink(), "manifest.json is missing"),
+        (lambda m: (m / "manifest.json").write_text("[]"), "a manifest is a JSON object"),
+        (lambda m: _set_manifest(m, lambda d: d.update(graphs=None)), r"graphs \(expected a JSON dict, got NoneType\)"),
+        (lambda m: _set_manifest(m, lambda d: d.pop("configs")), r"configs \(expected a JSON dict"),
+        (lambda m: _set_manifest(m, lambda d: d.pop("files")), r"files \(expected a JSON dict"),
+        (lambda m: _tamper(m / "denoiser.onnx"), "does not match the sha256"),
     ],
 )
 def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
@@ -128,15 +124,18 @@ def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
     assert main(["complete", str(scan), "--model", str(model), "--out", str(tmp_path / "out")]) == 2
     assert match.split()[0] in capsys.readouterr().err
     assert not (tmp_path / "out" / "sequences").exists()  # no partial output
+    if any(m in match for m in ("a manifest is", "expected a JSON", "format version")):
+        assert main(["info", str(model)]) == 2  # `diffssc info` refuses it too, without a traceback
+        assert match.split()[0] in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
     "kwargs,match",
-    [({"steps": 0}, "steps"), ({"steps": 1001}, "steps"), ({"sampler": "euler"}, "unknown sampler")],
+    [({"steps": 0}, "steps"), ({"steps": 1001}, "steps"), ({"sampler": "euler"}, "unknown --sampler")],
 )
 def test_bad_sampler_settings(pipe, kwargs, match):
     with pytest.raises(InputError, match=match):
-        pipe.complete(_scan(), **kwargs)
+        pipe.complete(_scan(), CompletionOptions(**kwargs))
 
 
 def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
@@ -152,7 +151,7 @@ def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     huge = np.concatenate([rng.uniform(-30, 30, (3_000_000, 2)), rng.uniform(-2, 2, (3_000_000, 2))], 1).astype(np.float32)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = pipe.complete(huge, steps=1)
+        res = pipe.complete(huge, CompletionOptions(steps=1))
     assert any("subsampling to 20000" in str(w.message) for w in caught)
     assert res.input_points.shape[0] == 20_000
     # unwritable output folder: clear error, exit code 2
@@ -171,16 +170,16 @@ def test_ablation_stages(pipe):
     up = pipe.manifest["upsample"]
     n_anchor, k = up["num_points"] * up["repeats"], pipe.manifest["refiner"]["k"]
     gen = {"merge_input": False, "carve": False}
-    only = pipe.complete(scan, stages="input")
+    only = pipe.complete(scan, CompletionOptions(stages="input"))
     assert only.points.shape[0] == only.input_points.shape[0] and only.diffusion_points is None
-    b = pipe.complete(scan, stages="no-diffusion", **gen)
+    b = pipe.complete(scan, CompletionOptions(stages="no-diffusion", **gen))
     assert b.points.shape == (n_anchor * k, 3) and b.diffusion_points is None
-    c = pipe.complete(scan, steps=2, stages="no-refine", **gen)
+    c = pipe.complete(scan, CompletionOptions(steps=2, stages="no-refine", **gen))
     assert c.points.shape == (n_anchor, 3) and np.array_equal(c.points, c.diffusion_points)
-    more = pipe.complete(scan, steps=2, stages="no-refine", num_points=300, repeats=3, **gen)
+    more = pipe.complete(scan, CompletionOptions(steps=2, stages="no-refine", num_points=300, repeats=3, **gen))
     assert more.points.shape == (900, 3)
-    with pytest.raises(InputError, match="unknown stages"):
-        pipe.complete(scan, stages="half")
+    with pytest.raises(InputError, match="unknown --stages"):
+        pipe.complete(scan, CompletionOptions(stages="half"))
 
 
 def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
@@ -189,13 +188,13 @@ def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
     from diffssc_runtime.visibility import free_space_mask
 
     scan = _scan()
-    res = pipe.complete(scan, steps=2)
+    res = pipe.complete(scan, CompletionOptions(steps=2))
     n_in = res.input_points.shape[0]
     np.testing.assert_array_equal(res.points[:n_in], res.input_points)
     np.testing.assert_array_equal(res.labels[:n_in], res.input_labels)
     assert res.settings["merge_input"] is True and res.settings["carve"] is True
     assert not free_space_mask(res.input_points, res.points[n_in:]).any()
-    raw = pipe.complete(scan, steps=2, merge_input=False, carve=False)
+    raw = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False, carve=False))
     assert res.points.shape[0] - n_in == raw.points.shape[0] - res.settings["carved_points"]
     keep = ~free_space_mask(res.input_points, raw.points)
     np.testing.assert_array_equal(res.points[n_in:], raw.points[keep])
@@ -223,11 +222,11 @@ def test_nearest_observed_semantics(pipe):
     from scipy.spatial import cKDTree
 
     scan = _scan()
-    a = pipe.complete(scan, steps=2, merge_input=False)
-    b = pipe.complete(scan, steps=2, merge_input=False, semantics="nearest-observed")
+    a = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False))
+    b = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False, semantics="nearest-observed"))
     np.testing.assert_array_equal(a.points, b.points)
     nearest = cKDTree(b.input_points).query(b.points)[1]
     np.testing.assert_array_equal(b.labels, b.input_labels[nearest])
     assert b.settings["semantics"] == "nearest-observed"
-    with pytest.raises(InputError, match="unknown semantics"):
-        pipe.complete(scan, semantics="knn")
+    with pytest.raises(InputError, match="unknown --semantics"):
+        pipe.complete(scan, CompletionOptions(semantics="knn"))

@@ -18,6 +18,7 @@ from diffssc_runtime.calibrate import RADIUS_GRID, fit_radii, frame_confusion, g
 from diffssc_runtime.classes import CLASS_NAMES, NUM_CLASSES
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.formats import Volume
+from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask, write_gate
 
 CAR, ROAD, POLE = CLASS_NAMES.index("car"), CLASS_NAMES.index("road"), CLASS_NAMES.index("pole")
@@ -131,17 +132,17 @@ def test_pipeline_applies_the_gate(tiny_model: dict[str, Path]) -> None:
     pipe = Pipeline.from_dir(tiny_model["model"], threads=1)
     assert pipe.support_gate is None  # the export has no support_gate.json
     scan = read_scan(tiny_model["data"] / "sequences" / "00" / "velodyne" / "000000.bin")
-    raw = pipe.complete(scan, steps=2, merge_input=False)
+    raw = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False))
     assert raw.settings["gate"] is False
     pipe.support_gate = SupportGateConfig({name: 0.15 for name in CLASS_NAMES[1:]})
-    gated = pipe.complete(scan, steps=2, merge_input=False)
+    gated = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False))
     dist = cKDTree(raw.input_points).query(raw.points)[0]
     keep = (dist <= 0.15) | (raw.labels == 0)  # class 0 (unlabeled) is never gated
     np.testing.assert_array_equal(gated.points, raw.points[keep])
     np.testing.assert_array_equal(gated.labels, raw.labels[keep])
     assert gated.settings["gated_points"] == int((~keep).sum()) > 0
-    assert pipe.complete(scan, steps=2, merge_input=False, gate=False).points.shape == raw.points.shape
-    merged = pipe.complete(scan, steps=2)  # observed points are never gated
+    assert pipe.complete(scan, CompletionOptions(steps=2, merge_input=False, gate=False)).points.shape == raw.points.shape
+    merged = pipe.complete(scan, CompletionOptions(steps=2))  # observed points are never gated
     np.testing.assert_array_equal(merged.points[: len(raw.input_points)], raw.input_points)
 
 

@@ -1,0 +1,75 @@
+"""``diffssc complete SCAN|FOLDER|DATASET_ROOT --model MODEL_DIR --out DIR``.
+
+Completes one scan, a folder of scans or a whole dataset root (``sequences/SS/velodyne/``) and
+writes each scan's outputs (:mod:`diffssc_runtime.outputs`). Folder and dataset runs keep a
+journal in ``--out`` (:mod:`diffssc_runtime.journal`): a rerun resumes where a killed run
+stopped, a rerun with other settings is refused (``--overwrite`` redoes it), and a scan that
+fails is recorded and skipped so the others still complete (``--fail-fast`` stops instead); the
+run ends with a summary and exit code 1 when any scan failed. ``--shard I/N`` completes every
+N-th scan from the I-th (array jobs); ``--ray [ADDRESS]`` spreads the scans over Ray actors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from diffssc_runtime.dataset_run import RunSpec, run_scans
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.io_utils import check_writable_dir
+from diffssc_runtime.options import CompletionOptions
+from diffssc_runtime.scans import Shard, find_scans
+
+
+def completion_options(args: argparse.Namespace) -> CompletionOptions:
+    """The completion settings named by the command-line flags (validated)."""
+    return CompletionOptions(
+        steps=args.steps, sampler=args.sampler, guidance=args.guidance, seed=args.seed, stages=args.stages,
+        num_points=args.points, repeats=args.repeats, merge_input=not args.generated_only,
+        carve=not args.no_carve, semantics=args.semantics, gate=not args.no_gate,
+    )
+
+
+def _gate(args: argparse.Namespace) -> str:
+    if args.no_gate:
+        return "none"
+    return args.support_gate or "model"
+
+
+def _stop_on_sigterm() -> None:
+    """SIGTERM (a scheduler ending the job) unwinds like Ctrl-C: temporaries are removed."""
+
+    def handler(signum: int, frame: object) -> None:  # noqa: ARG001
+        raise KeyboardInterrupt
+
+    if signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        signal.signal(signal.SIGTERM, handler)
+
+
+def complete_main(args: argparse.Namespace) -> int:
+    if not str(args.out).strip():
+        raise InputError("--out is empty; name the folder to write the completions to")
+    if args.every < 1:
+        raise InputError(f"--every must be >= 1, got {args.every}")
+    src, out = Path(args.scan), Path(args.out)
+    shard = Shard.parse(args.shard) if args.shard else Shard()
+    items = shard.select(find_scans(src, tuple(args.sequences or ()))[::args.every])
+    if args.labels is not None and (not src.is_file()):
+        raise InputError("--labels works with a single scan file, not a folder")
+    spec = RunSpec(model_dir=Path(args.model), out=out, options=completion_options(args), threads=args.threads,
+                   gate=_gate(args), labels=Path(args.labels) if args.labels else None,
+                   progress=args.ray is None and sys.stderr.isatty())
+    check_writable_dir(out, "--out")
+    _stop_on_sigterm()
+    outcomes = None
+    if args.ray is not None:
+        from diffssc_runtime.ray_run import RayOptions, ray_outcomes
+
+        outcomes = ray_outcomes(spec, RayOptions(address=args.ray or None, actors=args.actors))
+    keep_going = src.is_dir() and not args.fail_fast
+    summary = run_scans(items, spec, shard.name, args.overwrite, keep_going, outcomes)
+    print(summary.report(), file=sys.stderr if summary.failed else sys.stdout)
+    return 1 if summary.failed else 0
+

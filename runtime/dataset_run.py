@@ -1,0 +1,206 @@
+"""Completing many scans: one file, a folder or a whole dataset, resumable, fault-tolerant.
+
+``run_scans`` drives a run: it skips the scans the journal (:mod:`.journal`) holds as done with
+these settings, removes what a killed run left half-written, completes the others and records
+each outcome, going on past a scan that fails (``keep_going``) so one bad file never stops a
+dataset. Completing is done by a :class:`ScanWorker` (one loaded ``Pipeline``), in this process
+or, with :mod:`.ray_run`, one per Ray actor; both write the same bytes and the same journal.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+
+from . import formats
+from .errors import DiffsscError, InputError
+from .journal import Journal, file_identity
+from .options import CompletionOptions
+from .outputs import KINDS, output_paths, remove_stale_temporaries, write_outputs
+from .pipeline import Pipeline
+from .scans import ScanItem, read_points
+from .support_gate import read_gate
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """What every worker of a run needs: the model, the settings and where outputs go.
+
+    Attributes:
+        model_dir: exported model folder.  out: output root.  options: completion settings.
+        threads: onnxruntime intra-op threads per worker (None: onnxruntime's default).
+        gate: ``"model"`` (the model folder's ``support_gate.json`` if any), ``"none"``, or the
+            path of another gate JSON (``--support-gate``).
+        labels: external labels / logits file (a single-scan run only).
+        png: render the PNG (it is skipped with a warning when matplotlib is missing).
+        progress: draw a progress bar of the denoiser steps on stderr.
+    """
+
+    model_dir: Path
+    out: Path
+    options: CompletionOptions = CompletionOptions()
+    threads: int | None = None
+    gate: str = "model"
+    labels: Path | None = None
+    png: bool = True
+    progress: bool = False
+
+
+@dataclass
+class ScanOutcome:
+    """How one scan went: done (with the kinds written) or failed (with the message)."""
+
+    item: ScanItem
+    input_id: dict[str, Any] | None = None
+    outputs: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    error: str | None = None
+    summary: str = ""
+
+
+def load_pipeline(spec: RunSpec) -> Pipeline:
+    """The run's ``Pipeline`` with the support gate ``spec.gate`` chose."""
+    pipe = Pipeline.from_dir(spec.model_dir, threads=spec.threads, load_gate=spec.gate == "model")
+    if spec.gate not in ("model", "none"):
+        pipe.support_gate = read_gate(spec.gate, str(pipe.manifest.get("weights_sha256", "")))
+    return pipe
+
+
+def run_header(pipe: Pipeline, spec: RunSpec) -> dict[str, Any]:
+    """The journal header: what identifies the model and the settings of a run."""
+    gate = pipe.support_gate
+    gate_sha = hashlib.sha256(json.dumps(gate.to_dict(), sort_keys=True).encode()).hexdigest() if gate else None
+    labels = file_identity(spec.labels)["sha256"] if spec.labels is not None else None
+    return {"model": {"weights_sha256": pipe.manifest.get("weights_sha256"), "support_gate_sha256": gate_sha},
+            "settings": {**spec.options.to_dict(), "labels_sha256": labels}}
+
+
+def read_external_labels(path: Path) -> np.ndarray:
+    """Per-point labels ``[N]`` or logits ``[N, C]`` of ``--labels`` (``.npy`` or ``.label``)."""
+    if path.suffix != ".npy":
+        return formats.read_label(path)
+    if not path.is_file():
+        raise InputError(f"--labels {path}: file not found")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise InputError(f"--labels {path}: not a readable .npy array ({exc})") from None
+
+
+def _progress_bar(name: str) -> Callable[[int, int], None]:
+    def show(i: int, total: int) -> None:
+        bar = "#" * int(30 * i / total)
+        sys.stderr.write(f"\r{name} [{bar:<30}] {i}/{total} denoiser steps")
+        if i == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def _message(item: ScanItem, exc: BaseException) -> str:
+    text = str(exc) if isinstance(exc, DiffsscError) else f"{type(exc).__name__}: {exc}"
+    return text if str(item.path) in text else f"{item.path}: {text}"
+
+
+class ScanWorker:
+    """One loaded pipeline completing scans of a run; ``complete`` never raises for a bad scan."""
+
+    def __init__(self, spec: RunSpec) -> None:
+        self.spec = spec
+        self.pipe = load_pipeline(spec)
+        self.external = read_external_labels(spec.labels) if spec.labels is not None else None
+
+    def complete(self, item: ScanItem) -> ScanOutcome:
+        """Complete ``item`` and write its outputs; a failure is returned, not raised."""
+        t0 = time.perf_counter()
+        try:
+            input_id = file_identity(item.path)
+            points = read_points(item.path)
+            progress = _progress_bar(item.path.name) if self.spec.progress else None
+            result = self.pipe.complete(points, self.spec.options, labels=self.external, progress=progress)
+            written = write_outputs(result, output_paths(self.spec.out, item.sequence, item.frame), self.spec.png)
+        except Exception as exc:  # noqa: BLE001 - recorded per scan; KeyboardInterrupt still stops the run
+            if not isinstance(exc, DiffsscError):
+                traceback.print_exc(file=sys.stderr)
+            return ScanOutcome(item, error=_message(item, exc), seconds=time.perf_counter() - t0)
+        t = result.timings["total_s"]
+        return ScanOutcome(item, input_id, written, time.perf_counter() - t0,
+                           summary=f"{result.input_points.shape[0]} points in -> {result.points.shape[0]} out "
+                                   f"in {t:.2f} s")
+
+    def identity(self) -> dict[str, Any]:
+        """The journal header of this worker's run."""
+        return run_header(self.pipe, self.spec)
+
+
+@dataclass
+class RunSummary:
+    """Counts of a run and the failed scans with their messages."""
+
+    completed: int = 0
+    skipped: int = 0
+    failed: list[tuple[ScanItem, str]] = field(default_factory=list)
+
+    def report(self) -> str:
+        lines = [f"completed {self.completed} scan(s), skipped {self.skipped} (done before), "
+                 f"failed {len(self.failed)}"]
+        lines += [f"  failed {item.key}: {msg}" for item, msg in self.failed]
+        return "\n".join(lines)
+
+
+def _paths(spec: RunSpec, item: ScanItem) -> dict[str, Path]:
+    paths = output_paths(spec.out, item.sequence, item.frame)
+    return {k: paths[k] for k in KINDS if k != "png" or spec.png}
+
+
+def plan_run(items: list[ScanItem], spec: RunSpec, journal: Journal) -> tuple[list[ScanItem], int]:
+    """The scans still to do (not done with these settings, outputs intact) and how many are
+    skipped; removes every temporary file a killed writer left for this run's scans."""
+    remove_stale_temporaries([p for it in items for p in output_paths(spec.out, it.sequence, it.frame).values()])
+    todo = [it for it in items if not journal.is_done(it.key, it.path, _paths(spec, it))]
+    return todo, len(items) - len(todo)
+
+
+def record(journal: Journal, spec: RunSpec, outcome: ScanOutcome, summary: RunSummary) -> None:
+    """Journal one outcome, count it and print its line."""
+    item = outcome.item
+    if outcome.error is None:
+        paths = output_paths(spec.out, item.sequence, item.frame)
+        journal.record_done(item.key, outcome.input_id or {}, {k: paths[k] for k in outcome.outputs}, outcome.seconds)
+        summary.completed += 1
+        print(f"{item.path.name}: {outcome.summary} -> {paths['npz'].parent}", flush=True)
+    else:
+        journal.record_failed(item.key, item.path, outcome.error)
+        summary.failed.append((item, outcome.error))
+        print(f"{item.path.name}: FAILED: {outcome.error}", file=sys.stderr, flush=True)
+
+
+def run_scans(items: list[ScanItem], spec: RunSpec, shard_name: str = "", overwrite: bool = False,
+              keep_going: bool = True, outcomes: Callable[[list[ScanItem]], Iterable[ScanOutcome]] | None = None,
+              ) -> RunSummary:
+    """Complete ``items`` into ``spec.out`` with a journal (see the module docstring).
+
+    ``outcomes(todo)`` yields one ``ScanOutcome`` per scan to do, in any order (default: a
+    ``ScanWorker`` in this process, in order). Without ``keep_going`` the first failure raises
+    ``InputError`` after it is journaled."""
+    worker = ScanWorker(spec)
+    journal = Journal.open(spec.out, worker.identity(), shard_name, overwrite)
+    todo, skipped = plan_run(items, spec, journal)
+    summary = RunSummary(skipped=skipped)
+    stream: Iterator[ScanOutcome] = iter(outcomes(todo) if outcomes is not None else map(worker.complete, todo))
+    for outcome in stream:
+        record(journal, spec, outcome, summary)
+        if outcome.error is not None and not keep_going:
+            raise InputError(outcome.error)
+    # a worker killed mid-write (another process, a Ray actor) leaves temporaries behind
+    remove_stale_temporaries([p for it in todo for p in output_paths(spec.out, it.sequence, it.frame).values()])
+    return summary

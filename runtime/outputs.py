@@ -1,0 +1,88 @@
+"""The files of one completed scan, each written atomically.
+
+Under ``OUT/sequences/SS/`` for frame ``FFFFFF``:
+
+* ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32, ``labels`` [M] learning classes,
+  ``probs`` [M, C] float16, ``input_points``, ``input_labels``, and the run ``settings``;
+* ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
+* ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` - the completion voxelized
+  into V_kitti (256x256x32) and V_pano (512x256x32), uint16 RAW SemanticKITTI ids
+  (``learning_map_inv``), ready for semantic-kitti-api's ``evaluate_completion.py``;
+* ``predictions/FFFFFF.png`` - bird's-eye and side views, input beside completion, with a legend
+  (needs matplotlib: the ``viz`` extra; skipped with a warning otherwise).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from . import classes, formats
+from .errors import DiffsscError
+from .metrics import voxelize_prediction
+from .pipeline import Completion
+
+#: Output kinds in the order they are written (the PNG last: it is the slowest and optional).
+KINDS = ("npz", "ply", "kitti", "pano", "png")
+
+
+def output_paths(out: Path, seq: str, frame: str) -> dict[str, Path]:
+    """``{kind: path}`` of one scan's outputs under the output root ``out``."""
+    base = out / "sequences" / seq
+    return {
+        "npz": base / "predictions" / f"{frame}.npz",
+        "ply": base / "predictions" / f"{frame}.ply",
+        "kitti": base / "predictions" / f"{frame}.label",
+        "pano": base / "predictions_pano" / f"{frame}.label",
+        "png": base / "predictions" / f"{frame}.png",
+    }
+
+
+def write_outputs(result: Completion, paths: dict[str, Path], png: bool = True) -> list[str]:
+    """Write one completion's NPZ, PLY, SSC voxel files and PNG (each atomically); returns the
+    kinds written (the PNG is left out when matplotlib is missing)."""
+    formats.write_npz(
+        paths["npz"], points=result.points, labels=result.labels, probs=result.probs.astype(np.float16),
+        input_points=result.input_points.astype(np.float32), input_labels=result.input_labels,
+        settings=np.array(json.dumps(result.settings, sort_keys=True)),
+    )
+    formats.write_ply(paths["ply"], result.points, classes.colors_rgb(result.labels), result.labels)
+    for vol in ("kitti", "pano"):
+        grid = voxelize_prediction(result.points, result.labels, formats.get_volume(vol))  # [X, Y, Z]
+        formats.write_voxel_label(paths[vol], classes.to_raw(grid))
+    written = ["npz", "ply", "kitti", "pano"]
+    if png:
+        from .render import render_completion
+
+        try:
+            render_completion(paths["png"], result.input_points, result.input_labels, result.points, result.labels,
+                              title=f"{paths['png'].stem}: {result.settings.get('sampler', 'no diffusion')} "
+                                    f"S={result.settings.get('steps', 0)}")
+            written.append("png")
+        except DiffsscError as exc:  # matplotlib missing: the other outputs are still useful
+            warnings.warn(str(exc), stacklevel=2)
+    return written
+
+
+def remove_stale_temporaries(paths: list[Path]) -> int:
+    """Delete the temporary files a killed writer left for any of ``paths`` (``.NAME.*.tmp``
+    beside each, as ``io_utils.atomic_path`` makes them); returns how many were removed.
+    Only these names are touched, so concurrent runs on other scans are unaffected."""
+    by_dir: dict[Path, set[str]] = {}
+    for p in paths:
+        by_dir.setdefault(p.parent, set()).add(p.name)
+    removed = 0
+    for folder, names in by_dir.items():
+        if not folder.is_dir():
+            continue
+        for entry in os.scandir(folder):
+            if entry.name.startswith(".") and entry.name.endswith(".tmp"):
+                target = entry.name[1:].rsplit(".", 2)[0]  # ".NAME.XXXXXX.tmp" -> NAME
+                if target in names:
+                    Path(entry.path).unlink(missing_ok=True)
+                    removed += 1
+    return removed

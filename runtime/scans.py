@@ -1,0 +1,132 @@
+"""Finding and reading the scans of a completion run: one file, a folder, or a dataset root.
+
+A run's unit is a :class:`ScanItem`: the input file and the ``(sequence, frame)`` its outputs are
+named by (``OUT/sequences/SS/predictions/FFFFFF.*``). Two inputs that would write the same outputs
+(``x.npz`` beside ``x.ply``, or the same frame found twice) are refused before any work, and a
+dataset is split into shards deterministically (``--shard I/N``).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from . import formats
+from .errors import InputError
+
+SCAN_SUFFIXES = (".bin", ".ply", ".npz")
+
+
+def read_points(path: Path) -> np.ndarray:
+    """A scan ``[N, 4]`` (or ``[N, 3]``) float32 from ``.bin``, ``.ply`` or ``.npz`` (key ``points``)."""
+    if path.suffix == ".bin":
+        return formats.read_scan(path)
+    if path.suffix == ".ply":
+        pts = formats.read_ply(path)["points"]
+    elif path.suffix == ".npz":
+        pts = formats.read_npz(path, required=("points",))["points"]
+        if pts.dtype.kind not in "fiu" or pts.ndim != 2 or pts.shape[1] not in (3, 4):
+            raise InputError(f"{path}: 'points' must be a numeric [N, 3] or [N, 4] array (x, y, z[, remission]), "
+                             f"got {pts.dtype} {pts.shape}; save it with np.savez(path, points=xyz.astype('float32'))")
+        pts = pts.astype(np.float32)
+    else:
+        raise InputError(f"{path}: unsupported scan format (use .bin, .ply or .npz)")
+    formats.check_finite(pts[:, :3], path)
+    return pts
+
+
+@dataclass(frozen=True)
+class ScanItem:
+    """One scan of a run: its input file and the sequence / frame its outputs are named by."""
+
+    path: Path
+    sequence: str
+    frame: str
+
+    @property
+    def key(self) -> str:
+        """``SS/FFFFFF``: the scan's name in the journal and in messages."""
+        return f"{self.sequence}/{self.frame}"
+
+
+def scan_item(path: Path) -> ScanItem:
+    """``.../sequences/08/velodyne/000123.bin`` -> (08, 000123); the sequence is ``00`` when
+    the path holds no ``sequences/SS/`` folder."""
+    parts = path.resolve().parts
+    seq = "00"
+    if "sequences" in parts:
+        i = len(parts) - 1 - parts[::-1].index("sequences")
+        if i + 1 < len(parts) - 1:
+            seq = parts[i + 1]
+    return ScanItem(path, seq, path.stem)
+
+
+def _folder_scans(folder: Path) -> list[Path]:
+    folder = folder / "velodyne" if (folder / "velodyne").is_dir() else folder
+    return sorted(p for p in folder.iterdir() if p.suffix in SCAN_SUFFIXES and p.is_file())
+
+
+def find_scans(src: Path, sequences: tuple[str, ...] = ()) -> list[ScanItem]:
+    """The scans of a file, a folder (its ``velodyne/`` if present) or a dataset root
+    (``sequences/SS/velodyne/``, restricted to ``sequences`` when given), sorted by
+    (sequence, frame). Raises ``InputError`` when none is found or two map to one output."""
+    if src.is_file():
+        return [scan_item(src)]
+    if not src.is_dir():
+        raise InputError(f"{src}: no such scan file or folder")
+    if (src / "sequences").is_dir():
+        seq_dirs = sorted(d for d in (src / "sequences").iterdir() if d.is_dir())
+        if sequences:
+            missing = sorted(set(sequences) - {d.name for d in seq_dirs})
+            if missing:
+                raise InputError(f"--sequences {' '.join(missing)}: not found under {src / 'sequences'}")
+            seq_dirs = [d for d in seq_dirs if d.name in sequences]
+        paths = [p for d in seq_dirs for p in _folder_scans(d)]
+    elif sequences:
+        raise InputError(f"--sequences needs a dataset root holding sequences/SS/; {src} has no sequences/ folder")
+    else:
+        paths = _folder_scans(src)
+    if not paths:
+        raise InputError(f"{src}: no scans (.bin, .ply, .npz) found")
+    items = sorted((scan_item(p) for p in paths), key=lambda it: (it.sequence, it.frame, it.path.suffix))
+    _refuse_shared_outputs(items)
+    return items
+
+
+def _refuse_shared_outputs(items: list[ScanItem]) -> None:
+    by_key: dict[str, list[Path]] = {}
+    for it in items:
+        by_key.setdefault(it.key, []).append(it.path)
+    clashes = {k: v for k, v in by_key.items() if len(v) > 1}
+    if clashes:
+        k, paths = next(iter(clashes.items()))
+        raise InputError(
+            f"{len(clashes)} scan name(s) appear more than once, so their outputs would overwrite each "
+            f"other: {k} <- {', '.join(str(p) for p in paths)}; keep one file per frame (rename or move the others)"
+        )
+
+
+@dataclass(frozen=True)
+class Shard:
+    """Shard ``index`` of ``count`` (``--shard I/N``, 0 <= I < N): every N-th scan from the I-th."""
+
+    index: int = 0
+    count: int = 1
+
+    @classmethod
+    def parse(cls, text: str) -> "Shard":
+        m = re.fullmatch(r"\s*(\d+)\s*/\s*(\d+)\s*", text)
+        if not m or int(m.group(2)) < 1 or int(m.group(1)) >= int(m.group(2)):
+            raise InputError(f"--shard must be I/N with 0 <= I < N (e.g. 0/4 ... 3/4), got {text!r}")
+        return cls(int(m.group(1)), int(m.group(2)))
+
+    @property
+    def name(self) -> str:
+        return "" if self.count == 1 else f"shard-{self.index}-of-{self.count}"
+
+    def select(self, items: list[ScanItem]) -> list[ScanItem]:
+        """This shard's scans: a fixed round-robin over the sorted list (balanced sequences)."""
+        return items[self.index::self.count]
