@@ -24,6 +24,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "calibrate": ("diffssc_runtime.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
     "bench train": ("diffssc.bench_train", "bench_train_main", "train"),
+    "bench batch": ("diffssc_commands.bench_batch", "bench_batch_main", "cluster"),
     "info": ("diffssc_runtime.sessions", "info_main", None),
     "demo": ("diffssc_runtime.demo", "demo_main", None),
 }
@@ -44,7 +45,7 @@ def _resolve(name: str) -> Callable[[argparse.Namespace], int | None]:
         mod = importlib.import_module(module)
     except ModuleNotFoundError as exc:
         missing = (exc.name or "").split(".")[0]
-        if missing in {"torch", "onnx", "onnxscript", "safetensors", "tqdm", "spconv"} and extra:
+        if missing in {"torch", "onnx", "onnxscript", "safetensors", "tqdm", "spconv", "ray"} and extra:
             raise CliError(
                 f"`diffssc {name}` needs the '{extra}' extra ({missing} is not installed): "
                 f"pip install 'diffssc[{extra}]'  (or, from a checkout: pip install '.[{extra}]')"
@@ -177,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     cal.set_defaults(target="calibrate")
 
     b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
-    b.add_argument("what", choices=["sparse", "step", "pipeline", "train"])
+    b.add_argument("what", choices=["sparse", "step", "pipeline", "train", "batch"])
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--model", default=None, help="model folder (step/pipeline)")
@@ -186,6 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--device", default=None, help="train: auto | cpu | cuda | cuda:N (default: cpu)")
     b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")
     b.add_argument("--curve", type=_nonneg_int, default=None, help="train: also N training steps along both paths")
+    b.add_argument("--scans", type=int, default=4, help="batch: synthetic scans per run (default 4)")
+    b.add_argument("--steps", type=int, default=None, help="batch: sampler steps (default: the model's)")
     b.set_defaults(target="bench")
 
     d = sub.add_parser("demo", help="synthesize a scan, complete it with the shipped model, score it (no torch)")
@@ -204,7 +207,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    target = "bench train" if args.target == "bench" and args.what == "train" else args.target
+    target = f"bench {args.what}" if args.target == "bench" and args.what in ("train", "batch") else args.target
     try:
         rc = _resolve(target)(args)
     except KeyboardInterrupt:

@@ -86,6 +86,7 @@ class Journal:
         carry the same header; one with other settings is refused (``overwrite``: removed and
         its scans redone). Done records of all of them (other shards' included) count."""
         header = {"kind": "run", "format": FORMAT, **header}
+        out.mkdir(parents=True, exist_ok=True)
         path = out / (f"journal.{shard_name}.jsonl" if shard_name else "journal.jsonl")
         done: dict[str, dict[str, Any]] = {}
         for other in sorted(out.glob(PATTERN)):

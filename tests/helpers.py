@@ -32,3 +32,38 @@ def small_config(net: str, steps: int = 40, batch: int = 1) -> Config:
     tc = d["training"][net]
     tc.update({"max_steps": steps, "batch_size": batch, "ckpt_interval": 10, "val_interval": 0, "lr_schedule": "cosine"})
     return Config.from_dict(d)
+
+
+def small_scan(seed: int = 0) -> "np.ndarray":
+    """A small synthetic scan (16 beams x 400 azimuth steps, about 6k points) ``[N, 4]``."""
+    from diffssc_runtime.synth.lidar import LidarConfig
+    from diffssc_runtime.synth.sequence import SynthConfig, synthetic_scan
+
+    return synthetic_scan(cfg=SynthConfig(seed=seed, frames=1, lidar=LidarConfig(beams=16, azimuth_steps=400)))[0]
+
+
+def scan_folder(root: Path, n: int, seq: str = "00") -> Path:
+    """``root/sequences/SEQ/velodyne/`` with ``n`` small scans; returns ``root/sequences/SEQ``."""
+    from diffssc_runtime import formats
+
+    folder = root / "sequences" / seq / "velodyne"
+    for i in range(n):
+        formats.write_scan(folder / f"{i:06d}.bin", small_scan(i))
+    return folder.parent
+
+
+def output_bytes(out: Path) -> dict[str, bytes]:
+    """Every output file's bytes under ``out/sequences`` (the journal excluded: it records timings)."""
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "sequences").rglob("*")) if p.is_file()}
+
+
+def temporaries(out: Path) -> list[Path]:
+    """Temporary files left anywhere under ``out``."""
+    return [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+
+
+def journal_records(out: Path, name: str = "journal.jsonl") -> list[dict]:
+    """The records of a run's journal, header first."""
+    import json
+
+    return [json.loads(line) for line in (out / name).read_text().splitlines()]

@@ -3,7 +3,6 @@ shards, same-stem inputs, and every bad input refused by name (exit 2, no output
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -14,39 +13,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import journal_records as _journal
+from helpers import output_bytes as _outputs
+from helpers import scan_folder as _folder
+from helpers import small_scan as _scan
+from helpers import temporaries as _temporaries
+
 from diffssc.cli import main
 from diffssc_runtime import formats
 
 
-def _scan(seed: int = 0) -> np.ndarray:
-    from diffssc_runtime.synth.lidar import LidarConfig
-    from diffssc_runtime.synth.sequence import SynthConfig, synthetic_scan
-
-    return synthetic_scan(cfg=SynthConfig(seed=seed, frames=1, lidar=LidarConfig(beams=16, azimuth_steps=400)))[0]
-
-
-def _folder(root: Path, n: int, seq: str = "00") -> Path:
-    folder = root / "sequences" / seq / "velodyne"
-    for i in range(n):
-        formats.write_scan(folder / f"{i:06d}.bin", _scan(i))
-    return folder.parent
-
-
-def _outputs(out: Path) -> dict[str, bytes]:
-    """Every output file's bytes (the journal excluded: it records timings)."""
-    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "sequences").rglob("*")) if p.is_file()}
-
-
-def _temporaries(out: Path) -> list[Path]:
-    return [p for p in out.rglob("*") if p.name.endswith(".tmp")]
-
-
 def _args(model: Path, src: Path, out: Path, *extra: str) -> list[str]:
     return ["complete", str(src), "--model", str(model), "--steps", "2", "--seed", "5", "--out", str(out), *extra]
-
-
-def _journal(out: Path, name: str = "journal.jsonl") -> list[dict]:
-    return [json.loads(line) for line in (out / name).read_text().splitlines()]
 
 
 @pytest.fixture(scope="module")
