@@ -23,7 +23,8 @@ from diffssc_runtime.formats import write_scan
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.scans import find_scans
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
+from .shipped import shipped_model
+
 
 
 def _make_scans(root: Path, n: int) -> Path:
@@ -85,7 +86,7 @@ def bench_batch(model: Path, scans: int, steps: int | None) -> dict:
 
 
 def bench_batch_main(args: argparse.Namespace) -> int:
-    model = Path(args.model) if args.model else DEFAULT_MODEL
+    model = shipped_model(args.model)
     result = bench_batch(model, args.scans, args.steps)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0 if result["same_bytes"] else 1

@@ -14,19 +14,19 @@ from typing import Callable, Sequence
 
 # command -> (module, function, extra that provides its dependencies or None)
 _TARGETS: dict[str, tuple[str, str, str | None]] = {
-    "data synth": ("diffssc_runtime.synth.cli", "synth_main", None),
-    "data gt": ("diffssc_runtime.groundtruth", "gt_main", None),
+    "data synth": ("diffssc_commands.data", "synth_main", None),
+    "data gt": ("diffssc_commands.data", "gt_main", None),
     "train": ("diffssc.train", "train_main", "train"),
     "export": ("diffssc_export.onnx_export", "export_main", "export"),
     "verify": ("diffssc_export.verify", "verify_main", "export"),
     "complete": ("diffssc_commands.complete", "complete_main", None),
-    "evaluate": ("diffssc_runtime.evaluate", "evaluate_main", None),
-    "calibrate": ("diffssc_runtime.calibrate", "calibrate_main", None),
+    "evaluate": ("diffssc_commands.evaluate", "evaluate_main", None),
+    "calibrate": ("diffssc_commands.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
     "bench train": ("diffssc.bench_train", "bench_train_main", "train"),
     "bench batch": ("diffssc_commands.bench_batch", "bench_batch_main", "cluster"),
-    "info": ("diffssc_runtime.sessions", "info_main", None),
-    "demo": ("diffssc_runtime.demo", "demo_main", None),
+    "info": ("diffssc_commands.info", "info_main", None),
+    "demo": ("diffssc_commands.demo", "demo_main", None),
 }
 
 
@@ -193,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = sub.add_parser("demo", help="synthesize a scan, complete it with the shipped model, score it (no torch)")
     d.add_argument("--out", default="out/demo")
-    d.add_argument("--model", default="models/diffssc-synth-cpu")
+    d.add_argument("--model", default=None, help="model folder (default: the shipped model; $DIFFSSC_MODEL overrides)")
     d.add_argument("--frames", type=int, default=10, help="frames of the synthetic sequence (GT aggregates them)")
     d.add_argument("--steps", type=int, default=None)
     d.add_argument("--seed", type=int, default=0)

@@ -16,7 +16,6 @@ confusion matrix follows from the per-class counts of scored target voxels.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import time
@@ -159,19 +158,4 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
     return SupportGateConfig.from_table(radius, str(pipe.manifest.get("weights_sha256", "")), provenance)
 
 
-def calibrate_main(args: argparse.Namespace) -> int:
-    """Entry point of ``diffssc calibrate``."""
-    out = Path(args.out) if args.out else Path(args.model_dir) / GATE_FILE
-    check_writable_dir(out.parent, "--out" if args.out else "MODEL_DIR")  # before the long run
-    pipe = Pipeline.from_dir(args.model_dir, threads=args.threads, load_gate=False)  # it fits a new one
-    gate = calibrate(pipe, args.data, list(args.sequences), args.volume, args.stages, args.steps, args.sampler,
-                     args.seed)
-    write_gate(out, gate)
-    cal = gate.calibration
-    print(json.dumps({"radii": gate.radii, "ungated": {k: cal["ungated"][k] for k in ("iou", "miou")},
-                      "gated": {k: cal["gated"][k] for k in ("iou", "miou")}, "out": str(out)}))
-    return 0
-
-
-__all__ = ["RADIUS_GRID", "GateFrame", "gate_frame", "frame_confusion", "gated_scores", "fit_radii", "calibrate",
-           "calibrate_main"]
+__all__ = ["RADIUS_GRID", "GateFrame", "gate_frame", "frame_confusion", "gated_scores", "fit_radii", "calibrate"]

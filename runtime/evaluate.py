@@ -22,7 +22,6 @@ when predictions are voxels or no gt_points exist.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from dataclasses import dataclass
@@ -155,27 +154,3 @@ def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kit
         "chamfer": float(np.mean(chamfers)) if chamfers else None,
         "frames": n, "volume": volume.name,
     }
-
-
-def format_table(result: dict[str, object]) -> str:
-    """Human-readable per-class table (percentages)."""
-    lines = [f"SSC evaluation, volume {result['volume']}, {result['frames']} frames (percent)",
-             f"{'class':<16}{'IoU':>8}"]
-    for name, v in result["per_class"].items():  # type: ignore[union-attr]
-        lines.append(f"{name:<16}{v:8.2f}")
-    lines += ["-" * 24, f"{'mIoU':<16}{result['miou']:8.2f}", f"{'IoU (completion)':<16}"
-              f"{result['iou']:8.2f}", f"{'precision':<16}{result['precision']:8.2f}",
-              f"{'recall':<16}{result['recall']:8.2f}"]
-    cd = result["chamfer"]
-    lines.append(f"{'Chamfer (m)':<16}{'n/a' if cd is None else f'{cd:8.4f}':>8}")
-    return "\n".join(lines)
-
-
-def evaluate_main(args: argparse.Namespace) -> int:
-    """Entry point of `diffssc evaluate`."""
-    result = evaluate(args.pred, args.gt, args.volume)
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(format_table(result))
-    return 0

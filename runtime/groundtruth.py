@@ -27,9 +27,7 @@ Outputs (atomic), for frame FFFFFF of sequence SS:
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -319,14 +317,3 @@ def build_ground_truth(root: str | Path, sequence: str, cfg: GroundTruthConfig) 
                "config": cfg.to_dict()}
     atomic_write_bytes(seq.path / "gt_config.json", (json.dumps(summary, indent=2) + "\n").encode())
     return summary
-
-
-def gt_main(args: argparse.Namespace) -> int:
-    """`diffssc data gt --root DIR --sequence SEQ [--volume pano|kitti|both] [--every N]`."""
-    volumes = ("kitti", "pano") if args.volume == "both" else (args.volume,)
-    cfg = GroundTruthConfig(every=int(args.every), volumes=volumes)
-    summary = build_ground_truth(args.root, str(args.sequence), cfg)
-    print(f"ground truth: sequence {summary['sequence']}, {len(summary['gt_frames'])} of "
-          f"{summary['frames']} frames, {summary['map_points']} map points, "
-          f"{summary['seconds']} s", file=sys.stderr)
-    return 0

@@ -11,7 +11,6 @@ is refused), and that the graphs agree on the class count.
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -155,10 +154,3 @@ def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) 
         if expect is not None and isinstance(got, int) and got != expect:
             raise ModelError(f"{sess.path}: output has {got} channels, the manifest says {expect}")
     return manifest, sessions
-
-
-def info_main(args: argparse.Namespace) -> int:
-    """``diffssc info MODEL_DIR``: print the manifest."""
-    manifest = read_manifest(args.model_dir)
-    print(json.dumps(manifest, indent=2, sort_keys=True))
-    return 0

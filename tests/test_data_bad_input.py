@@ -134,7 +134,7 @@ def test_failed_write_leaves_no_partial_file(tmp_path: Path) -> None:
 
 
 def test_argparse_namespace_direct(tiny_root: Path) -> None:
-    from diffssc_runtime.groundtruth import gt_main
+    from diffssc_commands.data import gt_main
 
     with pytest.raises(InputError, match="--every must be >= 1"):
         gt_main(argparse.Namespace(root=str(tiny_root), sequence="00", volume="both", every=0))

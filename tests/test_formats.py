@@ -185,7 +185,7 @@ def test_runtime_imports_without_torch() -> None:
     code = (
         "import sys; sys.modules['torch'] = None\n"
         "import diffssc_runtime.classes, diffssc_runtime.formats, diffssc_runtime.groundtruth\n"
-        "import diffssc_runtime.metrics, diffssc_runtime.evaluate, diffssc_runtime.synth.cli\n"
+        "import diffssc_runtime.metrics, diffssc_runtime.evaluate, diffssc_commands.data\n"
         "import diffssc_runtime.synth.scene, diffssc_runtime.synth.lidar, diffssc_runtime.synth.sequence\n"
         "assert sys.modules['torch'] is None\n"
     )

@@ -12,7 +12,7 @@ import pytest
 from diffssc.cli import main as cli_main
 from diffssc_runtime import classes, formats
 from diffssc_runtime.formats import V_KITTI, V_PANO
-from diffssc_runtime.synth.cli import synth_main
+from diffssc_commands.data import synth_main
 
 
 @pytest.fixture(scope="module")

@@ -11,9 +11,10 @@ SCRIPT = textwrap.dedent(
     import importlib, pkgutil, sys
     sys.modules["torch"] = None  # any `import torch` now raises ImportError
     import numpy as np
-    import diffssc_runtime
-    for info in pkgutil.walk_packages(diffssc_runtime.__path__, "diffssc_runtime."):
-        importlib.import_module(info.name)
+    import diffssc_commands, diffssc_runtime
+    for pkg in (diffssc_runtime, diffssc_commands):  # the library and the command handlers
+        for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
+            importlib.import_module(info.name)
     import diffssc.cli  # the console script is torch-free too
     from diffssc_runtime.pyramid import build_pyramid
     rng = np.random.default_rng(0)

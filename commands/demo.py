@@ -13,17 +13,17 @@ import json
 import time
 from pathlib import Path
 
-from .outputs import output_paths, write_outputs
-from .evaluate import evaluate
-from .formats import read_scan
-from .groundtruth import GroundTruthConfig, build_ground_truth
-from .io_utils import atomic_write_bytes
-from .options import CompletionOptions
-from .pipeline import Pipeline
-from .synth import SPLIT_SEEDS
-from .synth.sequence import SynthConfig, write_sequence
+from diffssc_runtime.evaluate import evaluate
+from diffssc_runtime.formats import read_scan
+from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
+from diffssc_runtime.io_utils import atomic_write_bytes
+from diffssc_runtime.options import CompletionOptions
+from diffssc_runtime.outputs import output_paths, write_outputs
+from diffssc_runtime.pipeline import Pipeline
+from diffssc_runtime.synth import SPLIT_SEEDS
+from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 
-DEFAULT_MODEL = Path("models/diffssc-synth-cpu")
+from .shipped import shipped_model
 
 
 def run_demo(out: Path, model: Path, frames: int = 10, steps: int | None = None, seed: int = 0) -> dict:
@@ -53,7 +53,7 @@ def run_demo(out: Path, model: Path, frames: int = 10, steps: int | None = None,
 
 
 def demo_main(args: argparse.Namespace) -> int:
-    m = run_demo(Path(args.out), Path(args.model), args.frames, args.steps, args.seed)
+    m = run_demo(Path(args.out), shipped_model(args.model), args.frames, args.steps, args.seed)
     s = m["settings"]
     print(f"scan completion of synthetic sequence {m['sequence']} frame 000000 "
           f"({m['points_in']} points in -> {m['points_out']} out; {s.get('sampler')} S={s.get('steps')})")
