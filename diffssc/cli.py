@@ -30,11 +30,6 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
 }
 
 
-#: Sampler names as the runtime spells them (``diffssc_runtime.samplers.SAMPLER_NAMES``; a test
-#: holds the two equal so that this module stays free of numpy at import).
-SAMPLER_CHOICES = ("ddpm", "ddim", "dpmsolver++")
-
-
 class CliError(Exception):
     """An error the user can fix; printed without a traceback, exit code 2."""
 
@@ -64,10 +59,15 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
-    sub = p.add_subparsers(dest="command", required=True)
+def sampler_names() -> tuple[str, ...]:
+    """The runtime's sampler names (imported when the parser is built)."""
+    from diffssc_runtime.samplers import SAMPLER_NAMES
 
+    return SAMPLER_NAMES
+
+
+def _add_data(sub: argparse._SubParsersAction) -> None:
+    """`diffssc data synth|gt`."""
     data = sub.add_parser("data", help="synthetic data and ground truth in SemanticKITTI layout")
     dsub = data.add_subparsers(dest="data_command", required=True)
     s = dsub.add_parser("synth", help="procedural street sequences, simulated HDL-64E, SemanticKITTI layout")
@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--every", type=int, default=5, help="write SSC voxel files for every Nth frame")
     g.set_defaults(target="data gt")
 
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    """`diffssc train NET`."""
     t = sub.add_parser("train", help="train one net (resumable)")
     t.add_argument("net", choices=["segmenter", "diffusion", "refiner"])
     t.add_argument("--config", required=True, help="config name (tiny, cpu, paper) or JSON file")
@@ -101,23 +104,32 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--workers", type=_nonneg_int, default=None, help="DataLoader workers building batches (default: the config's)")
     t.set_defaults(target="train")
 
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    """`diffssc export`."""
     e = sub.add_parser("export", help="export the four ONNX graphs + manifest")
     e.add_argument("--checkpoints", required=True, help="folder with segmenter/ diffusion/ refiner/ runs")
     e.add_argument("--out", required=True, help="model folder to write")
     e.set_defaults(target="export")
 
+
+def _add_verify(sub: argparse._SubParsersAction) -> None:
+    """`diffssc verify MODEL`."""
     v = sub.add_parser("verify", help="export-and-verify: per-graph and full-loop parity torch vs ORT")
     v.add_argument("model_dir")
     v.add_argument("--checkpoints", required=True)
     v.add_argument("--json", action="store_true")
     v.set_defaults(target="verify")
 
+
+def _add_complete(sub: argparse._SubParsersAction) -> None:
+    """`diffssc complete SCAN`."""
     c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG (a scan, folder or dataset)")
     c.add_argument("scan", help="velodyne .bin / .ply / .npz file, a folder of them, or a dataset root "
                                 "(sequences/SS/velodyne/)")
     c.add_argument("--model", required=True, help="exported model folder")
     c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
-    c.add_argument("--sampler", choices=list(SAMPLER_CHOICES), default=None)
+    c.add_argument("--sampler", choices=list(sampler_names()), default=None)
     c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
     c.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
     c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (per Ray actor with --ray)")
@@ -157,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True)
     c.set_defaults(target="complete")
 
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    """`diffssc evaluate`."""
     ev = sub.add_parser("evaluate", help="SSC IoU, precision, recall, per-class IoU, mIoU, Chamfer")
     ev.add_argument("--pred", required=True)
     ev.add_argument("--gt", required=True)
@@ -164,6 +179,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(target="evaluate")
 
+
+def _add_calibrate(sub: argparse._SubParsersAction) -> None:
+    """`diffssc calibrate MODEL`."""
     cal = sub.add_parser("calibrate", help="fit the per-class support gate on training ground truth")
     cal.add_argument("model_dir")
     cal.add_argument("--data", required=True, help="dataset root with sequences/SS/velodyne and voxels_pano/")
@@ -171,12 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
     cal.add_argument("--volume", choices=["pano", "kitti"], default="pano")
     cal.add_argument("--stages", choices=["full", "no-diffusion", "no-refine"], default="full")
     cal.add_argument("--steps", type=int, default=None)
-    cal.add_argument("--sampler", choices=list(SAMPLER_CHOICES), default=None)
+    cal.add_argument("--sampler", choices=list(sampler_names()), default=None)
     cal.add_argument("--seed", type=int, default=0)
     cal.add_argument("--threads", type=int, default=None)
     cal.add_argument("--out", default=None, help="gate JSON to write (default: MODEL_DIR/support_gate.json)")
     cal.set_defaults(target="calibrate")
 
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    """`diffssc bench sparse|step|pipeline|train|batch`."""
     b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
     b.add_argument("what", choices=["sparse", "step", "pipeline", "train", "batch"])
     b.add_argument("--json", action="store_true")
@@ -191,6 +212,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=None, help="batch: sampler steps (default: the model's)")
     b.set_defaults(target="bench")
 
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    """`diffssc demo`."""
     d = sub.add_parser("demo", help="synthesize a scan, complete it with the shipped model, score it (no torch)")
     d.add_argument("--out", default="out/demo")
     d.add_argument("--model", default=None, help="model folder (default: the shipped model; $DIFFSSC_MODEL overrides)")
@@ -199,9 +223,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(target="demo")
 
+
+def _add_info(sub: argparse._SubParsersAction) -> None:
+    """`diffssc info MODEL`."""
     i = sub.add_parser("info", help="print a model folder's manifest")
     i.add_argument("model_dir")
     i.set_defaults(target="info")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The whole command line; one function a command."""
+    p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_data, _add_train, _add_export, _add_verify, _add_complete, _add_evaluate, _add_calibrate, _add_bench, _add_demo, _add_info):
+        add(sub)
     return p
 
 

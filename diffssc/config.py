@@ -21,6 +21,7 @@ from typing import Any
 
 from diffssc_runtime.config_base import ConfigSection, to_plain
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.formats import V_SPHERE_RADIUS
 from diffssc_runtime.samplers import SamplerConfig
 
 from .diffusion import DiffusionConfig
@@ -199,7 +200,7 @@ class DataConfig(_Section):
 
     train_sequences: list[str] = field(default_factory=lambda: ["00", "01", "02", "03", "04", "05", "06", "07", "09", "10"])
     val_sequences: list[str] = field(default_factory=lambda: ["08"])
-    max_range: float = 60.0
+    max_range: float = V_SPHERE_RADIUS
     val_frames: int = 2
     crop_size: float = 0.0
     crop_margin: float = 4.0

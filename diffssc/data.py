@@ -26,8 +26,8 @@ import torch
 from diffssc_runtime import classes, formats
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.pyramid import build_pyramid
-from diffssc_runtime.samplers import forward_noise
-from diffssc_runtime.upsample import labels_to_logits, subsample, subsample_indices
+from diffssc_runtime.logits import labels_to_logits, softmax
+from diffssc_runtime.upsample import subsample, subsample_indices
 
 from .config import Config
 from .diffusion import LocalAnisotropicDiffusion
@@ -57,10 +57,6 @@ class FrameRef:
         return f"{self.seq_dir.name}/{self.frame}"
 
 
-def _crop(points: np.ndarray, max_range: float) -> np.ndarray:
-    return np.einsum("ij,ij->i", points[:, :3], points[:, :3]) <= max_range * max_range
-
-
 class KittiFrames(torch.utils.data.Dataset):
     """Frames of ``sequences`` under ``root`` (only frames with GT points when ``require_gt``).
 
@@ -69,7 +65,7 @@ class KittiFrames(torch.utils.data.Dataset):
     cropped to V_sphere, and ``name`` ("SS/FFFFFF"). Loaded frames are cached in the instance.
     """
 
-    def __init__(self, root: str | Path, sequences: list[str], max_range: float = 60.0, require_gt: bool = True,
+    def __init__(self, root: str | Path, sequences: list[str], max_range: float = formats.V_SPHERE_RADIUS, require_gt: bool = True,
                  cache: bool = True) -> None:
         self.root, self.max_range, self.require_gt = Path(root), float(max_range), require_gt
         self.frames: list[FrameRef] = []
@@ -98,13 +94,13 @@ class KittiFrames(torch.utils.data.Dataset):
             labels = classes.learning_map(sem).astype(np.int64)  # [N]
         else:
             labels = np.zeros(scan.shape[0], np.int64)
-        keep = _crop(scan, self.max_range)
+        keep = formats.in_v_sphere(scan, self.max_range)
         item: dict[str, Any] = {"name": ref.name, "scan": scan[keep].astype(np.float32), "labels": labels[keep]}
         gt_path = ref.seq_dir / "gt_points" / f"{ref.frame}.npz"
         if gt_path.is_file():
             gt = formats.read_npz(gt_path, required=("points", "labels"))
             pts = np.asarray(gt["points"], np.float32)[:, :3]
-            keep_gt = _crop(pts, self.max_range)
+            keep_gt = formats.in_v_sphere(pts, self.max_range)
             item["gt_points"] = pts[keep_gt]
             item["gt_labels"] = np.asarray(gt["labels"], np.int64)[keep_gt]
         elif self.require_gt:
@@ -213,7 +209,7 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
     t = t_draw if t is None else int(t)
     eps = rng.standard_normal(y.shape).astype(np.float32)  # [N*, 3 + C]
     drop = bool(rng.random() < config.guidance.drop_prob)
-    y_t = forward_noise(y, t, eps, diffusion.schedule, diffusion.w_diag_np.astype(np.float32)).astype(np.float32)  # [N*, 3 + C]
+    y_t = diffusion.schedule.add_noise(y, t, eps, diffusion.w_diag.astype(np.float32)).astype(np.float32)  # [N*, 3 + C]
     return {"cond_x": cond_x, "y": y, "y_t": y_t, "eps": eps, "t": np.int64(t), "drop": np.bool_(drop)}
 
 
@@ -259,8 +255,7 @@ def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
         centre = centre if idx.shape[0] < count else None  # fell back to the whole scene
         xyz = gt[idx] + rng.normal(0.0, rc.input_noise, (idx.shape[0], 3))
         logits = labels_to_logits(gl[idx], c, lm.smoothing, lm.center) + rng.normal(0.0, rc.logit_noise, (idx.shape[0], c))
-        probs = np.exp(logits - logits.max(axis=1, keepdims=True))
-        probs /= probs.sum(axis=1, keepdims=True)
+        probs = softmax(logits)  # [N, C]
         xs.append(np.concatenate([xyz, probs], axis=1).astype(np.float32))
         tgt = subsample(gt, count * rc.k, rng)
         targets.append(tgt[in_crop(tgt, centre, half)].astype(np.float32))

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from diffssc_runtime import metrics
 from diffssc_runtime.errors import InputError
 
 from .config import NETS, Config, TrainConfig
@@ -31,7 +32,9 @@ from .data import KittiFrames, diffusion_batch, refiner_batch, segmenter_batch
 from .diffusion import LocalAnisotropicDiffusion
 from .losses import diffusion_loss
 from .tensors import tensorize
-from .models import DiffusionModel, Refiner, Segmenter, squared_chamfer_distance, class_weights, propagate, segmentation_loss
+from diffssc_runtime.refinement import propagate
+
+from .models import DiffusionModel, Refiner, Segmenter, class_weights, segmentation_loss, squared_chamfer_distance
 
 __all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "TASKS", "make_task", "build_model"]
 
@@ -42,20 +45,10 @@ def _per_scan(x: Tensor, sizes: list[int]) -> list[Tensor]:
     return list(torch.split(x, sizes, dim=0))
 
 
-def _point_miou(pred: np.ndarray, target: np.ndarray, num_classes: int) -> dict[str, float]:
-    mask = target != 0
-    conf = np.bincount(pred[mask] * num_classes + target[mask], minlength=num_classes**2).reshape(num_classes, num_classes)
-    tp = np.diag(conf).astype(np.float64)
-    union = conf.sum(0) + conf.sum(1) - tp
-    present = conf.sum(0)[1:] > 0
-    iou = (tp / np.maximum(union, 1))[1:]
-    return {"miou": float(iou[present].mean()) if present.any() else 0.0, "accuracy": float(tp.sum() / max(mask.sum(), 1))}
-
-
 def _ssc_scores(points: np.ndarray, labels: np.ndarray, item: dict[str, Any], root: Path) -> dict[str, float]:
     """Completion IoU / mIoU in V_kitti against the frame's SSC voxels (runtime/metrics.py) and
     the Chamfer distance to its GT points; {} when the frame has no voxel files."""
-    from diffssc_runtime import classes, formats, metrics
+    from diffssc_runtime import classes, formats
 
     seq, frame = item["name"].split("/")
     vdir = root / "sequences" / seq / "voxels"
@@ -166,7 +159,7 @@ class SegmenterTask(NetTask):
             return {}
         b = tensorize(self.make_batch(items, [self.val_rng(j) for j in range(len(items))]), device)
         pred = self.forward(model, b).argmax(1).cpu().numpy()
-        return _point_miou(pred, b["labels"].cpu().numpy(), self.config.num_classes)
+        return metrics.segmentation_scores(pred, b["labels"].cpu().numpy(), self.config.num_classes)
 
 
 class DiffusionTask(NetTask):

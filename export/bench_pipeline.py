@@ -27,7 +27,7 @@ def _step_inputs(pipe, scan: np.ndarray, seed: int = 0):  # noqa: ANN001, ANN202
     feats, cond = pipe.encode_condition(cond_x)
     t = pipe.schedule.num_train_timesteps // 2
     rng = np.random.default_rng(seed)
-    y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)
+    y_t = pipe.schedule.add_noise(anchor, t, rng.standard_normal(anchor.shape), pipe.w_diag).astype(np.float32)
     return y_t, t, feats, cond
 
 

@@ -163,8 +163,7 @@ def refiner_spec(config) -> GraphSpec:  # noqa: ANN001
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         x = _cloud_with_semantics(seed, n, config.num_classes)
-        e = np.exp(x[:, 3:] - x[:, 3:].max(axis=1, keepdims=True))
-        x[:, 3:] = e / e.sum(axis=1, keepdims=True)
+        x[:, 3:] = softmax(x[:, 3:])  # [N, C]
         return {"x": x, **build_pyramid(x, ref.voxel_size, levels).tensors}
 
     return GraphSpec("refiner", list(axes), ["offsets"], axes, dummy=dummy)

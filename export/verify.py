@@ -30,7 +30,6 @@ import torch
 
 from diffssc_runtime.errors import DiffsscError
 
-LOOP_SAMPLERS = ("ddpm", "ddim", "dpmsolver++")
 LOOP_STEPS = (1, 10, 50)
 EPS_ATOL = 1e-4
 #: teacher-forced eps bar, elementwise as numpy.allclose: |eps_ort - eps_torch| <= EPS_ATOL + EPS_RTOL |eps_torch|
@@ -74,7 +73,7 @@ def _torch_graph(module, leading: int, feed: dict[str, np.ndarray], names: list[
 def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:  # noqa: ANN001
     """Graph inputs built from a real scan, exactly as the pipeline builds them."""
     from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
-    from diffssc_runtime.pipeline import softmax
+    from diffssc_runtime.logits import softmax
     from diffssc_runtime.pyramid import build_pyramid
 
     g = pipe.graphs
@@ -87,7 +86,7 @@ def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np
     feats = pipe.sessions["condition"].run(cnd)["cond_feats"]
     rng = np.random.default_rng(seed)
     t = int(pipe.schedule.num_train_timesteps // 2)
-    y_t = (anchor + pipe.schedule.sigmas[t] * pipe.w_diag * rng.standard_normal(anchor.shape)).astype(np.float32)
+    y_t = pipe.schedule.add_noise(anchor, t, rng.standard_normal(anchor.shape), pipe.w_diag).astype(np.float32)
     den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": feats,
            **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}
     x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)
@@ -112,7 +111,7 @@ def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Rep
 
 
 def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
-                 samplers: tuple[str, ...] = LOOP_SAMPLERS, seed: int = 0) -> None:
+                 samplers: tuple[str, ...] = SAMPLER_NAMES, seed: int = 0) -> None:
     """Step 2 of the module docstring."""
     from diffssc.diffusion import reference_sample
     from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch

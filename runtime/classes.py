@@ -27,8 +27,11 @@ import numpy as np
 NUM_CLASSES: int = 20
 """Learning classes incl. 0 = unlabeled/empty (paper, DESIGN.md)."""
 
-IGNORE_INDEX: int = 255
-"""Ignore value of the SSC scoring map."""
+UNLABELED: int = 0
+"""Learning class 0: unlabeled points (ignored by the segmentation loss), empty voxels."""
+
+SSC_IGNORE: int = 255
+"""Ignore value of the SSC scoring map (voxels of raw classes 1, 52, 99 and unknown ids)."""
 
 LUT_SIZE: int = 65536
 """Raw semantic ids are uint16 (low 16 bits of a `.label` value)."""
@@ -86,10 +89,6 @@ _KITTI360_LEARNING_MAP: dict[int, int] = {
     44: 8, 48: 9, 49: 10, 50: 11, 51: 12, 52: 17, 60: 7, 70: 13, 71: 0, 72: 14, 80: 15, 81: 16,
     99: 18, 252: 1, 253: 0, 254: 6, 255: 0, 256: 5, 257: 5, 258: 4, 259: 5,
 }
-_KITTI360_LEARNING_MAP_INV: dict[int, int] = {
-    0: 0, 1: 10, 2: 11, 3: 15, 4: 18, 5: 20, 6: 30, 7: 40, 8: 44, 9: 48, 10: 49, 11: 50, 12: 51,
-    13: 70, 14: 72, 15: 80, 16: 81, 17: 52, 18: 99,
-}
 
 
 def _readonly(a: np.ndarray) -> np.ndarray:
@@ -110,16 +109,13 @@ LEARNING_MAP_INV_LUT: np.ndarray = _lut(_LEARNING_MAP_INV, NUM_CLASSES, 0, np.ui
 def _ssc_lut(point_lut: np.ndarray) -> np.ndarray:
     """evaluate_completion.py: remap_lut[remap_lut == 0] = 255; remap_lut[0] = 0."""
     lut = point_lut.astype(np.uint8).copy()  # [65536]
-    lut[lut == 0] = IGNORE_INDEX
+    lut[lut == UNLABELED] = SSC_IGNORE
     lut[0] = 0
     return _readonly(lut)
 
 
 SSC_MAP_LUT: np.ndarray = _ssc_lut(LEARNING_MAP_LUT)  # [65536]
 KITTI360_LEARNING_MAP_LUT: np.ndarray = _lut(_KITTI360_LEARNING_MAP, LUT_SIZE, 0, np.uint8)
-KITTI360_LEARNING_MAP_INV_LUT: np.ndarray = _lut(
-    _KITTI360_LEARNING_MAP_INV, KITTI360_NUM_CLASSES, 0, np.uint16
-)
 KITTI360_SSC_MAP_LUT: np.ndarray = _ssc_lut(KITTI360_LEARNING_MAP_LUT)
 
 def _raw_colors() -> np.ndarray:
@@ -168,11 +164,6 @@ def colors_rgb(classes: np.ndarray) -> np.ndarray:
     return COLORS_RGB[np.asarray(classes)]
 
 
-def raw_colors_rgb(raw_ids: np.ndarray) -> np.ndarray:
-    """Raw ids -> RGB uint8 colours (semantic-kitti.yaml color_map, BGR flipped)."""
-    return RAW_COLORS_RGB_LUT[_semantic(raw_ids)]
-
-
 def is_moving(raw_ids: np.ndarray) -> np.ndarray:
     """True where a raw id is a moving class (252-259)."""
     sem = _semantic(raw_ids)
@@ -188,7 +179,3 @@ def kitti360_ssc_map(raw_ids: np.ndarray) -> np.ndarray:
     """Raw ids -> SSCBench-KITTI360 scoring classes (0 empty, 1..18, 255 ignore)."""
     return KITTI360_SSC_MAP_LUT[_semantic(raw_ids)]
 
-
-def kitti360_to_raw(classes: np.ndarray) -> np.ndarray:
-    """SSCBench-KITTI360 classes 0..18 -> raw SemanticKITTI ids (uint16)."""
-    return KITTI360_LEARNING_MAP_INV_LUT[np.asarray(classes)]

@@ -26,16 +26,19 @@ from typing import Iterable, Mapping
 import numpy as np
 
 from .errors import InputError
+from .geometry import grid_cells
 from .io_utils import atomic_write_bytes
 
 PathLike = str | os.PathLike
 
-SPLITS: dict[str, tuple[str, ...]] = {
-    "train": ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10"),
-    "val": ("08",),
-    "test": tuple(f"{i:02d}" for i in range(11, 22)),
-}
-"""Official SemanticKITTI splits (train 00-07, 09, 10; val 08; test 11-21)."""
+V_SPHERE_RADIUS: float = 60.0
+"""Radius (metres) of V_sphere, the paper's completion range around the sensor."""
+
+
+def in_v_sphere(points: np.ndarray, radius: float = V_SPHERE_RADIUS) -> np.ndarray:
+    """``[N]`` bool: the points ``[N, >=3]`` (sensor frame) within ``radius`` metres of the sensor."""
+    xyz = np.asarray(points)[:, :3]  # [N, 3]
+    return np.einsum("ij,ij->i", xyz, xyz) <= radius * radius
 
 
 # --------------------------------------------------------------------------- volumes
@@ -74,16 +77,7 @@ class Volume:
         Returns:
             (ijk [N, 3] int64, inside [N] bool).
         """
-        pts = np.asarray(points, dtype=np.float64)[:, :3]  # [N, 3]
-        ijk = np.floor((pts - np.asarray(self.origin)) / self.voxel_size).astype(np.int64)  # [N, 3]
-        inside = np.all((ijk >= 0) & (ijk < np.asarray(self.shape)), axis=1)  # [N]
-        return ijk, inside
-
-    def centers(self) -> np.ndarray:
-        """[X*Y*Z, 3] float64 voxel centres in C order (z fastest)."""
-        axes = [o + (np.arange(n) + 0.5) * self.voxel_size for o, n in zip(self.origin, self.shape)]
-        grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)  # [X, Y, Z, 3]
-        return grid.reshape(-1, 3)
+        return grid_cells(points, np.asarray(self.origin), self.voxel_size, self.shape)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "origin": list(self.origin), "shape": list(self.shape),
@@ -638,7 +632,7 @@ def transform_points(points: np.ndarray, pose: np.ndarray) -> np.ndarray:
 
 
 __all__ = [
-    "SPLITS", "Volume", "V_KITTI", "V_PANO", "VOLUMES", "VOXEL_DIRS", "get_volume", "read_scan",
+    "V_SPHERE_RADIUS", "in_v_sphere", "Volume", "V_KITTI", "V_PANO", "VOLUMES", "VOXEL_DIRS", "get_volume", "read_scan",
     "write_scan", "check_finite", "read_label", "write_label", "split_label", "join_label",
     "read_calib", "read_tr", "write_calib", "to_homogeneous", "read_poses", "write_poses",
     "camera_to_lidar_poses", "lidar_to_camera_poses", "read_times", "write_times", "pack_bits",

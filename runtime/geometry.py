@@ -128,13 +128,23 @@ def quantize(points: np.ndarray, voxel_size: float) -> np.ndarray:
     bad = ~np.isfinite(xyz).all(axis=1)
     if bad.any():
         raise InputError(f"{int(bad.sum())} points have NaN/Inf coordinates; drop them before voxelizing")
-    scaled = np.floor(xyz / voxel_size)  # [N, 3]
+    scaled = np.floor(xyz / voxel_size)  # [N, 3]; grid_cells with the origin at 0
     if np.abs(scaled).max() > MAX_ABS_COORD:
         raise InputError(
             f"points up to {float(np.abs(xyz).max()):.3g} m exceed the voxel grid range "
             f"(+-{MAX_ABS_COORD} voxels of {voxel_size} m); crop the scan first"
         )
     return scaled.astype(np.int64)
+
+
+def grid_cells(points: np.ndarray, origin: np.ndarray, cell: float, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Cells of a bounded regular grid: ``ijk = floor((p - origin) / cell)`` ``[N, 3]`` int64 and
+    ``inside`` ``[N]`` bool (``0 <= ijk < shape`` on every axis). The one grid-indexing rule of
+    the SSC volumes (``formats.Volume``) and the free-space grid of the ground truth."""
+    pts = np.asarray(points, dtype=np.float64)[:, :3]  # [N, 3]
+    ijk = np.floor((pts - np.asarray(origin, dtype=np.float64)) / cell).astype(np.int64)  # [N, 3]
+    inside = np.all((ijk >= 0) & (ijk < np.asarray(shape[:3])), axis=1)  # [N]
+    return ijk, inside
 
 
 def voxelize_coords(coords: np.ndarray) -> Voxelization:
@@ -157,14 +167,6 @@ def voxelize_coords(coords: np.ndarray) -> Voxelization:
 def voxelize(points: np.ndarray, voxel_size: float) -> Voxelization:
     """Voxelize points ``[N, >=3]`` at ``voxel_size`` metres (deterministic, key-sorted)."""
     return voxelize_coords(quantize(points, voxel_size))
-
-
-def lookup(table_keys: np.ndarray, query_keys: np.ndarray) -> np.ndarray:
-    """Row of each query key in the sorted ``table_keys``, or ``len(table_keys)`` if absent."""
-    n = table_keys.shape[0]
-    pos = np.searchsorted(table_keys, query_keys)  # [Q]
-    pos_c = np.minimum(pos, n - 1)
-    return np.where(table_keys[pos_c] == query_keys, pos_c, n)
 
 
 @dataclass(frozen=True)
@@ -373,7 +375,7 @@ def chunk_size(num_pairs: int, num_groups: int) -> int:
 
 
 def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> ConvPlan:
-    """Plan of ``kmap`` for a conv whose weight has ``len(offsets_total)`` kernel offsets.
+    """Plan of ``kmap`` for a conv whose weight has ``max(offsets) + 1`` kernel offsets.
 
     Args:
         kmap: the pairs; group ``g`` uses kernel offset ``offsets[g]``. A submanifold map's
@@ -427,11 +429,6 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> 
     return ConvPlan(cat(gathers).reshape(-1, chunk), cat(chunk_offset), pairs, blocks, unperm)
 
 
-def voxel_centers(coords: np.ndarray, voxel_size: float) -> np.ndarray:
-    """Metric centres ``[M, 3]`` float64 of voxel coordinates."""
-    return (np.asarray(coords, dtype=np.float64) + 0.5) * voxel_size
-
-
 class NearestIndex:
     """Exact nearest-neighbour queries against a fixed point set (e.g. the condition voxels).
 
@@ -457,10 +454,3 @@ class NearestIndex:
             return np.zeros(0, np.int64), np.zeros(0)
         dist, idx = self._tree.query(queries, k=1, workers=workers)
         return idx.astype(np.int64), dist
-
-
-def closest_voxels(query_coords: np.ndarray, target_coords: np.ndarray) -> np.ndarray:
-    """For each query voxel ``[Q, 3]`` the row of the closest target voxel ``[M, 3]`` (same grid)."""
-    q = _check_coords(query_coords, "query voxel coordinates")
-    t = _check_coords(target_coords, "target voxel coordinates")
-    return NearestIndex(t.astype(np.float64)).query(q.astype(np.float64))[0]

@@ -38,6 +38,7 @@ import numpy as np
 from . import classes, formats
 from .errors import InputError
 from .formats import V_KITTI, V_PANO, Volume
+from .geometry import grid_cells
 from .io_utils import atomic_write_bytes
 
 
@@ -108,9 +109,7 @@ class FreeSpace:
 
     def lookup(self, points_world: np.ndarray) -> np.ndarray:
         """[N] bool: True where the cell containing each [N, 3] point was observed free."""
-        ijk = np.floor((points_world - self.origin) / self.voxel).astype(np.int64)  # [N, 3]
-        shape = np.array(self.grid.shape)
-        inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
+        ijk, inside = grid_cells(points_world, self.origin, self.voxel, self.grid.shape)  # [N, 3], [N]
         out = np.zeros(len(points_world), bool)
         i = ijk[inside]
         out[inside] = self.grid[i[:, 0], i[:, 1], i[:, 2]]
@@ -274,7 +273,7 @@ def frame_ground_truth(world: WorldMap, free: FreeSpace, seq: formats.SequenceIn
     # points: the thinned map + the frame's own moving points, within V_sphere
     pts = np.concatenate([map_local, world.moving_points[index].astype(np.float64)])  # [P, 3]
     raw = np.concatenate([map_raw, world.moving_raw[index]])
-    in_sphere = np.einsum("ij,ij->i", pts, pts) <= cfg.sphere_radius ** 2
+    in_sphere = formats.in_v_sphere(pts, cfg.sphere_radius)  # [P]
     return FrameGroundTruth(labels, invalid, in_occ, pts[in_sphere].astype(np.float32),
                             raw[in_sphere])
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .classes import CLASS_NAMES, IGNORE_INDEX, NUM_CLASSES, learning_map
+from .classes import CLASS_NAMES, NUM_CLASSES, SSC_IGNORE, UNLABELED, learning_map
 from .geometry import NearestIndex
 from .errors import InputError
 from .formats import Volume, voxelize_labels
@@ -37,7 +37,7 @@ _EPS = float(np.finfo(np.float32).eps)
 
 def eval_mask(target: np.ndarray, invalid: np.ndarray | None = None) -> np.ndarray:
     """Scored voxels (semantic-kitti-api ``get_eval_mask``): target not 255 and not invalid."""
-    mask = np.asarray(target) != IGNORE_INDEX
+    mask = np.asarray(target) != SSC_IGNORE
     if invalid is not None:
         mask &= ~np.asarray(invalid, dtype=bool).reshape(mask.shape)
     return mask
@@ -59,7 +59,7 @@ def confusion_matrix(pred: np.ndarray, target: np.ndarray, invalid: np.ndarray |
     if pred.shape != target.shape:
         raise InputError(f"prediction has {pred.size} voxels, ground truth {target.size}")
     mask = eval_mask(target, invalid).reshape(-1)
-    pred = np.where(pred == IGNORE_INDEX, 0, pred)[mask]
+    pred = np.where(pred == SSC_IGNORE, 0, pred)[mask]
     target = target[mask]
     if pred.size and (pred.max() >= num_classes or pred.min() < 0):
         raise InputError(f"predicted classes must be in [0, {num_classes - 1}]")
@@ -94,13 +94,31 @@ class SSCScores:
                 "recall": 100.0 * self.recall, "per_class": {k: 100.0 * v for k, v in self.per_class().items()}}
 
 
+def class_iou(conf: np.ndarray) -> np.ndarray:
+    """Per-class IoU ``tp / (tp + fp + fn + 1e-15)`` ``[C]`` of ``conf[pred, target]`` (np_ioueval.getIoU)."""
+    conf = np.asarray(conf, dtype=np.float64)  # [C, C] rows pred, cols target
+    tp = np.diag(conf)
+    return tp / (conf.sum(axis=1) + conf.sum(axis=0) - tp + 1e-15)  # [C]
+
+
+def segmentation_scores(pred: np.ndarray, target: np.ndarray, num_classes: int = NUM_CLASSES) -> dict[str, float]:
+    """Point segmentation scores over labelled points (target != 0), for training validation:
+    ``accuracy`` and ``miou``, the mean IoU of classes 1..C-1 present in the target (a validation
+    batch holds few classes; absent ones would only add zeros)."""
+    target = np.asarray(target).reshape(-1).astype(np.int64)  # [N]
+    mask = target != UNLABELED
+    pred = np.asarray(pred).reshape(-1).astype(np.int64)[mask]
+    conf = np.bincount(pred * num_classes + target[mask], minlength=num_classes**2).reshape(num_classes, num_classes)
+    present = conf.sum(axis=0)[1:] > 0
+    iou = class_iou(conf)[1:]
+    return {"miou": float(iou[present].mean()) if present.any() else 0.0,
+            "accuracy": float(np.trace(conf) / max(int(mask.sum()), 1))}
+
+
 def ssc_scores(conf: np.ndarray) -> SSCScores:
     """Completion IoU, precision, recall, per-class IoU and mIoU (evaluate_completion.py)."""
     conf = np.asarray(conf, dtype=np.float64)  # [C, C] rows pred, cols target
-    tp = np.diag(conf)
-    fp = conf.sum(axis=1) - tp
-    fn = conf.sum(axis=0) - tp
-    per_class = tp / (tp + fp + fn + 1e-15)  # [C]
+    per_class = class_iou(conf)  # [C]
     occ_tp = conf[1:, 1:].sum()
     denom = conf.sum() - conf[0, 0]
     return SSCScores(

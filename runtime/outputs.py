@@ -56,12 +56,12 @@ def write_outputs(result: Completion, paths: dict[str, Path], png: bool = True) 
         formats.write_voxel_label(paths[vol], classes.to_raw(grid))
     written = ["npz", "ply", "kitti", "pano"]
     if png:
-        from .render import render_completion
+        from .render import RenderOptions, render_completion
 
+        title = f"{paths['png'].stem}: {result.settings.get('sampler', 'no diffusion')} S={result.settings.get('steps', 0)}"
         try:
             render_completion(paths["png"], result.input_points, result.input_labels, result.points, result.labels,
-                              title=f"{paths['png'].stem}: {result.settings.get('sampler', 'no diffusion')} "
-                                    f"S={result.settings.get('steps', 0)}")
+                              RenderOptions(title=title))
             written.append("png")
         except DiffsscError as exc:  # matplotlib missing: the other outputs are still useful
             warnings.warn(str(exc), stacklevel=2)

@@ -33,27 +33,24 @@ import numpy as np
 
 from .denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
 from .errors import InputError
+from .formats import V_SPHERE_RADIUS, in_v_sphere
 from .geometry import NearestIndex
 from .options import CompletionOptions
 from .pyramid import build_pyramid
-from .samplers import SamplerConfig, make_sampler, make_w_diag, residual_sample, seeded_noise
+from .refinement import propagate
+from .samplers import (SamplerConfig, classifier_free_guidance, make_sampler, make_w_diag, residual_sample,
+                       seeded_noise)
 from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
 from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
-from .upsample import labels_to_logits, subsample_indices, upsample_scan
+from .logits import labels_to_logits, softmax
+from .upsample import subsample_indices, upsample_scan
 from .visibility import VisibilityConfig, free_space_mask
 
 #: Scans with more points in range than this are subsampled (with a warning) before completion:
 #: the segmenter needs about 8 KB per point (1M points: 8.2 GB peak), so this keeps a scan of
 #: a 128-beam sensor whole and any larger cloud under about 2.5 GB.
 MAX_INPUT_POINTS = 250_000
-
-
-def softmax(logits: np.ndarray) -> np.ndarray:
-    """Row-wise softmax ``[N, C]`` -> probabilities (float32)."""
-    z = logits - logits.max(axis=1, keepdims=True)
-    e = np.exp(z)
-    return (e / e.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
 @dataclass
@@ -126,11 +123,10 @@ class Pipeline:
             bad = int((~np.isfinite(scan[:, cols])).any(axis=1).sum())
             if bad:
                 raise InputError(f"{bad} of {scan.shape[0]} points have NaN/Inf {what}; drop or fix them first")
-        r = float(self.manifest.get("max_range", 60.0))
-        dist = np.linalg.norm(scan[:, :3], axis=1)  # [N]
-        rows = np.flatnonzero(dist <= r)  # [N']
+        r = float(self.manifest.get("max_range", V_SPHERE_RADIUS))
+        rows = np.flatnonzero(in_v_sphere(scan, r))  # [N']
         if rows.size == 0:
-            far = float(dist.min())
+            far = float(np.linalg.norm(scan[:, :3], axis=1).min())
             raise InputError(f"no point of the scan lies within V_sphere ({r:g} m of the sensor; the closest is "
                              f"{far:.1f} m away): is it in the LiDAR frame, in metres?")
         if rows.size > MAX_INPUT_POINTS:
@@ -202,16 +198,13 @@ class Pipeline:
 
     def raw_denoiser(self, cond_feats: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
                      timer: dict[str, float] | None = None) -> Callable[[np.ndarray, int], np.ndarray]:
-        """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph.
-
-        With ``guidance != 1`` one call runs a batch of two copies (cond, NULL) sharing one
-        kernel-map build and returns ``eps_u + w (eps_c - eps_u)``.
-        """
+        """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph, with
+        classifier-free guidance ``w`` (:func:`classifier_free_guidance`: with ``w != 1`` one
+        call runs the cond and NULL copies as one batch sharing one kernel-map build)."""
         g = self.graphs["denoiser"]
-        copies = 1 if guidance == 1.0 else 2
         timer = timer if timer is not None else {}
 
-        def raw_denoise(y_t: np.ndarray, t: int) -> np.ndarray:
+        def batched_eps(y_t: np.ndarray, t: int, copies: int) -> np.ndarray:
             t0 = time.perf_counter()
             maps = denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"], copies=copies)
             t1 = time.perf_counter()
@@ -220,12 +213,9 @@ class Pipeline:
             eps = self.sessions["denoiser"].run(feed)["eps"].astype(np.float64)  # [copies N, 3 + C]
             timer["numpy_s"] = timer.get("numpy_s", 0.0) + (t1 - t0)
             timer["ort_s"] = timer.get("ort_s", 0.0) + (time.perf_counter() - t1)
-            if copies == 2:
-                n = y_t.shape[0]
-                eps = eps[n:] + guidance * (eps[:n] - eps[n:])
             return eps
 
-        return raw_denoise
+        return classifier_free_guidance(batched_eps, guidance)
 
     def sampler(self, name: str | None, steps: int | None):  # noqa: ANN201
         """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""
@@ -260,9 +250,8 @@ class Pipeline:
         x = np.concatenate([xyz, probs], axis=1).astype(np.float32)  # [N, 3 + C]
         maps = build_pyramid(x, g["voxel_size"], g["levels"]).tensors
         offsets = self.sessions["refiner"].run({"x": x, **maps})["offsets"]  # [N, k, 3]
-        n, k, _ = offsets.shape
-        pts = (xyz[:, None, :] + offsets).reshape(n * k, 3)  # [N k, 3]
-        return pts.astype(np.float32), np.repeat(probs, k, axis=0)  # [N k, C]
+        pts, new_probs = propagate(xyz, probs, offsets)  # [N k, 3], [N k, C]
+        return pts.astype(np.float32), new_probs
 
     # -- the whole pipeline --------------------------------------------------------------
 

@@ -186,16 +186,38 @@ def _check_ranges(
     return ext, zr  # type: ignore[return-value]
 
 
-def _render(
-    path: PathLike,
-    clouds: Sequence[tuple[str, np.ndarray, np.ndarray]],
-    title: str | None,
-    extent: Sequence[float],
-    z_range: Sequence[float],
-    max_points: int,
-    seed: int,
+@dataclass(frozen=True)
+class RenderOptions:
+    """How a PNG is drawn.
+
+    Attributes:
+        title: optional figure title.
+        extent: (x_min, x_max, y_min, y_max) view limits in metres.
+        z_range: (z_min, z_max) side-view height limits in metres.
+        max_points: each cloud is subsampled (without replacement) to at most this many points.
+        seed: subsampling seed; equal inputs and seed give a byte-identical PNG.
+    """
+
+    title: str | None = None
+    extent: tuple[float, float, float, float] = DEFAULT_EXTENT
+    z_range: tuple[float, float] = DEFAULT_Z_RANGE
+    max_points: int = 200_000
+    seed: int = 0
+
+
+def render_clouds(
+    path: PathLike, clouds: Sequence[tuple[str, np.ndarray, np.ndarray]], options: RenderOptions | None = None
 ) -> Path:
-    """Shared implementation: one column per cloud (row 0 bird's-eye, row 1 side view)."""
+    """Render semantic clouds ``(panel name, [N, 3] metres, [N] learning classes 0..19)`` to a
+    PNG, one column per cloud (row 0 bird's-eye view x-y, row 1 side view x-z), with a legend
+    row of the classes present. Written atomically (parent folders are created).
+
+    Raises:
+        DiffsscError: matplotlib is not installed.
+        InputError: bad shapes, dtypes, class ids or ranges (no file is written).
+    """
+    opts = options or RenderOptions()
+    title, max_points, seed = opts.title, opts.max_points, opts.seed
     try:
         import matplotlib  # noqa: F401  (checks the parent package first)
         from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -204,7 +226,7 @@ def _render(
     except ImportError as exc:
         raise DiffsscError(MISSING_MATPLOTLIB) from exc
 
-    ext, zr = _check_ranges(extent, z_range, max_points)
+    ext, zr = _check_ranges(opts.extent, opts.z_range, max_points)
     prepared = [_prepare(name, p, l, int(max_points), seed) for name, p, l in clouds]
     present = np.unique(np.concatenate([c.present for c in prepared]))  # [C] union of classes
 
@@ -249,68 +271,11 @@ def render_completion(
     input_labels: np.ndarray,
     output_points: np.ndarray,
     output_labels: np.ndarray,
-    title: str | None = None,
-    extent: tuple[float, float, float, float] = DEFAULT_EXTENT,
-    z_range: tuple[float, float] = DEFAULT_Z_RANGE,
-    max_points: int = 200_000,
-    seed: int = 0,
+    options: RenderOptions | None = None,
 ) -> Path:
-    """Render an input scan and its completion side by side to a PNG.
-
-    Layout (2x2): top row bird's-eye views (x-y), bottom row side views (x-z); left column the
-    input scan, right column the completion. Subplot titles give the point counts; a bottom
-    legend lists the classes present in either cloud.
-
-    Args:
-        path: output PNG file (written atomically; parent folders are created).
-        input_points: [N, 3] input scan points in metres (extra columns are ignored).
-        input_labels: [N] learning classes 0..19 of the input points.
-        output_points: [M, 3] completed points in metres.
-        output_labels: [M] learning classes 0..19 of the completed points.
-        title: optional figure title.
-        extent: (x_min, x_max, y_min, y_max) view limits in metres.
-        z_range: (z_min, z_max) side-view height limits in metres.
-        max_points: each cloud is subsampled (without replacement) to at most this many points.
-        seed: subsampling seed; equal inputs and seed give a byte-identical PNG.
-
-    Returns:
-        `Path(path)`.
-
-    Raises:
-        DiffsscError: matplotlib is not installed.
-        InputError: bad shapes, dtypes, class ids or ranges (no file is written).
-    """
-    return _render(
-        path,
-        [("input scan", input_points, input_labels), ("completion", output_points, output_labels)],
-        title, extent, z_range, max_points, seed,
+    """An input scan (left) and its completion (right) side by side: :func:`render_clouds`
+    with the panels "input scan" and "completion" (the ``[N, 3]`` / ``[M, 3]`` points in metres
+    and their ``[N]`` / ``[M]`` learning classes); subplot titles give the point counts."""
+    return render_clouds(
+        path, [("input scan", input_points, input_labels), ("completion", output_points, output_labels)], options
     )
-
-
-def render_scan(
-    path: PathLike,
-    points: np.ndarray,
-    labels: np.ndarray,
-    title: str | None = None,
-    extent: tuple[float, float, float, float] = DEFAULT_EXTENT,
-    z_range: tuple[float, float] = DEFAULT_Z_RANGE,
-    max_points: int = 200_000,
-    seed: int = 0,
-) -> Path:
-    """Render a single semantic cloud (bird's-eye view above, side view below) to a PNG.
-
-    Args:
-        path: output PNG file (written atomically).
-        points: [N, 3] points in metres.
-        labels: [N] learning classes 0..19.
-        title: optional figure title.
-        extent, z_range, max_points, seed: as in `render_completion`.
-
-    Returns:
-        `Path(path)`.
-
-    Raises:
-        DiffsscError: matplotlib is not installed.
-        InputError: bad shapes, dtypes, class ids or ranges (no file is written).
-    """
-    return _render(path, [("scan", points, labels)], title, extent, z_range, max_points, seed)

@@ -61,10 +61,8 @@ __all__ = [
     "sample_loop",
     "ResidualAdapter",
     "make_w_diag",
-    "forward_noise",
 ]
 
-SAMPLER_NAMES: tuple[str, ...] = ("ddpm", "ddim", "dpmsolver++")
 TIMESTEP_SPACINGS: tuple[str, ...] = ("leading", "trailing", "linspace")
 DPM_ALGORITHMS: tuple[str, ...] = ("dpmsolver++", "sde-dpmsolver++")
 
@@ -401,6 +399,8 @@ _SAMPLERS: dict[str, type[Sampler]] = {
     "ddim": DDIMSampler,
     "dpmsolver++": DPMSolverPPSampler,
 }
+SAMPLER_NAMES: tuple[str, ...] = tuple(_SAMPLERS)
+"""The deploy-time samplers by name (``--sampler``), the one list every command uses."""
 
 
 def make_sampler(schedule: NoiseSchedule, config: SamplerConfig | dict[str, Any]) -> Sampler:
@@ -496,29 +496,6 @@ class ResidualAdapter(Generic[A]):
         return denoise
 
 
-def forward_noise(
-    y: A, t: Any, eps: A, schedule: NoiseSchedule, w_diag: A
-) -> A:
-    """Eq. (local diffusion): ``y_t = y + sqrt(1 - abar_t) W eps``.
-
-    Args:
-        y: clean samples [N, 3 + C] (xyz, semantic logits).
-        t: an integer timestep (array-agnostic: numpy or torch ``y``), or a numpy int array of
-            per-point timesteps of shape ``y.shape[:-1]`` (numpy only).
-        eps: unit Gaussian noise, shape of ``y``.
-        schedule: the noise schedule.
-        w_diag: diagonal of W, [3 + C], same array type as ``y``.
-    """
-    if np.ndim(t) == 0:
-        sigma: Any = schedule.sigma(int(t))
-    else:
-        t_arr = np.asarray(t, dtype=np.int64)
-        if t_arr.min() < 0 or t_arr.max() >= schedule.num_train_timesteps:
-            raise InputError(f"timesteps out of range [0, {schedule.num_train_timesteps - 1}]")
-        sigma = schedule.sigmas[t_arr][..., None]  # [N, 1]
-    return y + sigma * (w_diag * eps)  # type: ignore[operator]
-
-
 def residual_sample(
     raw_denoise: Callable[[A, int], A],
     anchor: A,
@@ -538,6 +515,34 @@ def residual_sample(
     x_T = initial_sample(sampler.init_noise_sigma, z)
     x_0 = sample_loop(adapter.wrap(raw_denoise), x_T, sampler, noise_fn)
     return adapter.from_whitened(x_0)
+
+
+def guidance_copies(weight: float) -> int:
+    """Copies of the points one guided denoiser call runs: 1 (guidance off, ``w = 1``) or 2."""
+    return 1 if float(weight) == 1.0 else 2
+
+
+def classifier_free_guidance(
+    batched_eps: Callable[[A, int, int], A], weight: float
+) -> Callable[[A, int], A]:
+    """``raw_denoise(y_t, t) -> eps`` with classifier-free guidance (LiDiff), for any net.
+
+    ``batched_eps(y_t, t, copies)`` runs the net once on ``copies`` stacked copies of the points
+    (copy 0 conditioned, copy 1 on the NULL condition) and returns ``[copies N, 3 + C]``; the
+    adapter combines them as ``eps_u + w (eps_c - eps_u)``. The onnxruntime pipeline and the
+    torch reference both wrap their net call in it, so the guidance rule exists once.
+    """
+    copies = guidance_copies(weight)
+
+    def raw_denoise(y_t: A, t: int) -> A:
+        eps = batched_eps(y_t, t, copies)  # [copies N, 3 + C]
+        if copies == 1:
+            return eps
+        n = y_t.shape[0]  # type: ignore[attr-defined]
+        eps_c, eps_u = eps[:n], eps[n:]  # type: ignore[index]
+        return eps_u + weight * (eps_c - eps_u)  # type: ignore[operator]
+
+    return raw_denoise
 
 
 def seeded_noise(seed: int) -> tuple[Callable[[Any], np.ndarray], Callable[[int, Any], np.ndarray]]:

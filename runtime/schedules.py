@@ -187,6 +187,27 @@ class NoiseSchedule:
             raise InputError(f"timestep {t} out of range [0, {self.num_train_timesteps - 1}]")
         return float(self.sigmas[t])
 
+    def add_noise(self, y: Any, t: Any, eps: Any, w_diag: Any) -> Any:
+        """Eq. (local diffusion): ``y_t = y + sqrt(1 - abar_t) W eps`` (diffusers' ``add_noise``).
+
+        The one forward-noise function: training examples, verify and the benchmarks call it.
+
+        Args:
+            y: clean samples [..., 3 + C] (xyz, semantic logits), numpy or torch.
+            t: an integer timestep, or a numpy int array of per-point timesteps of shape
+                ``y.shape[:-1]`` (numpy ``y`` only).
+            eps: unit Gaussian noise, shape of ``y``.
+            w_diag: diagonal of W, [3 + C], same array type as ``y``.
+        """
+        if np.ndim(t) == 0:
+            sigma: Any = self.sigma(int(t))
+        else:
+            t_arr = np.asarray(t, dtype=np.int64)
+            if t_arr.min() < 0 or t_arr.max() >= self.num_train_timesteps:
+                raise InputError(f"timesteps out of range [0, {self.num_train_timesteps - 1}]")
+            sigma = self.sigmas[t_arr][..., None]  # [..., 1]
+        return y + sigma * (w_diag * eps)  # [..., 3 + C]
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "NoiseSchedule":
         """Build from :meth:`ScheduleConfig.to_dict` output."""

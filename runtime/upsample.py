@@ -1,8 +1,5 @@
 """Semantic-scan preparation shared by training and the runtime (numpy only).
 
-- :func:`labels_to_logits`: external per-point labels -> logits with the configured one-hot ->
-  logit map, ``log((1 - s) onehot + s / C)`` (the numpy twin of
-  ``diffssc.diffusion.onehot_to_logits``; a test holds them equal).
 - :func:`subsample`: deterministic (seeded) subsample / duplicate to an exact count.
 - :func:`upsample_scan`: paper Fig. 2 "upsampling": the semantic scan is brought to
   ``num_points`` points and tiled ``repeats`` times (LiDiff: 18k x 10 = 180k). The result is the
@@ -15,24 +12,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["labels_to_logits", "subsample_indices", "subsample", "upsample_scan"]
-
-
-def labels_to_logits(
-    labels: np.ndarray, num_classes: int, smoothing: float = 0.1, center: bool = False
-) -> np.ndarray:
-    """Integer labels ``[N]`` -> float32 logits ``[N, C]``: ``log((1 - s) onehot + s / C)``."""
-    labels = np.asarray(labels)
-    if not 0.0 < smoothing <= 1.0:
-        raise InputError(f"logit smoothing must be in (0, 1], got {smoothing!r}")
-    if labels.size and (labels.min() < 0 or labels.max() >= num_classes):
-        raise InputError(f"labels must lie in [0, {num_classes - 1}]")
-    p = np.full(labels.shape + (num_classes,), smoothing / num_classes, dtype=np.float64)  # [N, C]
-    np.put_along_axis(p, labels.astype(np.int64)[..., None], 1.0 - smoothing + smoothing / num_classes, axis=-1)
-    logits = np.log(p)
-    if center:
-        logits = logits - logits.mean(axis=-1, keepdims=True)
-    return logits.astype(np.float32)
+__all__ = ["subsample_indices", "subsample", "upsample_scan"]
 
 
 def subsample_indices(n: int, count: int, seed: int | np.random.Generator) -> np.ndarray:

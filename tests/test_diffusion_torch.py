@@ -10,19 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from diffssc.diffusion import (
-    DiffusionConfig,
-    LocalAnisotropicDiffusion,
-    LogitMapConfig,
-    logits_to_probs,
-    onehot_to_logits,
-    reference_sample,
-)
+from diffssc.diffusion import DiffusionConfig, LocalAnisotropicDiffusion, LogitMapConfig, reference_sample
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.samplers import (
     ResidualAdapter,
     SamplerConfig,
-    forward_noise,
     initial_sample,
     make_sampler,
     sample_loop,
@@ -33,74 +25,43 @@ C = 20
 
 
 @pytest.mark.parametrize("name", SCHEDULE_NAMES)
-def test_tables_come_from_numpy(name: str) -> None:
+def test_training_process_is_the_runtime_schedule(name: str) -> None:
     diff = LocalAnisotropicDiffusion(DiffusionConfig(schedule=ScheduleConfig(name)))
-    s = NoiseSchedule(ScheduleConfig(name))
-    for key in ("betas", "alphas_cumprod", "sigmas"):
-        t = getattr(diff, key)
-        assert t.dtype == torch.float64
-        np.testing.assert_array_equal(t.numpy(), getattr(s, key))
-    np.testing.assert_array_equal(diff.w_diag.numpy(), [1.0] * 3 + [0.2] * C)
+    np.testing.assert_array_equal(diff.schedule.sigmas, NoiseSchedule(ScheduleConfig(name)).sigmas)
+    np.testing.assert_array_equal(diff.w_diag, [1.0] * 3 + [0.2] * C)
 
 
 @pytest.mark.parametrize("t", [0, 250, 999])
 def test_forward_process_statistics(t: int) -> None:
-    """Eq. (local diffusion): y_t - y has mean 0 and std sqrt(1 - abar_t) sigma_{p|s}."""
+    """Eq. (local diffusion) on torch tensors: y_t - y has mean 0 and std sqrt(1 - abar_t) sigma_{p|s}."""
     diff = LocalAnisotropicDiffusion()
     g = torch.Generator().manual_seed(t)
     n = 40_000
     y = torch.randn(n, 3 + C, generator=g, dtype=torch.float64) * 5.0  # [N, 3 + C]
     eps = torch.randn(y.shape, generator=g, dtype=torch.float64)
-    d = diff.q_sample(y, t, eps) - y  # [N, 3 + C]
+    d = diff.schedule.add_noise(y, t, eps, torch.from_numpy(diff.w_diag)) - y  # [N, 3 + C]
     sig = float(np.sqrt(1.0 - diff.schedule.alphas_cumprod[t]))
     expect = sig * np.array([1.0] * 3 + [0.2] * C)
     assert np.all(np.abs(d.mean(0).numpy()) < 5 * expect / np.sqrt(n))  # 5 standard errors
     np.testing.assert_allclose(d.std(0).numpy(), expect, rtol=0.02)
 
 
-def test_q_sample_per_sample_and_per_point_match_numpy() -> None:
+def test_add_noise_torch_equals_numpy_and_per_point_timesteps() -> None:
     diff = LocalAnisotropicDiffusion()
-    g = torch.Generator().manual_seed(0)
-    y = torch.randn(2, 50, 3 + C, generator=g, dtype=torch.float64)  # [B, N, 3 + C]
-    eps = torch.randn(y.shape, generator=g, dtype=torch.float64)
-    t_b = torch.tensor([3, 900])  # per sample [B]
-    out = diff.q_sample(y, t_b, eps)
-    for b in range(2):
-        ref = forward_noise(y[b].numpy(), int(t_b[b]), eps[b].numpy(), diff.schedule, diff.w_diag_np)
-        np.testing.assert_allclose(out[b].numpy(), ref, rtol=0, atol=1e-14)
-    t_p = diff.sample_timesteps((2, 50), generator=g)  # per point [B, N]
-    assert int(t_p.min()) >= 0 and int(t_p.max()) <= 999
-    out_p = diff.q_sample(y, t_p, eps)
-    ref_p = forward_noise(y.numpy(), t_p.numpy(), eps.numpy(), diff.schedule, diff.w_diag_np)
-    np.testing.assert_allclose(out_p.numpy(), ref_p, rtol=0, atol=1e-14)
-    out32 = diff.q_sample(y.float(), t_b, eps.float())
-    assert out32.dtype == torch.float32
-    with pytest.raises(InputError, match="do not fit"):
-        diff.q_sample(y, torch.tensor([1, 2, 3]), eps)
+    rng = np.random.default_rng(0)
+    y, eps = rng.standard_normal((2, 50, 3 + C))  # [N, 3 + C] each
+    w = diff.w_diag
+    out_t = diff.schedule.add_noise(torch.from_numpy(y), 900, torch.from_numpy(eps), torch.from_numpy(w))
+    np.testing.assert_array_equal(out_t.numpy(), diff.schedule.add_noise(y, 900, eps, w))
+    t_p = rng.integers(0, 1000, 50)  # per point [N]
+    out_p = diff.schedule.add_noise(y, t_p, eps, w)
+    for i in (0, 17, 49):  # each row at its own timestep, by the closed form
+        np.testing.assert_allclose(out_p[i], y[i] + np.sqrt(1 - diff.schedule.alphas_cumprod[t_p[i]]) * w * eps[i],
+                                   rtol=0, atol=1e-14)
     with pytest.raises(InputError, match="out of range"):
-        diff.q_sample(y, 1000, eps)
-    with pytest.raises(InputError, match="shape"):
-        diff.q_sample(y[..., :5], 1, eps[..., :5])
-
-
-def test_onehot_to_logits() -> None:
-    labels = torch.tensor([0, 3, 19, 3])
-    logits = onehot_to_logits(labels, C, smoothing=0.1, dtype=torch.float64)  # [4, C]
-    assert logits.shape == (4, C)
-    p = logits_to_probs(logits)
-    expect = 0.1 / C + 0.9 * torch.nn.functional.one_hot(labels, C).double()
-    torch.testing.assert_close(p, expect, rtol=0, atol=1e-12)
-    assert float(logits[1, 3]) == pytest.approx(np.log(0.905))
-    assert float(logits[1, 0]) == pytest.approx(np.log(0.005))
-    centred = onehot_to_logits(labels, C, smoothing=0.1, center=True, dtype=torch.float64)
-    torch.testing.assert_close(centred.mean(-1), torch.zeros(4, dtype=torch.float64))
-    torch.testing.assert_close(logits_to_probs(centred), p)
-    diff = LocalAnisotropicDiffusion(DiffusionConfig(logit_map=LogitMapConfig(smoothing=0.2)))
-    assert float(logits_to_probs(diff.onehot_to_logits(labels))[0, 0]) == pytest.approx(0.81, rel=1e-6)
-    with pytest.raises(InputError):
-        onehot_to_logits(torch.tensor([20]), C)
-    with pytest.raises(InputError):
-        LogitMapConfig(smoothing=0.0)
+        diff.schedule.add_noise(y, 1000, eps, w)
+    with pytest.raises(InputError, match="out of range"):
+        diff.schedule.add_noise(y, np.full(50, -1), eps, w)
 
 
 def test_diffusion_config_round_trip() -> None:
@@ -140,7 +101,7 @@ def test_numpy_and_torch_loops_identical(case: dict[str, Any]) -> None:
     def raw_torch(y_t: torch.Tensor, t: int) -> torch.Tensor:
         return 0.3 * y_t + 0.01 * y_t * y_t - 0.05 * (t / 1000.0)
 
-    adapter = ResidualAdapter(anchor, diff.w_diag_np)
+    adapter = ResidualAdapter(anchor, diff.w_diag)
     smp_np = make_sampler(sched, cfg)
     x0 = sample_loop(adapter.wrap(raw_np), initial_sample(smp_np.init_noise_sigma, z), smp_np,
                      lambda i, shape: noises[i])
@@ -160,8 +121,8 @@ def test_reference_sample_oracle_torch() -> None:
     for dtype, tol in ((torch.float64, 1e-9), (torch.float32, 1e-4)):
         y = torch.randn(100, 3 + C, generator=g, dtype=torch.float64).to(dtype) * 3
         anchor = y + torch.randn(y.shape, generator=g).to(dtype)
-        w = diff.w_diag.to(dtype)
-        raw = lambda y_t, t: (y_t - y) / (float(diff.sigmas[t]) * w)  # noqa: E731
+        w = torch.from_numpy(diff.w_diag).to(dtype)
+        raw = lambda y_t, t: (y_t - y) / (diff.schedule.sigma(t) * w)  # noqa: E731
         out = reference_sample(raw, anchor, torch.randn(y.shape, generator=g).to(dtype),
                                diff.make_sampler(SamplerConfig(name="dpmsolver++", steps=10)), diff.w_diag)
         assert out.dtype == dtype

@@ -122,8 +122,8 @@ def test_bad_inputs_raise_clear_errors():
         g.voxelize(np.array([[1e9, 0.0, 0.0]]), 0.05)
     with pytest.raises(InputError, match="range"):
         g.encode_keys(np.array([[g.MAX_ABS_COORD + 10, 0, 0]]))
-    with pytest.raises(InputError, match="empty"):
-        g.closest_voxels(np.zeros((0, 3), np.int64), np.zeros((1, 3), np.int64))
+    with pytest.raises(InputError, match="non-empty"):
+        g.NearestIndex(np.zeros((0, 3)))
 
 
 def test_voxelization_is_deterministic_and_order_independent():
@@ -142,13 +142,21 @@ def test_voxelization_is_deterministic_and_order_independent():
 
 @settings(max_examples=40, deadline=None)
 @given(coord_lists, coord_lists)
-def test_closest_voxels_match_brute_force(q_points, t_points):
-    q = _unique_sorted(q_points).coords
-    t = _unique_sorted(t_points).coords
-    idx = g.closest_voxels(q, t)
+def test_nearest_index_matches_brute_force(q_points, t_points):
+    q = _unique_sorted(q_points).coords.astype(np.float64)
+    t = _unique_sorted(t_points).coords.astype(np.float64)
+    idx, dist = g.NearestIndex(t).query(q)
     d_brute = np.sqrt(((q[:, None, :] - t[None, :, :]) ** 2).sum(-1)).min(axis=1)
     d_got = np.sqrt(((q - t[idx]) ** 2).sum(-1))
     np.testing.assert_allclose(d_got, d_brute)  # ties may pick any of the equidistant voxels
+    np.testing.assert_allclose(dist, d_brute)
+
+
+def test_grid_cells_floor_and_bounds():
+    pts = np.array([[0.0, 0.0, 0.0], [0.19, -0.01, 0.5], [1.1, 0.0, 0.0], [-0.1, 0.3, 0.3]])
+    ijk, inside = g.grid_cells(pts, np.array([-0.2, -0.2, 0.0]), 0.2, (6, 3, 3))
+    np.testing.assert_array_equal(ijk, [[1, 1, 0], [1, 0, 2], [6, 1, 0], [0, 2, 1]])
+    np.testing.assert_array_equal(inside, [True, True, False, True])  # x index 6 is past the end
 
 
 def test_pyramid_copies_tile_one_build():

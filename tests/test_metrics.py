@@ -133,3 +133,15 @@ def test_evaluate_cli_json_voxels_and_points(tmp_path, capsys) -> None:
     assert cli_main(["evaluate", "--pred", str(tmp_path / "ply"), "--gt", str(tmp_path / "gt")]) == 0
     table = capsys.readouterr().out
     assert "car" in table and "100.00" in table and "mIoU" in table
+
+
+def test_segmentation_scores_by_hand() -> None:
+    """Unlabeled points are left out; mIoU averages the classes present in the target."""
+    target = np.array([0, 1, 1, 2, 2, 2, 0])
+    pred = np.array([5, 1, 2, 2, 2, 1, 1])
+    s = metrics.segmentation_scores(pred, target, num_classes=6)
+    # class 1: tp 1, fp 1 (pred 1 on a 2), fn 1 -> 1/3; class 2: tp 2, fp 1, fn 1 -> 2/4
+    assert s["miou"] == pytest.approx((1 / 3 + 2 / 4) / 2)
+    assert s["accuracy"] == pytest.approx(3 / 5)
+    assert metrics.segmentation_scores(np.zeros(3, int), np.zeros(3, int), 6) == {"miou": 0.0, "accuracy": 0.0}
+

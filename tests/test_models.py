@@ -8,13 +8,14 @@ import torch
 
 from diffssc.checkpoint import load_checkpoint, save_checkpoint
 from diffssc.config import Config, config_names, load_config
-from diffssc.diffusion import onehot_to_logits
-from diffssc.models import DiffusionModel, Refiner, Segmenter, squared_chamfer_distance, maps_to_torch, propagate
+from diffssc.models import DiffusionModel, Refiner, Segmenter, squared_chamfer_distance, maps_to_torch
 from diffssc.models.denoiser import DenoiserAdapter
 from diffssc.train import build_model
 from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
 from diffssc_runtime.pyramid import build_pyramid
-from diffssc_runtime.upsample import labels_to_logits, upsample_scan
+from diffssc_runtime.logits import labels_to_logits
+from diffssc_runtime.refinement import propagate
+from diffssc_runtime.upsample import upsample_scan
 
 C = 20
 
@@ -146,13 +147,6 @@ def test_chamfer_matches_bruteforce() -> None:
     assert ta.grad is not None and torch.isfinite(ta.grad).all()
 
 
-def test_labels_to_logits_matches_torch() -> None:
-    labels = np.random.default_rng(0).integers(0, C, 50)
-    for center in (False, True):
-        ref = onehot_to_logits(torch.from_numpy(labels), C, 0.1, center).numpy()
-        np.testing.assert_allclose(labels_to_logits(labels, C, 0.1, center), ref, rtol=1e-6, atol=1e-6)
-
-
 def test_upsample_deterministic() -> None:
     pts = _scene(0, 100)
     a = upsample_scan(pts, 150, 3, seed=4)
@@ -173,7 +167,7 @@ def test_denoiser_overfits_one_scene(cfg: Config) -> None:
     y = torch.from_numpy(_scene(10, 800))
     eps = torch.from_numpy(np.random.default_rng(1).standard_normal(y.shape).astype(np.float32))
     t = 500
-    y_t = diff.q_sample(y, t, eps).float()
+    y_t = diff.schedule.add_noise(y, t, eps, torch.from_numpy(diff.w_diag).float()).float()
     cond_x = _scene(10, 800)[::3]
     vs = cfg.denoiser.voxel_size
     cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels)

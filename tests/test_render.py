@@ -46,8 +46,7 @@ def test_render_completion_png(tmp_path: Path) -> None:
     inp = _cloud(3000, 0)
     out = _cloud(8000, 1)
     target = tmp_path / "sub" / "completion.png"
-    result = render.render_completion(target, *inp, *out, title="seq 08 scan 000000",
-                                      max_points=5000)
+    result = render.render_completion(target, *inp, *out, render.RenderOptions(title="seq 08 scan 000000", max_points=5000))
     assert result == target
     data = target.read_bytes()
     assert data[:8] == PNG_MAGIC
@@ -60,18 +59,18 @@ def test_render_completion_png(tmp_path: Path) -> None:
 
 def test_render_is_deterministic(tmp_path: Path) -> None:
     pts, lab = _cloud(4000, 2)
-    a = render.render_completion(tmp_path / "a.png", pts, lab, pts, lab, max_points=1000, seed=3)
-    b = render.render_completion(tmp_path / "b.png", pts, lab, pts, lab, max_points=1000, seed=3)
+    a = render.render_completion(tmp_path / "a.png", pts, lab, pts, lab, render.RenderOptions(max_points=1000, seed=3))
+    b = render.render_completion(tmp_path / "b.png", pts, lab, pts, lab, render.RenderOptions(max_points=1000, seed=3))
     assert a.read_bytes() == b.read_bytes()
-    c = render.render_completion(tmp_path / "c.png", pts, lab, pts, lab, max_points=1000, seed=4)
+    c = render.render_completion(tmp_path / "c.png", pts, lab, pts, lab, render.RenderOptions(max_points=1000, seed=4))
     assert c.read_bytes() != a.read_bytes()  # the seed picks the subsample
 
 
-def test_render_scan_single_column(tmp_path: Path) -> None:
+def test_render_one_cloud_single_column(tmp_path: Path) -> None:
     pts, lab = _cloud(2000, 5)
-    target = render.render_scan(tmp_path / "scan.png", pts, lab, "one scan")
+    target = render.render_clouds(tmp_path / "scan.png", [("scan", pts, lab)], render.RenderOptions(title="one scan"))
     w, h = _png_size(target.read_bytes())
-    two = render.render_completion(tmp_path / "two.png", pts, lab, pts, lab, "one scan")
+    two = render.render_completion(tmp_path / "two.png", pts, lab, pts, lab, render.RenderOptions(title="one scan"))
     w2, h2 = _png_size(two.read_bytes())
     assert w < w2 and abs(h - h2) <= 0.25 * h2
 
@@ -90,7 +89,7 @@ def test_missing_matplotlib_gives_clear_error(tmp_path: Path, monkeypatch: pytes
     pts, lab = _cloud(100, 7)
     target = tmp_path / "x.png"
     with pytest.raises(DiffsscError, match=r"needs matplotlib: pip install 'diffssc\[viz\]'"):
-        render.render_scan(target, pts, lab)
+        render.render_clouds(target, [("scan", pts, lab)])
     assert not target.exists()
 
 
@@ -123,6 +122,6 @@ def test_failure_while_writing_leaves_no_partial_file(
     monkeypatch.setattr(Figure, "savefig", broken_savefig)
     pts, lab = _cloud(100, 9)
     with pytest.raises(OSError, match="disk full"):
-        render.render_scan(target, pts, lab)
+        render.render_clouds(target, [("scan", pts, lab)])
     assert target.read_bytes() == b"old"  # untouched
     assert [p.name for p in tmp_path.iterdir()] == ["keep.png"]  # no temp file left

@@ -203,7 +203,7 @@ def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
 def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe):
     """Condition and anchor carry the logit map of the segmenter's class (as in training),
     never the raw segmenter logits, whose scale the diffusion net never saw."""
-    from diffssc_runtime.upsample import labels_to_logits
+    from diffssc_runtime.logits import labels_to_logits
 
     scan, _ = pipe.prepare_scan(_scan(), 0)
     logits = pipe.segment(scan)

@@ -15,7 +15,6 @@ from diffssc_runtime.samplers import (
     DPM_ALGORITHMS,
     ResidualAdapter,
     SamplerConfig,
-    forward_noise,
     initial_sample,
     make_sampler,
     make_timesteps,
@@ -132,7 +131,7 @@ def test_ddim_oracle_trajectory_stays_on_the_marginal(schedule: str) -> None:
     t_max = int(sampler.timesteps[0])
     np.testing.assert_allclose(
         adapter.from_whitened(x0 + sampler.init_noise_sigma * eps0),
-        forward_noise(y, t_max, eps0, sched, w),
+        sched.add_noise(y, t_max, eps0, w),
         atol=1e-12,
     )
 

@@ -2,11 +2,11 @@
 
 from .condition import ConditionEncoder
 from .denoiser import DenoiserAdapter, Denoiser, DiffusionModel, complete_scan, make_adapter, maps_to_torch
-from .refiner import Refiner, squared_chamfer_distance, propagate
-from .segmenter import Segmenter, class_weights, external_logits, segmentation_loss
+from .refiner import Refiner, squared_chamfer_distance
+from .segmenter import Segmenter, class_weights, segmentation_loss
 
 __all__ = [
     "ConditionEncoder", "Denoiser", "DiffusionModel", "DenoiserAdapter", "complete_scan", "make_adapter",
-    "maps_to_torch", "Refiner", "squared_chamfer_distance", "propagate", "Segmenter", "class_weights",
-    "external_logits", "segmentation_loss",
+    "maps_to_torch", "Refiner", "squared_chamfer_distance", "Segmenter", "class_weights",
+    "segmentation_loss",
 ]

@@ -38,13 +38,14 @@ class PointVoxelNet(nn.Module):
 
     ``forward(feats, xyz, maps, modulate)``: ``feats`` ``[N, C_in]`` extra per-point channels
     (logits, remission, ...), ``xyz`` ``[N, 3]`` metres -> ``[N, C_out]``. Reads the map tensors
-    ``p2v_order``, ``p2v_offsets``, ``p2v_index`` and every conv plan of the UNet.
+    ``p2v_order``, ``p2v_offsets``, ``p2v_index`` and every conv plan of the UNet. With
+    ``cout=None`` the net has no point head (an encoder of voxel features: :meth:`voxel_features`).
     """
 
     def __init__(
         self,
         cin: int,
-        cout: int,
+        cout: int | None,
         enc: list[int],
         dec: list[int],
         voxel_size: float,
@@ -55,8 +56,9 @@ class PointVoxelNet(nn.Module):
         self.voxel_size, self.xyz_scale = float(voxel_size), float(xyz_scale)
         self.point_in = mlp(cin + POINT_GEOM, point_hidden, point_hidden)
         self.unet = SparseUNet(point_hidden, enc, dec)
-        self.head = mlp(cin + POINT_GEOM + point_hidden + self.unet.out_channels, point_hidden, cout)
-        self.skip = nn.Linear(cin + POINT_GEOM, cout)  # linear path from the point's inputs
+        if cout is not None:
+            self.head = mlp(cin + POINT_GEOM + point_hidden + self.unet.out_channels, point_hidden, cout)
+            self.skip = nn.Linear(cin + POINT_GEOM, cout)  # linear path from the point's inputs
 
     def point_inputs(self, feats: Tensor, xyz: Tensor) -> Tensor:
         """The point's input features ``[N, 6 + C_in]`` (geometry + extra channels)."""

@@ -29,10 +29,9 @@ class ConditionEncoder(nn.Module):
         super().__init__()
         self.num_classes = num_classes
         self.levels = config.unet.levels
-        self.net = PointVoxelNet(
-            num_classes, 1, config.unet.enc, config.unet.dec, denoiser.voxel_size, config.point_hidden, denoiser.xyz_scale
+        self.net = PointVoxelNet(  # voxel features only: no point head
+            num_classes, None, config.unet.enc, config.unet.dec, denoiser.voxel_size, config.point_hidden, denoiser.xyz_scale
         )
-        del self.net.head, self.net.skip  # voxel features only: no point head
         self.out = nn.Sequential(nn.Linear(self.net.unet.out_channels, denoiser.cond_width), nn.LayerNorm(denoiser.cond_width))
 
     def forward(self, x: Tensor, maps: Maps) -> Tensor:

@@ -10,7 +10,6 @@ semantic channel included; see ``diffssc.losses`` for the unit-noise parametrisa
 
 from __future__ import annotations
 
-import math
 from typing import Callable
 
 import numpy as np
@@ -23,7 +22,9 @@ from diffssc_runtime.schedules import NoiseSchedule
 from diffssc.sparse import Maps
 from diffssc.tensors import tensorize
 from diffssc_runtime.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
+from diffssc_runtime.logits import logit_levels
 from diffssc_runtime.pyramid import level_strides
+from diffssc_runtime.samplers import classifier_free_guidance
 
 from .blocks import PointVoxelNet
 from .condition import ConditionEncoder
@@ -74,12 +75,8 @@ class Denoiser(nn.Module):
         self.time_dim = config.time_dim
         sched = NoiseSchedule(diffusion.schedule)
         self.register_buffer("sigmas", torch.tensor(np.asarray(sched.sigmas), dtype=torch.float32), persistent=False)  # [T]
-        sm, c = diffusion.logit_map.smoothing, num_classes
-        l_on, l_off = math.log(1 - sm + sm / c), math.log(sm / c)
-        if diffusion.logit_map.center:
-            mean = (l_on + (c - 1) * l_off) / c
-            l_on, l_off = l_on - mean, l_off - mean
-        self.l_on, self.l_off, self.sigma_s = float(l_on), float(l_off), float(diffusion.sigma_s)
+        self.l_on, self.l_off = logit_levels(num_classes, diffusion.logit_map.smoothing, diffusion.logit_map.center)
+        self.sigma_s = float(diffusion.sigma_s)
         self.sigma_p = float(diffusion.sigma_p)
         self.net = PointVoxelNet(
             3 * num_classes + 6, 3 + num_classes, config.unet.enc, config.unet.dec,
@@ -173,20 +170,21 @@ class DenoiserAdapter:
         self.voxel_size, self.levels, self.guidance = voxel_size, levels, float(guidance)
         self.batch = batch
         self.num_scans = 1 if batch is None else int(np.max(batch)) + 1
+        self._guided = classifier_free_guidance(self.batched_eps, self.guidance)
 
     @torch.no_grad()
-    def __call__(self, y_t: Tensor, t: int) -> Tensor:
-        copies = 1 if self.guidance == 1.0 else 2
+    def batched_eps(self, y_t: Tensor, t: int, copies: int) -> Tensor:
+        """The net on ``copies`` stacked copies of ``y_t`` (cond, then NULL): ``[copies N, 3 + C]``."""
         device = self.cond_feats.device  # the net's device; the sampler's tensors may live elsewhere
         pts = y_t[:, :3].detach().cpu().numpy()  # [N, 3]
         maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.voxel_size, self.levels, self.batch, copies), device)
         tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=device)  # [B]
         y_in = y_t.to(device, torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
-        eps = self.denoiser(y_in, tt, self.cond_feats, maps)  # [copies N, 3 + C]
-        if copies == 2:
-            e_c, e_u = eps.chunk(2, dim=0)
-            eps = e_u + self.guidance * (e_c - e_u)
-        return eps.to(y_t.device, y_t.dtype)
+        return self.denoiser(y_in, tt, self.cond_feats, maps)  # [copies N, 3 + C]
+
+    @torch.no_grad()
+    def __call__(self, y_t: Tensor, t: int) -> Tensor:
+        return self._guided(y_t, t).to(y_t.device, y_t.dtype)
 
 
 def make_adapter(
@@ -212,21 +210,15 @@ def complete_scan(
     """Reference completion of one scan: ``y_0 [N*, 3 + C]`` from the anchor (upsampled scan).
 
     Uses the configured sampler (``steps`` overrides its step count) through
-    :func:`diffssc.diffusion.reference_sample`; noise from ``numpy.random.default_rng(seed)``.
+    :func:`diffssc.diffusion.seeded_reference_sample` (the runtime's noise of ``seed``).
     """
-    from diffssc.diffusion import LocalAnisotropicDiffusion, reference_sample
+    from diffssc.diffusion import LocalAnisotropicDiffusion, seeded_reference_sample
 
     diff = LocalAnisotropicDiffusion(config.diffusion)
     scfg = config.sampler.to_dict()
     if steps is not None:
         scfg["steps"] = int(steps)
     sampler = diff.make_sampler(scfg)
-    rng = np.random.default_rng(seed)
-    z = torch.from_numpy(rng.standard_normal(anchor.shape))  # [N*, 3 + C] float64
-    noise_fn: Callable[[int, tuple[int, ...]], Tensor] = lambda i, shape: torch.from_numpy(  # noqa: E731
-        np.random.default_rng([seed, i + 1]).standard_normal(tuple(shape))
-    )
     with torch.no_grad():
         adapter, _ = make_adapter(model, config, cond_x, guidance)
-        y0 = reference_sample(adapter, torch.from_numpy(np.asarray(anchor, np.float64)), z, sampler, diff.w_diag, noise_fn)
-    return y0.numpy()
+        return seeded_reference_sample(adapter, anchor, sampler, diff.w_diag, seed)

@@ -15,7 +15,7 @@ from diffssc.sparse import Maps
 
 from .blocks import PointVoxelNet
 
-__all__ = ["Refiner", "propagate", "squared_chamfer_distance", "nearest_sq_dist"]
+__all__ = ["Refiner", "squared_chamfer_distance", "nearest_sq_dist"]
 
 
 class Refiner(nn.Module):
@@ -35,15 +35,6 @@ class Refiner(nn.Module):
         tensors (``p2v_*`` and every conv plan) -> ``[N, k, 3]`` float32 offsets (metres)."""
         raw = self.net(x[:, 3:], x[:, :3], maps)  # [N, 3 k]
         return self.max_offset * torch.tanh(raw).reshape(-1, self.k, 3)  # [N, k, 3]
-
-
-def propagate(xyz: Tensor, probs: Tensor, offsets: Tensor) -> tuple[Tensor, Tensor]:
-    """New points ``[N k, 3]`` = ``xyz + b_k`` and their probabilities ``[N k, C]`` (each of the
-    k points of source ``i`` inherits ``probs[i]``; row ``i k + j`` is offset ``j`` of point ``i``)."""
-    n, k, _ = offsets.shape
-    pts = (xyz.unsqueeze(1) + offsets).reshape(n * k, 3)  # [N k, 3]
-    p = probs.unsqueeze(1).expand(n, k, probs.shape[1]).reshape(n * k, -1)  # [N k, C]
-    return pts, p
 
 
 def _nearest_rows(a: Tensor, b: Tensor, chunk: int) -> Tensor:

@@ -2,7 +2,7 @@
 
 Sparse UNet over the raw scan (xyz + remission) -> per-point logits over the 20 SemanticKITTI
 classes; weighted cross-entropy (inverse sqrt class frequency, ignore 0 = unlabeled). External
-labels (e.g. a user's Cylinder3D run) replace it through :func:`external_logits`.
+labels (e.g. a user's Cylinder3D run) replace it at run time (``diffssc complete --labels``).
 """
 
 from __future__ import annotations
@@ -12,15 +12,12 @@ import torch
 from torch import Tensor, nn
 
 from diffssc.config import SegmenterConfig
-from diffssc.diffusion import LogitMapConfig
 from diffssc.sparse import Maps
-from diffssc_runtime.upsample import labels_to_logits
+from diffssc_runtime.classes import UNLABELED
 
 from .blocks import PointVoxelNet
 
-__all__ = ["Segmenter", "class_weights", "segmentation_loss", "external_logits", "IGNORE_INDEX"]
-
-IGNORE_INDEX = 0  # learning class 0 = unlabeled
+__all__ = ["Segmenter", "class_weights", "segmentation_loss"]
 
 
 class Segmenter(nn.Module):
@@ -44,7 +41,7 @@ def class_weights(counts: np.ndarray) -> np.ndarray:
     counts = np.asarray(counts, dtype=np.float64)
     w = np.zeros_like(counts)
     present = counts > 0
-    present[IGNORE_INDEX] = False
+    present[UNLABELED] = False
     w[present] = 1.0 / np.sqrt(counts[present] / counts[present].sum())
     if present.any():
         w[present] /= w[present].mean()
@@ -53,18 +50,7 @@ def class_weights(counts: np.ndarray) -> np.ndarray:
 
 def segmentation_loss(logits: Tensor, labels: Tensor, weights: Tensor) -> Tensor:
     """Weighted cross-entropy ``[N, C]`` vs ``[N]`` int64, ignoring class 0 (weighted mean)."""
-    if bool((labels != IGNORE_INDEX).any()):
-        return nn.functional.cross_entropy(logits, labels, weight=weights, ignore_index=IGNORE_INDEX)
+    if bool((labels != UNLABELED).any()):
+        return nn.functional.cross_entropy(logits, labels, weight=weights, ignore_index=UNLABELED)
     return logits.sum() * 0.0
 
-
-def external_logits(labels: np.ndarray, num_classes: int, logit_map: LogitMapConfig | None = None) -> np.ndarray:
-    """Per-point labels ``[N]`` (learning classes) -> logits ``[N, C]`` with the configured
-    one-hot -> logit map (replaces the segmenter's output)."""
-    m = logit_map or LogitMapConfig()
-    return labels_to_logits(labels, num_classes, m.smoothing, m.center)
-
-
-def predict_labels(logits: Tensor) -> Tensor:
-    """Arg-max class ``[N]`` int64 of logits ``[N, C]``."""
-    return torch.argmax(logits, dim=1)
