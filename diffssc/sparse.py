@@ -280,21 +280,3 @@ class SparseUNet(nn.Module):
             h = self.up[j](h, maps)  # [M_lvl, dec_j]
             h = self.dec[j](torch.cat([h, skips[lvl]], dim=1), maps)  # [M_lvl, dec_j]
         return h
-
-
-class PointUNet(nn.Module):
-    """Points in, points out: voxel mean pooling -> ``SparseUNet`` -> slicing -> linear head.
-
-    The small MinkUNet-shaped network of the sparse-core tests and benchmarks (and the body
-    of the segmenter). ``forward(feats [N, C_in], maps) -> [N, C_out]``.
-    """
-
-    def __init__(self, cin: int, cout: int, enc: list[int], dec: list[int]) -> None:
-        super().__init__()
-        self.unet = SparseUNet(cin, enc, dec)
-        self.head = nn.Linear(self.unet.out_channels + cin, cout)
-
-    def forward(self, feats: Tensor, maps: Maps) -> Tensor:
-        vox = voxel_mean(feats, maps["p2v_order"], maps["p2v_offsets"])  # [M_s1, C_in]
-        h = voxel_to_points(self.unet(vox, maps), maps["p2v_index"])  # [N, C_unet]
-        return self.head(torch.cat([h, feats], dim=1))  # [N, C_out]

@@ -69,19 +69,6 @@ def random_cloud(seed: int, n: int, extent: float = 6.0) -> np.ndarray:
     return pts
 
 
-def point_unet_spec(levels: int, cin: int, voxel_size: float, name: str = "point_unet") -> GraphSpec:
-    """Spec of ``diffssc.sparse.PointUNet`` (feats + pyramid -> per-point outputs)."""
-    axes = {"feats": {0: "num_points"}, **pyramid_axes(levels)}
-
-    def dummy(seed: int, n: int = 3000) -> dict[str, np.ndarray]:
-        pts = random_cloud(seed, n)
-        rng = np.random.default_rng(seed + 1)
-        feats = np.concatenate([pts, rng.normal(size=(n, cin - 3))], axis=1).astype(np.float32)
-        return {"feats": feats, **build_pyramid(pts, voxel_size, levels).tensors}
-
-    return GraphSpec(name, list(axes), ["out"], axes, dummy=dummy)
-
-
 # --- the four DiffSSC graphs ---------------------------------------------------------------
 
 def _cloud_with_semantics(seed: int, n: int, num_classes: int, extent: float = 8.0) -> np.ndarray:

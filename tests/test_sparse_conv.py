@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 from diffssc.sparse import (
-    PointUNet, ResBlock, SparseConv3d, SparseUNet, sparse_conv_eager, training_maps, voxel_mean, voxel_to_points,
+    ResBlock, SparseConv3d, SparseUNet, sparse_conv_eager, training_maps, voxel_mean, voxel_to_points,
 )
 from diffssc_runtime.geometry import OFFSETS_2, OFFSETS_3
 from diffssc_runtime.pyramid import build_pyramid
@@ -105,15 +105,18 @@ def test_gradients_match_finite_differences():
     )
 
 
-def test_point_unet_shapes_and_batch_independence():
+def test_point_voxel_net_shapes_and_batch_independence():
+    from diffssc.models.blocks import PointVoxelNet
+
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(700, 3)) * 3, rng.normal(size=(500, 3)) * 3 + 1
     torch.manual_seed(0)
-    net = PointUNet(3, 4, [4, 8, 8], [8, 4]).eval()
+    net = PointVoxelNet(2, 4, [4, 8, 8], [8, 4], 0.5, 8, 0.1).eval()
 
     def run(pts, batch=None):
         py = build_pyramid(pts, 0.5, 3, batch=batch)
-        return net(torch.from_numpy(pts).float(), {k: torch.from_numpy(v) for k, v in py.tensors.items()})
+        xyz = torch.from_numpy(pts).float()
+        return net(xyz[:, :2], xyz, {k: torch.from_numpy(v) for k, v in py.tensors.items()})
 
     with torch.no_grad():
         both = run(np.concatenate([a, b]), np.repeat([0, 1], [700, 500]))
