@@ -23,7 +23,7 @@ from diffssc_runtime.formats import write_scan
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.scans import find_scans
 
-from .shipped import shipped_model
+from diffssc_runtime.shipped import shipped_model
 
 
 

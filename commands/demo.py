@@ -23,7 +23,7 @@ from diffssc_runtime.pipeline import Pipeline
 from diffssc_runtime.synth import SPLIT_SEEDS
 from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 
-from .shipped import shipped_model
+from diffssc_runtime.shipped import shipped_model
 
 
 def run_demo(out: Path, model: Path, frames: int = 10, steps: int | None = None, seed: int = 0) -> dict:

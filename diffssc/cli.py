@@ -23,9 +23,11 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "evaluate": ("diffssc_commands.evaluate", "evaluate_main", None),
     "calibrate": ("diffssc_commands.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
+    "bench pipeline": ("diffssc_commands.bench_pipeline", "bench_pipeline_main", None),
     "bench train": ("diffssc.bench_train", "bench_train_main", "train"),
     "bench batch": ("diffssc_commands.bench_batch", "bench_batch_main", "cluster"),
     "info": ("diffssc_commands.info", "info_main", None),
+    "results": ("diffssc_commands.results", "results_main", None),
     "demo": ("diffssc_commands.demo", "demo_main", None),
 }
 
@@ -209,7 +211,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")
     b.add_argument("--curve", type=_nonneg_int, default=None, help="train: also N training steps along both paths")
     b.add_argument("--scans", type=int, default=4, help="batch: synthetic scans per run (default 4)")
-    b.add_argument("--steps", type=int, default=None, help="batch: sampler steps (default: the model's)")
+    b.add_argument("--steps", type=int, default=None, help="pipeline: sampler steps (default 20); batch: (default: the model's)")
     b.set_defaults(target="bench")
 
 
@@ -224,6 +226,14 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(target="demo")
 
 
+def _add_results(sub: argparse._SubParsersAction) -> None:
+    """`diffssc results OUT`."""
+    r = sub.add_parser("results", help="the README's results tables from an evaluation folder (evaluate.sh)")
+    r.add_argument("out", help="evaluate.sh's output folder")
+    r.add_argument("--plot", default=None, metavar="PNG", help="also draw IoU / mIoU / seconds against the steps")
+    r.set_defaults(target="results")
+
+
 def _add_info(sub: argparse._SubParsersAction) -> None:
     """`diffssc info MODEL`."""
     i = sub.add_parser("info", help="print a model folder's manifest")
@@ -235,14 +245,15 @@ def build_parser() -> argparse.ArgumentParser:
     """The whole command line; one function a command."""
     p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_data, _add_train, _add_export, _add_verify, _add_complete, _add_evaluate, _add_calibrate, _add_bench, _add_demo, _add_info):
+    for add in (_add_data, _add_train, _add_export, _add_verify, _add_complete, _add_evaluate, _add_calibrate,
+                _add_bench, _add_demo, _add_info, _add_results):
         add(sub)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    target = f"bench {args.what}" if args.target == "bench" and args.what in ("train", "batch") else args.target
+    target = f"bench {args.what}" if args.target == "bench" and args.what in ("pipeline", "train", "batch") else args.target
     try:
         rc = _resolve(target)(args)
     except KeyboardInterrupt:

@@ -1,4 +1,5 @@
-"""`diffssc bench {sparse,step,pipeline}`: benchmarks whose ratios are measured in one run.
+"""`diffssc bench {sparse,step}`: torch-side benchmarks whose ratios are measured in one run
+(``bench pipeline`` and ``bench batch`` are torch-free: ``diffssc_commands``).
 
 ``sparse``: one 3x3x3 submanifold conv on the real scan (synthetic fallback) voxelized at
 0.1 m and 0.05 m, C in {32, 64}: onnxruntime (2 threads), torch eager (2 threads), spconv
@@ -17,38 +18,11 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
-
 import numpy as np
 
-REAL_SCAN = Path(__file__).resolve().parents[1].parent / "shared/data/semantickitti-full-sample/sequences/00/velodyne/000000.bin"
-THREADS = 2
-
-
-def median_ms(fn: Callable[[], object], repeats: int, warmup: int = 2) -> float:
-    """Median wall time of ``fn`` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times) * 1e3)
-
-
-def bench_scan() -> tuple[np.ndarray, str]:
-    """The real scan if present (``DIFFSSC_SHARED_DATA`` or ../shared/data), else a synthetic one."""
-    root = os.environ.get("DIFFSSC_SHARED_DATA")
-    path = Path(root) / "semantickitti-full-sample/sequences/00/velodyne/000000.bin" if root else REAL_SCAN
-    if path.is_file():
-        from diffssc_runtime.formats import read_scan
-
-        return read_scan(path), str(path)
-    from diffssc_runtime.synth.sequence import synthetic_scan
-
-    return synthetic_scan(seed=0)[0], "synthetic (seed 0, frame 0)"
-
+from diffssc_runtime.benchmarks import BENCH_THREADS as THREADS
+from diffssc_runtime.benchmarks import median_ms, reference_scan
+from diffssc_runtime.shipped import shipped_model
 
 def _session(path: Path | bytes):
     import onnxruntime as ort
@@ -108,7 +82,7 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     from diffssc_runtime.pyramid import SUBM_GROUP_OFFSETS
 
     torch.set_num_threads(THREADS)
-    scan, source = bench_scan()
+    scan, source = reference_scan()
     rows = []
     plan_names = [f"subm_s1_{p}" for p in ("gather", "chunks", "pairs", "blocks", "unperm")]
     axes = {"x": {0: "num_voxels"}, **{n: pyramid_axes(1)[n] for n in plan_names}}
@@ -158,6 +132,46 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     return rows
 
 
+def bench_step(model_dir: str | None, repeats: int = 10) -> dict:
+    """One denoiser step on the benchmark scan: ORT vs torch eager vs the numpy map build."""
+    import torch
+
+    from diffssc.config import Config
+    from diffssc.models.denoiser import maps_to_torch
+    from diffssc.train import build_model
+    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    from diffssc_runtime.pipeline import Pipeline
+
+    torch.set_num_threads(THREADS)
+    model = shipped_model(model_dir)
+    pipe = Pipeline.from_dir(model, threads=THREADS)
+    scan, source = reference_scan()
+    feeds = pipe.graph_feeds(scan)
+    feed, y_t, t = feeds["denoiser"], feeds["denoiser"]["y_t"], int(feeds["denoiser"]["t"][0])
+    feats = feed["cond_feats"]
+    g, gc = pipe.graphs["denoiser"], pipe.graphs["condition"]
+    cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"])
+
+    def build() -> dict:
+        return denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"])
+
+    numpy_ms = median_ms(build, repeats)
+    maps = build()
+    ort_ms = median_ms(lambda: pipe.sessions["denoiser"].run(feed), repeats)
+    torch.manual_seed(0)
+    net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()
+    tmaps = maps_to_torch(maps)
+    ty, tt, tf = torch.from_numpy(y_t), torch.tensor([t]), torch.from_numpy(feats)
+    with torch.no_grad():
+        torch_ms = median_ms(lambda: net(ty, tt, tf, tmaps), repeats)
+    return {
+        "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2),
+        "numpy_step_ms": round(numpy_ms, 2), "numpy_share": round(numpy_ms / (numpy_ms + ort_ms), 3),
+        "ort_speedup_vs_torch": round(torch_ms / ort_ms, 2), "points": int(y_t.shape[0]),
+        "voxels_s1": int(maps["subm_s1_unperm"].shape[0]), "threads": THREADS, "source": source, "model": str(model),
+    }
+
+
 def _print_table(rows: list[dict]) -> None:
     keys = ["resolution", "voxels", "channels", "ort_ms", "torch_ms", "spconv_ms", "spconv_kmap_ms", "gemm_bound_ms", "kmap_ms"]
     print(" | ".join(keys))
@@ -174,9 +188,7 @@ def bench_main(args: argparse.Namespace) -> int:
     if args.what == "sparse":
         result: object = bench_sparse(repeats)
     else:
-        from diffssc_export.bench_pipeline import bench_pipeline, bench_step
-
-        result = bench_step(args.model, repeats) if args.what == "step" else bench_pipeline(args.model)
+        result = bench_step(args.model, repeats)
     if args.json:
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from diffssc_runtime.errors import DiffsscError
+from diffssc_runtime.samplers import SAMPLER_NAMES
 
 LOOP_STEPS = (1, 10, 50)
 EPS_ATOL = 1e-4
@@ -70,33 +71,9 @@ def _torch_graph(module, leading: int, feed: dict[str, np.ndarray], names: list[
         return module(*tensors[:leading], dict(zip(names[leading:], tensors[leading:]))).numpy()
 
 
-def real_inputs(pipe, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:  # noqa: ANN001
-    """Graph inputs built from a real scan, exactly as the pipeline builds them."""
-    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
-    from diffssc_runtime.logits import softmax
-    from diffssc_runtime.pyramid import build_pyramid
-
-    g = pipe.graphs
-    scan, _ = pipe.prepare_scan(scan, seed)
-    seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
-    logits = pipe.sessions["segmenter"].run(seg)["logits"]
-    anchor, cond_x = pipe.diffusion_inputs(scan, logits, seed)
-    cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
-    cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
-    feats = pipe.sessions["condition"].run(cnd)["cond_feats"]
-    rng = np.random.default_rng(seed)
-    t = int(pipe.schedule.num_train_timesteps // 2)
-    y_t = pipe.schedule.add_noise(anchor, t, rng.standard_normal(anchor.shape), pipe.w_diag).astype(np.float32)
-    den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": feats,
-           **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}
-    x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)
-    ref = {"x": x, **build_pyramid(x, g["refiner"]["voxel_size"], g["refiner"]["levels"]).tensors}
-    return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
-
-
 def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Report) -> None:  # noqa: ANN001
     """Step 1 of the module docstring."""
-    real = real_inputs(pipe, scan)
+    real = pipe.graph_feeds(scan)
     for name, (module, _, leading) in graphs.items():
         spec = specs[name]
         for source, feed in (("random", spec.dummy(1)), ("real scan", real[name])):
@@ -110,67 +87,91 @@ def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Rep
                 report.failures.append(f"graph {name} ({source}): output {spec.outputs[0]} max abs diff {abs_d:.3g} > {spec.atol}")
 
 
-def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
-                 samplers: tuple[str, ...] = SAMPLER_NAMES, seed: int = 0) -> None:
-    """Step 2 of the module docstring."""
-    from diffssc.diffusion import reference_sample
-    from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
-    from diffssc_runtime.samplers import residual_sample, seeded_noise
+@dataclass
+class _LoopInputs:
+    """What every loop on one scan shares: anchor, start noise, condition (ORT and torch)."""
 
-    diff_model, cfg = trained["diffusion"]
+    anchor: np.ndarray  # [N*, 3 + C] float64
+    z: np.ndarray  # [N*, 3 + C] start noise
+    step_noise: Any  # step_noise(i, shape) -> [N*, 3 + C]
+    ort_feats: np.ndarray  # [M_c, D]
+    cond: Any  # ConditionIndex
+    adapter: Any  # DenoiserAdapter of the torch model
+    seed: int
+
+
+def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInputs:  # noqa: ANN001
+    from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
+    from diffssc_runtime.samplers import seeded_noise
+
+    diff_model, _ = trained["diffusion"]
     scan, _ = pipe.prepare_scan(scan, seed)
-    logits = pipe.segment(scan)
-    anchor, cond_x = pipe.diffusion_inputs(scan, logits, seed)
-    anchor = anchor.astype(np.float64)
+    anchor, cond_x = pipe.diffusion_inputs(scan, pipe.segment(scan), seed)
     ort_feats, cond = pipe.encode_condition(cond_x)
     with torch.no_grad():
         t_feats = diff_model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
     g = pipe.graphs["denoiser"]
     adapter = DenoiserAdapter(diff_model.denoiser, t_feats, cond, g["voxel_size"], g["levels"], 1.0)
     start, step_noise = seeded_noise(seed)
-    z = start(anchor.shape)
-    w = torch.from_numpy(pipe.w_diag)
+    anchor = anchor.astype(np.float64)
+    return _LoopInputs(anchor, start(anchor.shape), step_noise, ort_feats, cond, adapter, seed)
+
+
+def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float]:  # noqa: ANN001
+    """The runtime loop, each step's ``y_t`` also given to torch: ``(y_0, max abs, outlier fraction)``."""
+    from diffssc_runtime.samplers import residual_sample
+
+    seen: list[tuple[np.ndarray, int, np.ndarray]] = []
+    raw = pipe.raw_denoiser(inp.ort_feats, inp.cond)
+
+    def recording(y_t: np.ndarray, t: int) -> np.ndarray:
+        eps = raw(y_t, t)
+        seen.append((y_t.copy(), t, eps))
+        return eps
+
+    y_ort = residual_sample(recording, inp.anchor, inp.z, pipe.sampler(name, steps), pipe.w_diag, inp.step_noise)
+    step_max, step_outliers = 0.0, 0.0  # outliers: worst step's fraction of entries beyond the allclose bar
+    for y_t, t, eps in seen:
+        e_t = inp.adapter(torch.from_numpy(y_t), t).numpy()
+        d = np.abs(np.asarray(eps, np.float64) - e_t)
+        step_max = max(step_max, float(d.max()))
+        step_outliers = max(step_outliers, float((d > EPS_ATOL + EPS_RTOL * np.abs(e_t)).mean()))
+    return y_ort, step_max, step_outliers
+
+
+def _check_loop(pipe, inp: _LoopInputs, name: str, steps: int, final: bool, report: Report) -> None:  # noqa: ANN001
+    """One sampler at one step count: teacher-forced bar always, free-running bar when ``final``."""
+    from diffssc.diffusion import seeded_reference_sample
+
+    y_ort, step_max, step_outliers = _teacher_forced(pipe, inp, name, steps)
+    y_ref = seeded_reference_sample(inp.adapter, inp.anchor, pipe.sampler(name, steps), pipe.w_diag, inp.seed)
+    dist = np.linalg.norm(y_ort[:, :3] - y_ref[:, :3], axis=1)
+    within = float((dist <= POINT_TOL_M).mean())
+    agree = float((y_ort[:, 3:].argmax(1) == y_ref[:, 3:].argmax(1)).mean())
+    row = {"sampler": name, "steps": steps, "teacher_forced_eps_max_abs": step_max,
+           "teacher_forced_outlier_fraction": step_outliers,
+           "free_points_within_1mm": within, "free_max_dist_m": float(dist.max()),
+           "free_points_diverged": int((dist > POINT_TOL_M).sum()), "free_class_agreement": agree,
+           "points": int(inp.anchor.shape[0])}
+    report.loops.append(row)
+    if step_outliers > EPS_OUTLIER_FRACTION or step_max > EPS_MAX_ABS:
+        report.failures.append(f"loop {name} S={steps} teacher-forced: {step_outliers:.3g} of the eps entries of a step "
+                               f"beyond {EPS_ATOL} + {EPS_RTOL} |eps| (bar {EPS_OUTLIER_FRACTION}), max abs diff "
+                               f"{step_max:.3g} (bar {EPS_MAX_ABS})")
+    if final and (within < AGREE_FRACTION or agree < AGREE_FRACTION):
+        report.failures.append(
+            f"loop {name} S={steps} free-running: {within:.4%} of points within {POINT_TOL_M} m, "
+            f"{agree:.4%} classes agree (max {dist.max():.3g} m, {row['free_points_diverged']} diverged)"
+        )
+
+
+def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
+                 samplers: tuple[str, ...] = SAMPLER_NAMES, seed: int = 0) -> None:
+    """Step 2 of the module docstring, for every sampler and step count."""
+    inp = _loop_inputs(pipe, trained, scan, seed)
     for name in samplers:
         for s in steps:
-            sampler = pipe.sampler(name, s)
-            # teacher-forced: record the runtime loop's y_t, feed each to torch
-            seen: list[tuple[np.ndarray, int, np.ndarray]] = []
-            raw = pipe.raw_denoiser(ort_feats, cond)
-
-            def recording(y_t: np.ndarray, t: int) -> np.ndarray:
-                eps = raw(y_t, t)
-                seen.append((y_t.copy(), t, eps))
-                return eps
-
-            y_ort = residual_sample(recording, anchor, z, sampler, pipe.w_diag, step_noise)
-            step_max, step_outliers = 0.0, 0.0  # outliers: worst step's fraction of entries beyond the allclose bar
-            for y_t, t, eps in seen:
-                e_t = adapter(torch.from_numpy(y_t), t).numpy()
-                d = np.abs(np.asarray(eps, np.float64) - e_t)
-                step_max = max(step_max, float(d.max()))
-                step_outliers = max(step_outliers, float((d > EPS_ATOL + EPS_RTOL * np.abs(e_t)).mean()))
-            # free-running torch reference with the same noise
-            sampler_t = pipe.sampler(name, s)
-            y_ref = reference_sample(adapter, torch.from_numpy(anchor), torch.from_numpy(z), sampler_t, w,
-                                     lambda i, shape: torch.from_numpy(step_noise(i, shape))).numpy()
-            dist = np.linalg.norm(y_ort[:, :3] - y_ref[:, :3], axis=1)
-            within = float((dist <= POINT_TOL_M).mean())
-            agree = float((y_ort[:, 3:].argmax(1) == y_ref[:, 3:].argmax(1)).mean())
-            row = {"sampler": name, "steps": s, "teacher_forced_eps_max_abs": step_max,
-                   "teacher_forced_outlier_fraction": step_outliers,
-                   "free_points_within_1mm": within, "free_max_dist_m": float(dist.max()),
-                   "free_points_diverged": int((dist > POINT_TOL_M).sum()), "free_class_agreement": agree,
-                   "points": int(anchor.shape[0])}
-            report.loops.append(row)
-            if step_outliers > EPS_OUTLIER_FRACTION or step_max > EPS_MAX_ABS:
-                report.failures.append(f"loop {name} S={s} teacher-forced: {step_outliers:.3g} of the eps entries of a step "
-                                       f"beyond {EPS_ATOL} + {EPS_RTOL} |eps| (bar {EPS_OUTLIER_FRACTION}), max abs diff "
-                                       f"{step_max:.3g} (bar {EPS_MAX_ABS})")
-            if s == max(steps) and (within < AGREE_FRACTION or agree < AGREE_FRACTION):
-                report.failures.append(
-                    f"loop {name} S={s} free-running: {within:.4%} of points within {POINT_TOL_M} m, "
-                    f"{agree:.4%} classes agree (max {dist.max():.3g} m, {row['free_points_diverged']} diverged)"
-                )
+            _check_loop(pipe, inp, name, s, s == max(steps), report)
 
 
 def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarray | None = None,
@@ -178,7 +179,8 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     """Run every check; raises ``VerifyError`` listing all failures, else returns the report."""
     from diffssc_runtime.pipeline import Pipeline
 
-    from .bench import bench_scan
+    from diffssc_runtime.benchmarks import reference_scan
+
     from .onnx_export import graph_modules, load_trained
     from .specs import graph_specs
 
@@ -188,7 +190,7 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
     if scan is None:
-        scan = bench_scan()[0]
+        scan = reference_scan()[0]
     report = Report()
     verify_graphs(pipe, graphs, specs, scan, report)
     verify_loops(pipe, trained, scan, report, steps)

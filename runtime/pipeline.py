@@ -196,6 +196,25 @@ class Pipeline:
         feats = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_feats"]
         return feats, cond
 
+    def graph_feeds(self, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
+        """The inputs of each of the four graphs on one scan, exactly as a completion builds them
+        (the denoiser's at a mid-schedule ``t`` on the noised anchor, the refiner's on the anchor
+        with softmax probabilities): what ``diffssc verify`` compares and ``bench step`` times."""
+        scan, _ = self.prepare_scan(scan, seed)
+        g = self.graphs
+        seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
+        anchor, cond_x = self.diffusion_inputs(scan, self.sessions["segmenter"].run(seg)["logits"], seed)
+        cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
+        cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
+        t = self.schedule.num_train_timesteps // 2
+        noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]
+        y_t = self.schedule.add_noise(anchor, t, noise, self.w_diag).astype(np.float32)  # [N*, 3 + C]
+        den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": self.sessions["condition"].run(cnd)["cond_feats"],
+               **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}
+        x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)  # [N*, 3 + C]
+        ref = {"x": x, **build_pyramid(x, g["refiner"]["voxel_size"], g["refiner"]["levels"]).tensors}
+        return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
+
     def raw_denoiser(self, cond_feats: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
                      timer: dict[str, float] | None = None) -> Callable[[np.ndarray, int], np.ndarray]:
         """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph, with

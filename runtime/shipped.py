@@ -1,4 +1,4 @@
-"""Where the commands find the shipped model when ``--model`` is not given.
+"""Where the commands and benchmarks find the shipped model when ``--model`` is not given.
 
 The search path, first match wins: ``$DIFFSSC_MODEL``; ``models/diffssc-synth-cpu`` under the
 current folder (a checkout's root, as the README's commands run); the same folder beside this
@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from diffssc_runtime.errors import InputError
+from .errors import InputError
 
 SHIPPED = Path("models") / "diffssc-synth-cpu"
 

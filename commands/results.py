@@ -1,14 +1,15 @@
-"""Markdown tables of the README "Results" from the JSON files of evaluate.sh.
+"""``diffssc results OUT [--plot PNG]``: the README's "Results" tables from an evaluation folder.
 
-Usage: python models/diffssc-synth-cpu/tables.py OUT [PLOT.png]   (OUT = evaluate.sh's output
-folder; with PLOT.png also draws IoU / mIoU / seconds against the step count)
+``OUT`` is the output folder of the shipped model's ``evaluate.sh`` (per row ``NAME.log`` and
+``NAME.{kitti,pano}.json`` from ``diffssc evaluate --json``); ``--plot`` also draws IoU / mIoU /
+seconds against the sampler step count.
 """
 
 from __future__ import annotations
 
 import json
 import re
-import sys
+import argparse
 from pathlib import Path
 
 G = "--support-gate gates/{}.json"  # each row's own gate: `diffssc calibrate` on train seqs 00 01
@@ -48,6 +49,7 @@ def _seconds(out: Path, name: str) -> float | None:
 
 
 def main(out: Path) -> None:
+    """Print the ablation table and the step table (rows whose files are present)."""
     print("| row | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | Chamfer V_pano (m) | s / scan | `diffssc complete` flags |")
     print("|---|---|---|---|---|---|---|---|")
     for name, label, flags in ROWS:
@@ -73,6 +75,7 @@ def main(out: Path) -> None:
 
 
 def plot(out: Path, path: Path) -> None:
+    """IoU, mIoU and seconds per scan against S for DDIM and DPM-Solver++ (a PNG)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -103,7 +106,14 @@ def plot(out: Path, path: Path) -> None:
     fig.savefig(path, format="png", metadata={"Software": None})
 
 
-if __name__ == "__main__":
-    main(Path(sys.argv[1]))
-    if len(sys.argv) > 2:
-        plot(Path(sys.argv[1]), Path(sys.argv[2]))
+def results_main(args: argparse.Namespace) -> int:
+    """Print the tables; draw the step plot with ``--plot``."""
+    from diffssc_runtime.errors import InputError
+
+    out = Path(args.out)
+    if not out.is_dir():
+        raise InputError(f"{out}: not a folder; pass the output folder of evaluate.sh")
+    main(out)
+    if args.plot:
+        plot(out, Path(args.plot))
+    return 0

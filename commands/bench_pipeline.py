@@ -1,0 +1,60 @@
+"""``diffssc bench pipeline``: one end-to-end completion of the benchmark scan (torch-free).
+
+The completion runs in a fresh Python process (``python -m diffssc_commands.bench_pipeline
+MODEL THREADS STEPS``), so ``peak_rss_mb`` is the pipeline's own peak and not the parent's.
+Reports wall seconds, peak RSS, the stage split (``timings``: segmentation, condition, the loop's
+ORT and numpy seconds, refinement, filtering) and the point counts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+
+from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
+from diffssc_runtime.shipped import shipped_model
+
+
+def measure(model: str, threads: int, steps: int) -> dict:
+    """One completion of the benchmark scan in this process (the child's job)."""
+    from diffssc_runtime.options import CompletionOptions
+    from diffssc_runtime.pipeline import Pipeline
+
+    scan, source = reference_scan()
+    pipe = Pipeline.from_dir(model, threads=threads)
+    t0 = time.perf_counter()
+    res = pipe.complete(scan, CompletionOptions(steps=steps, seed=0))
+    seconds = time.perf_counter() - t0
+    return {"pipeline_s": round(seconds, 2), "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "steps": steps, "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
+            "sampler": res.settings["sampler"], "timings": {k: round(v, 3) for k, v in res.timings.items()},
+            "source": source, "threads": threads, "model": model}
+
+
+def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_THREADS) -> dict:
+    """:func:`measure` in a fresh process; its JSON line."""
+    model = str(shipped_model(model_dir))
+    out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", model, str(threads), str(steps)],
+                         capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"bench pipeline: the completion process failed:\n{out.stderr.strip()}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def bench_pipeline_main(args: argparse.Namespace) -> int:
+    """``diffssc bench pipeline [--model M] [--steps S] [--json]``."""
+    result = bench_pipeline(args.model, args.steps or 20)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for key, value in result.items():
+            print(f"{key}: {value}")
+    return 0
+
+
+if __name__ == "__main__":
+    print(json.dumps(measure(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))))
