@@ -8,6 +8,7 @@ from pathlib import Path
 
 from diffssc_runtime.calibrate import calibrate
 from diffssc_runtime.io_utils import check_writable_dir
+from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
 from diffssc_runtime.support_gate import GATE_FILE, write_gate
 
@@ -17,8 +18,8 @@ def calibrate_main(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path(args.model_dir) / GATE_FILE
     check_writable_dir(out.parent, "--out" if args.out else "MODEL_DIR")  # before the long run
     pipe = Pipeline.from_dir(args.model_dir, threads=args.threads, load_gate=False)  # it fits a new one
-    gate = calibrate(pipe, args.data, list(args.sequences), args.volume, args.stages, args.steps, args.sampler,
-                     args.seed)
+    options = CompletionOptions(stages=args.stages, steps=args.steps, sampler=args.sampler, seed=args.seed)
+    gate = calibrate(pipe, args.data, list(args.sequences), args.volume, options)
     write_gate(out, gate)
     cal = gate.calibration
     print(json.dumps({"radii": gate.radii, "ungated": {k: cal["ungated"][k] for k in ("iou", "miou")},

@@ -9,6 +9,7 @@ from typing import Callable
 import numpy as np
 
 from diffssc_runtime.geometry import ConvPlan
+from diffssc_runtime.logits import softmax
 from diffssc_runtime.pyramid import build_pyramid, conv_names
 
 OPSET = 20

@@ -17,9 +17,8 @@ confusion matrix follows from the per-class counts of scored target voxels.
 from __future__ import annotations
 
 import hashlib
-import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +30,7 @@ from .evaluate import find_gt_frames, load_gt
 from .formats import Volume
 from .options import CompletionOptions
 from .pipeline import Pipeline
-from .io_utils import check_writable_dir
-from .support_gate import GATE_FILE, SupportGateConfig, write_gate
+from .support_gate import SupportGateConfig
 
 #: Candidate support radii (metres); ``inf`` = unlimited.
 RADIUS_GRID = (0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0, float("inf"))
@@ -116,9 +114,10 @@ def fit_radii(frames: list[GateFrame], grid: tuple[float, ...] = RADIUS_GRID) ->
 
 
 def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volume_name: str = "pano",
-              stages: str = "full", steps: int | None = None, sampler: str | None = None, seed: int = 0,
-              log=print) -> SupportGateConfig:  # noqa: ANN001
-    """Run the pipeline on the GT frames of ``sequences`` under ``data_root`` and fit the gate."""
+              options: CompletionOptions | None = None, log=print) -> SupportGateConfig:  # noqa: ANN001
+    """Complete the GT frames of ``sequences`` under ``data_root`` with ``options`` (stages,
+    sampler, steps, seed; the gate always off: it is what is fitted) and fit the gate."""
+    opts = replace(options or CompletionOptions(), gate=False)
     volume = formats.get_volume(volume_name)
     root = Path(data_root)
     wanted = set(sequences)
@@ -135,7 +134,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
         if not scan_path.is_file():
             raise InputError(f"{scan_path}: scan of ground-truth frame {f.sequence}/{f.frame} missing")
         scan = formats.read_scan(scan_path)
-        res = pipe.complete(scan, CompletionOptions(steps=steps, sampler=sampler, seed=seed, stages=stages, gate=False))
+        res = pipe.complete(scan, opts)
         n = len(res.input_points)  # the completed scene: observed points first, labelled as evaluate reads them
         target, invalid = load_gt(f, volume)
         for part in (f"{f.sequence}/{f.frame}".encode(), scan.tobytes(), target.tobytes(), invalid.tobytes()):
@@ -149,8 +148,8 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
     provenance = {
         "sequences": sorted(wanted), "frames": len(frames), "frame_list": [f"{f.sequence}/{f.frame}" for f in gt],
         "data_sha256": digest.hexdigest(),
-        "volume": volume.name, "stages": stages, "sampler": settings.get("sampler"), "steps": settings.get("steps"),
-        "seed": seed, "radius_grid": [None if not np.isfinite(r) else r for r in RADIUS_GRID],
+        "volume": volume.name, "stages": opts.stages, "sampler": settings.get("sampler"), "steps": settings.get("steps"),
+        "seed": opts.seed, "radius_grid": [None if not np.isfinite(r) else r for r in RADIUS_GRID],
         "objective": "per-class SSC IoU, coordinate ascent in class order, ties -> smaller radius",
         "ungated": before.percent(), "gated": after.percent(),
         "completion_s": round(t1 - t0, 1), "fit_s": round(time.perf_counter() - t1, 1),

@@ -22,7 +22,6 @@ when predictions are voxels or no gt_points exist.
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path

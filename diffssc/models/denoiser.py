@@ -10,7 +10,6 @@ semantic channel included; see ``diffssc.losses`` for the unit-noise parametrisa
 
 from __future__ import annotations
 
-from typing import Callable
 
 import numpy as np
 import torch

@@ -8,7 +8,6 @@ labels (e.g. a user's Cylinder3D run) replace it at run time (``diffssc complete
 from __future__ import annotations
 
 import numpy as np
-import torch
 from torch import Tensor, nn
 
 from diffssc.config import SegmenterConfig

@@ -300,19 +300,9 @@ def _side_y(ctx: _Ctx, side: int, band: str) -> float:
     return side * float(ctx.rng.uniform(lo, hi)) if band != "park" else side * (lo + hi) / 2
 
 
-def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
-    """Build the scene and the ego path of `cfg.seed` (deterministic).
-
-    The first 45 m ahead of the start hold one instance of every class of SYNTH_CLASSES close
-    to the road, so even a short sequence sees most classes.
-    """
-    rng = np.random.default_rng(cfg.seed)
-    w = float(rng.uniform(*cfg.road_half_width))
-    ctx = _Ctx(SceneBuilder(), rng, w, 2.5, float(rng.uniform(*cfg.sidewalk_width)),
-               float(rng.uniform(*cfg.terrain_width)), -cfg.margin, cfg.length + cfg.margin)
-    b, x0, x1 = ctx.b, ctx.x0, ctx.x1
-
-    # ---- ground: road, lane marking, parking patches, sidewalks, other-ground patches
+def _ground(ctx: _Ctx, cfg: SceneConfig) -> list[tuple[int, float, float]]:
+    """Road, lane marking, parking patches, sidewalks, other-ground patches; the parking patches."""
+    rng, b, x0, x1, w = ctx.rng, ctx.b, ctx.x0, ctx.x1, ctx.w
     b.ground(x0, x1, -w - ctx.park, w + ctx.park, RAW["road"])
     for xs in np.arange(x0, x1, 6.0):
         b.ground(xs, xs + 3.0, -0.08, 0.08, RAW["lane-marking"])
@@ -336,8 +326,12 @@ def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
     for side, a, e in og:
         ys = sorted((side * (ctx.side_in + ctx.sw), side * ctx.building_y))
         b.ground(a, e, ys[0], ys[1], RAW["other-ground"])
+    return parking
 
-    # ---- buildings and fences along both sides
+
+def _buildings(ctx: _Ctx, cfg: SceneConfig) -> None:
+    """Buildings and fences along both sides, and a fence close to the start."""
+    rng, b, x0, x1 = ctx.rng, ctx.b, ctx.x0, ctx.x1
     hmin, hmax = cfg.building_height
     for side in (1, -1):
         xs = x0 + float(rng.uniform(0, 10))
@@ -358,7 +352,9 @@ def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
     yf = -(ctx.side_in + ctx.sw + 0.3)
     b.box((4.0, yf - 0.06, 0.0), (16.0, yf + 0.06, 1.4), RAW["fence"])
 
-    # ---- guaranteed objects within the first 45 m ahead of the start
+
+def _guaranteed_objects(ctx: _Ctx) -> float:
+    """One instance of every class within the first 45 m ahead of the start; the parking lane's y."""
     left_park = ctx.w + ctx.park / 2
     _vehicle(ctx, "car", 11.0, left_park)
     _vehicle(ctx, "motorcycle", 16.0, left_park)
@@ -370,8 +366,12 @@ def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
     _pole(ctx, 7.0, -(ctx.side_in + 0.3), sign=True)
     _pole(ctx, 18.0, ctx.side_in + 0.3, sign=False)
     _tree(ctx, 26.0, -(ctx.side_in + ctx.sw + min(1.0, ctx.terr / 2)))
+    return left_park
 
-    # ---- random objects along the whole scene
+
+def _random_objects(ctx: _Ctx, cfg: SceneConfig, parking: list[tuple[int, float, float]], left_park: float) -> None:
+    """Trees, bushes, poles, parked vehicles, people and bicycles along the whole scene."""
+    rng, b, x0, x1 = ctx.rng, ctx.b, ctx.x0, ctx.x1
     span = x1 - x0
 
     def count(rate: float) -> int:
@@ -409,7 +409,10 @@ def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
         else:
             _bicyclist(ctx, x, -(ctx.w - 0.4))
 
-    # ---- ego path and moving cars (one ahead in the ego lane, others oncoming)
+
+def _ego_and_traffic(ctx: _Ctx, cfg: SceneConfig) -> EgoPath:
+    """The ego path and the moving cars (one ahead in the ego lane, the others oncoming)."""
+    rng, w = ctx.rng, ctx.w
     speed = float(rng.uniform(*cfg.speed))
     ego = EgoPath(start_x=0.0, lane_y=-w / 2, speed=speed, amp=float(rng.uniform(0.1, 0.3)),
                   period=float(rng.uniform(60, 150)))
@@ -419,4 +422,22 @@ def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
         else:
             _vehicle(ctx, "car", float(rng.uniform(30, cfg.length + 40)), w / 2,
                      moving_vel=-float(rng.uniform(6, 12)))
-    return b.build(), ego
+    return ego
+
+
+def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
+    """Build the scene and the ego path of `cfg.seed` (deterministic).
+
+    The first 45 m ahead of the start hold one instance of every class of SYNTH_CLASSES close
+    to the road, so even a short sequence sees most classes.
+    """
+    rng = np.random.default_rng(cfg.seed)
+    w = float(rng.uniform(*cfg.road_half_width))
+    ctx = _Ctx(SceneBuilder(), rng, w, 2.5, float(rng.uniform(*cfg.sidewalk_width)),
+               float(rng.uniform(*cfg.terrain_width)), -cfg.margin, cfg.length + cfg.margin)
+    parking = _ground(ctx, cfg)
+    _buildings(ctx, cfg)
+    left_park = _guaranteed_objects(ctx)
+    _random_objects(ctx, cfg, parking, left_park)
+    ego = _ego_and_traffic(ctx, cfg)
+    return ctx.b.build(), ego
