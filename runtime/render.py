@@ -150,23 +150,18 @@ def _plot_cloud(
     rgb = _colors(cloud.labels)  # [K, 3]
     common = dict(s=_MARKER_SIZE, marker="s", linewidths=0, rasterized=True)
 
-    order = np.argsort(pts[:, 2], kind="stable")  # [K] low -> high
-    ax_bev.scatter(pts[order, 0], pts[order, 1], c=rgb[order], **common)
-    ax_bev.set_xlim(x0, x1)
-    ax_bev.set_ylim(y0, y1)
-    ax_bev.set_aspect("equal", adjustable="box")
-    ax_bev.set_xlabel("x [m]", fontsize=8)
-    ax_bev.set_ylabel("y [m]", fontsize=8)
-    ax_bev.set_title(f"{cloud.name}: bird's-eye view (x-y), {_count_text(cloud)}", fontsize=9)
-
-    order = np.argsort(-pts[:, 1], kind="stable")  # [K] far (large y) -> near
-    ax_side.scatter(pts[order, 0], pts[order, 2], c=rgb[order], **common)
-    ax_side.set_xlim(x0, x1)
-    ax_side.set_ylim(z0, z1)
-    ax_side.set_aspect("equal", adjustable="box")
-    ax_side.set_xlabel("x [m]", fontsize=8)
-    ax_side.set_ylabel("z [m]", fontsize=8)
-    ax_side.set_title(f"{cloud.name}: side view (x-z), {_count_text(cloud)}", fontsize=9)
+    panels = (  # axes, vertical axis of the view, its limits, draw order, view name
+        (ax_bev, 1, (y0, y1), np.argsort(pts[:, 2], kind="stable"), "bird's-eye view (x-y)"),  # low -> high
+        (ax_side, 2, (z0, z1), np.argsort(-pts[:, 1], kind="stable"), "side view (x-z)"),  # far (large y) -> near
+    )
+    for ax, dim, (v0, v1), order, view in panels:
+        ax.scatter(pts[order, 0], pts[order, dim], c=rgb[order], **common)
+        ax.set_xlim(x0, x1)
+        ax.set_ylim(v0, v1)
+        ax.set_aspect("equal", adjustable="box")
+        ax.set_xlabel("x [m]", fontsize=8)
+        ax.set_ylabel(f"{'xyz'[dim]} [m]", fontsize=8)
+        ax.set_title(f"{cloud.name}: {view}, {_count_text(cloud)}", fontsize=9)
 
     _style_axes(ax_bev)
     _style_axes(ax_side)
