@@ -1,5 +1,6 @@
 """One serialisation for every typed config (STYLE.md #3, #10): ``to_dict`` / ``from_dict``
-over the dataclass fields, nested sections included, unknown keys rejected by name."""
+over the dataclass fields, nested sections included, unknown keys rejected by name, scalar
+values checked against the field types (an int is accepted for a float)."""
 
 from __future__ import annotations
 
@@ -23,14 +24,28 @@ def to_plain(value: Any) -> Any:
     return value
 
 
+_SCALARS = (bool, int, float, str)
+
+
+def _check_scalar(tp: type, value: Any) -> None:
+    """InputError unless ``value`` is a ``tp`` (bool is no number; an int is a float)."""
+    accepted = (int, float) if tp is float else tp
+    if isinstance(value, bool) != (tp is bool) or not isinstance(value, accepted):
+        raise InputError(f"expected {tp.__name__}, got {value!r}")
+
+
 def from_plain(tp: Any, value: Any) -> Any:
-    """Inverse of ``to_plain`` for a field of type ``tp``."""
+    """Inverse of ``to_plain`` for a field of type ``tp`` (scalars type-checked)."""
+    if tp in _SCALARS:
+        _check_scalar(tp, value)
     if isinstance(tp, type) and hasattr(tp, "from_dict"):
         if not isinstance(value, dict):
             raise InputError(f"{tp.__name__} section must be a JSON object, got {value!r}")
         return tp.from_dict(value)
     origin = typing.get_origin(tp)
     if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise InputError(f"expected a list, got {value!r}")
         args = typing.get_args(tp)
         items = [from_plain(args[0], v) for v in value] if args else list(value)
         return tuple(items) if origin is tuple else items
@@ -52,4 +67,10 @@ class ConfigSection:
         if unknown:
             raise InputError(f"unknown {cls.__name__} keys {unknown}; known keys: {sorted(known)}")
         hints = typing.get_type_hints(cls)
-        return cls(**{k: from_plain(hints[k], v) for k, v in data.items()})
+        values = {}
+        for k, v in data.items():
+            try:
+                values[k] = from_plain(hints[k], v)
+            except InputError as exc:
+                raise InputError(f"{cls.__name__}.{k}: {exc}") from exc
+        return cls(**values)

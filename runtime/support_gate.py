@@ -55,8 +55,6 @@ class SupportGateConfig(ConfigSection):
     calibration: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.weights_sha256, str):
-            raise InputError(f"SupportGateConfig.weights_sha256 must be a string, got {self.weights_sha256!r}")
         if not isinstance(self.calibration, dict):
             raise InputError(f"SupportGateConfig.calibration must be an object, got {type(self.calibration).__name__}")
         if not isinstance(self.radii, dict):

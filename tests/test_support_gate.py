@@ -62,7 +62,7 @@ def test_table_round_trip_and_file(tmp_path: Path) -> None:
     with pytest.raises(InputError, match=f"{path}.*>= 0"):
         read_gate(path)
     path.write_text(json.dumps({"radii": {}, "weights_sha256": 5}))
-    with pytest.raises(InputError, match=f"{path}.*weights_sha256 must be a string"):
+    with pytest.raises(InputError, match=f"{path}.*weights_sha256: expected str, got 5"):
         read_gate(path, "abc")
     path.write_text(json.dumps({"radii": {}, "calibration": [1]}))
     with pytest.raises(InputError, match="calibration must be an object"):
