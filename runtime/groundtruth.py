@@ -29,21 +29,22 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from . import classes, formats
+from .config_base import ConfigSection
 from .errors import InputError
 from .formats import V_KITTI, V_PANO, Volume
 from .io_utils import atomic_write_bytes
 
 
-@dataclass
-class GroundTruthConfig:
-    """Ground-truth generation settings.
+@dataclass(frozen=True)
+class GroundTruthConfig(ConfigSection):
+    """Ground-truth generation settings (``to_dict`` / ``from_dict``; unknown keys refused).
 
     Attributes:
         every: write SSC files for frames whose index is a multiple of `every` (KITTI: 5).
@@ -69,17 +70,11 @@ class GroundTruthConfig:
     max_free_cells: int = 1_500_000_000
     write_points: bool = True
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["volumes"] = list(self.volumes)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "GroundTruthConfig":
-        kw = {f.name: d[f.name] for f in fields(cls) if f.name in d}
-        if "volumes" in kw:
-            kw["volumes"] = tuple(kw["volumes"])
-        return cls(**kw)
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise InputError(f"--every must be >= 1, got {self.every}")
+        for v in self.volumes:
+            formats.get_volume(v)
 
 
 @dataclass(frozen=True)
@@ -298,10 +293,6 @@ def build_ground_truth(root: str | Path, sequence: str, cfg: GroundTruthConfig) 
 
     Everything is computed before the first file of a frame is written; each file is atomic.
     """
-    if cfg.every < 1:
-        raise InputError(f"--every must be >= 1, got {cfg.every}")
-    for v in cfg.volumes:
-        formats.get_volume(v)
     t0 = time.perf_counter()
     seq = formats.load_sequence(root, sequence)
     world, free = aggregate(seq, cfg)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from diffssc_runtime import classes, formats
+from diffssc_runtime.errors import InputError
 from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth import SPLIT_SEEDS
 from diffssc_commands.data import synth_main
@@ -74,7 +75,22 @@ def test_config_roundtrip() -> None:
     assert SynthConfig.from_dict(cfg.to_dict()) == cfg
     g = GroundTruthConfig(every=3, volumes=("pano",))
     assert GroundTruthConfig.from_dict(g.to_dict()) == g
+    assert GroundTruthConfig.from_dict({"volumes": ["kitti"]}).volumes == ("kitti",)
     assert SPLIT_SEEDS["val"] == {"08": 100} and SPLIT_SEEDS["test"] == {"11": 200}
+
+
+@pytest.mark.parametrize("cls, data, match", [
+    (GroundTruthConfig, {"evry": 5}, r"unknown GroundTruthConfig keys \['evry'\]; known keys: \[.*'every'"),
+    (SynthConfig, {"frame": 3}, r"unknown SynthConfig keys \['frame'\]; known keys: \[.*'frames'"),
+    (SynthConfig, {"lidar": {"beam": 3}}, r"SynthConfig.lidar: unknown LidarConfig keys \['beam'\]"),
+    (SynthConfig, {"frames": "7"}, r"SynthConfig.frames: expected int, got '7'"),
+    (GroundTruthConfig, {"volumes": ["kiti"]}, "kiti"),
+    (GroundTruthConfig, {"every": 0}, "--every must be >= 1"),
+    (GroundTruthConfig, {"write_points": 1}, "expected bool"),
+])
+def test_config_refuses_bad_keys(cls: type, data: dict, match: str) -> None:
+    with pytest.raises(InputError, match=match):
+        cls.from_dict(data)
 
 
 def test_gt_contains_input_scan_voxels(small_root: Path) -> None:

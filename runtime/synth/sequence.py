@@ -12,20 +12,20 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
 
 import numpy as np
 
 from .. import formats
+from ..config_base import ConfigSection
 from ..errors import InputError
 from ..io_utils import atomic_write_bytes
 from .lidar import LidarConfig, simulate_scan
 from .scene import EgoPath, Scene, SceneConfig, generate_scene
 
 
-@dataclass
-class SynthConfig:
-    """One synthetic sequence.
+@dataclass(frozen=True)
+class SynthConfig(ConfigSection):
+    """One synthetic sequence (``to_dict`` / ``from_dict``; unknown keys refused).
 
     Attributes:
         seed: scene + noise seed.  frames: number of sweeps.  frame_dt: seconds between sweeps.
@@ -38,15 +38,11 @@ class SynthConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
     scene: SceneConfig = field(default_factory=SceneConfig)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {"seed": self.seed, "frames": self.frames, "frame_dt": self.frame_dt,
-                "lidar": self.lidar.to_dict(), "scene": self.scene.to_dict()}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "SynthConfig":
-        return cls(seed=int(d["seed"]), frames=int(d["frames"]), frame_dt=float(d["frame_dt"]),
-                   lidar=LidarConfig.from_dict(d.get("lidar", {})),
-                   scene=SceneConfig.from_dict(d.get("scene", {})))
+    def __post_init__(self) -> None:
+        if self.frames < 1:
+            raise InputError(f"--frames must be >= 1, got {self.frames}")
+        if self.frame_dt <= 0:
+            raise InputError(f"frame_dt must be > 0 s, got {self.frame_dt}")
 
     def resolved_scene(self) -> SceneConfig:
         """Scene config with this sequence's seed and a road long enough for all frames."""
@@ -86,8 +82,6 @@ def write_sequence(root: str | Path, sequence: str, cfg: SynthConfig) -> Path:
 
     Byte-identical for the same cfg. Each file is written atomically.
     """
-    if cfg.frames < 1:
-        raise InputError(f"--frames must be >= 1, got {cfg.frames}")
     seq_dir = Path(root) / "sequences" / sequence
     scene, _, times, poses_world = build_sequence(cfg)
     rel = np.linalg.inv(poses_world[0]) @ poses_world  # [M, 4, 4] pose 0 = identity
