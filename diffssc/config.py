@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from diffssc_runtime.config_base import ConfigSection, to_plain
 from diffssc_runtime.errors import InputError
@@ -38,6 +38,7 @@ __all__ = [
     "TrainConfig",
     "TrainingConfig",
     "Config",
+    "RETIRED_KEYS",
     "load_config",
     "config_names",
     "NETS",
@@ -158,26 +159,22 @@ class UpsampleConfig(_Section):
 
 @dataclass
 class GuidanceConfig(_Section):
-    """Classifier-free guidance and the training condition.
+    """Classifier-free guidance and the training condition. The training condition is the GT
+    labels of the partial scan -> logit map + Gaussian noise (not the segmenter's logits).
 
     Args:
         drop_prob: probability a scan's condition is replaced by the NULL row (LiDiff 0.1).
         weight: default guidance weight w (LiDiff 6; 1.0 = no guidance, one pass).
-        cond_source: ``gt_noisy`` (GT labels -> logit map + Gaussian noise; fast, default) or
-            ``segmenter`` (not implemented yet).
-        cond_logit_noise: std of the Gaussian noise on the condition logits (``gt_noisy``).
+        cond_logit_noise: std of the Gaussian noise on the condition logits.
     """
 
     drop_prob: float = 0.1
     weight: float = 1.0
-    cond_source: str = "gt_noisy"
     cond_logit_noise: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.drop_prob <= 1.0:
             raise InputError(f"guidance drop_prob must be in [0, 1], got {self.drop_prob}")
-        if self.cond_source not in ("gt_noisy",):
-            raise InputError(f"cond_source {self.cond_source!r} is not supported; use 'gt_noisy'")
 
 
 @dataclass
@@ -265,6 +262,28 @@ class TrainingConfig(_Section):
     refiner: TrainConfig = field(default_factory=TrainConfig)
 
 
+#: Keys that older configs still hold (checkpoints, the shipped model's ``manifest.json``,
+#: ``config_*.json`` and ONNX metadata), each mapped to its one former value as a function of
+#: the loaded :class:`Config`. :meth:`Config.from_dict` accepts such a key only when it holds that
+#: value and drops it; another value is refused, as is any other unknown key.
+RETIRED_KEYS: dict[tuple[str, str], Callable[["Config"], Any]] = {
+    ("guidance", "cond_source"): lambda c: "gt_noisy",  # the one condition source there was
+    ("loss", "sigma_p"): lambda c: c.diffusion.sigma_p,  # a copy of the diffusion section's W
+    ("loss", "sigma_s"): lambda c: c.diffusion.sigma_s,
+}
+
+
+def _split_retired(data: dict[str, Any]) -> tuple[dict[str, Any], dict[tuple[str, str], Any]]:
+    """``data`` without the :data:`RETIRED_KEYS` it holds (copied, not changed), and those keys."""
+    data, found = dict(data), {}
+    for section, key in RETIRED_KEYS:
+        sec = data.get(section)
+        if isinstance(sec, dict) and key in sec:
+            data[section] = {k: v for k, v in sec.items() if k != key}
+            found[section, key] = sec[key]
+    return data, found
+
+
 @dataclass
 class Config(_Section):
     """Every section of a DiffSSC run. ``num_classes`` must equal ``diffusion.num_classes``."""
@@ -288,6 +307,20 @@ class Config(_Section):
             raise InputError(
                 f"num_classes ({self.num_classes}) != diffusion.num_classes ({self.diffusion.num_classes})"
             )
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        """Strict inverse of ``to_dict``; :data:`RETIRED_KEYS` pass only with their former value."""
+        data, retired = _split_retired(data)
+        config = super().from_dict(data)
+        for (section, key), value in retired.items():
+            former = RETIRED_KEYS[section, key](config)
+            if value != former or isinstance(value, bool):
+                raise InputError(
+                    f"retired key {section}.{key} = {value!r} is accepted only with its former value "
+                    f"{former!r}; remove it from the config"
+                )
+        return config
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=False) + "\n"

@@ -41,6 +41,8 @@ import torch
 from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
 
+from .diffusion import DiffusionConfig
+
 __all__ = ["LossConfig", "LossTerms", "moments", "diffusion_loss", "literal_local_loss"]
 
 _STD_FLOOR = 1e-12  # guards skew = m3 / std^3 for a constant prediction
@@ -48,20 +50,16 @@ _STD_FLOOR = 1e-12  # guards skew = m3 / std^3 for a constant prediction
 
 @dataclass(frozen=True)
 class LossConfig(ConfigSection):
-    """Loss weights (Sec. Experiments) and the W of Eq. (local diffusion).
+    """Loss weights (Sec. Experiments). The W of Eq. (local diffusion) is the diffusion
+    section's (``DiffusionConfig.sigma_p`` / ``sigma_s``); the unit-noise loss does not use it.
 
     Args:
         lambda_p: weight of the spatial regularisers (5.0).
         lambda_s: weight of the semantic regularisers (4.0).
-        sigma_p: spatial noise scale (1.0); used only by :func:`literal_local_loss` (the unit-noise
-            loss does not depend on W) and stored so checkpoints record it.
-        sigma_s: semantic noise scale (0.2); as ``sigma_p``.
     """
 
     lambda_p: float = 5.0
     lambda_s: float = 4.0
-    sigma_p: float = 1.0
-    sigma_s: float = 0.2
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -130,14 +128,15 @@ def diffusion_loss(
 
 
 def literal_local_loss(
-    pred: torch.Tensor, eps: torch.Tensor, sigma_t: torch.Tensor, config: LossConfig | None = None
+    pred: torch.Tensor, eps: torch.Tensor, sigma_t: torch.Tensor, diffusion: DiffusionConfig | None = None
 ) -> torch.Tensor:
     """Eq. (local loss) AS WRITTEN: ``mean(||sqrt(1 - abar_t) W eps - pred||^2)``.
 
     For comparison only (``pred`` is then the scaled noise). ``sigma_t`` broadcasts against
-    ``eps`` ([..., 1] per point/sample or a scalar). Mean over points and channels.
+    ``eps`` ([..., 1] per point/sample or a scalar). ``W = diag(sigma_p I_3, sigma_s I_C)`` comes
+    from ``diffusion`` (paper defaults). Mean over points and channels.
     """
-    cfg = config if config is not None else LossConfig()
+    cfg = diffusion if diffusion is not None else DiffusionConfig()
     _check(pred, eps)
     c = eps.shape[-1] - 3
     w = torch.cat(

@@ -1,0 +1,71 @@
+"""The config layer: strict loading, the retired keys of older configs and checkpoints."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from diffssc.checkpoint import load_checkpoint
+from diffssc.config import RETIRED_KEYS, Config, load_config
+from diffssc_runtime.errors import InputError
+
+MODEL = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
+
+
+def _old_style(**loss: float) -> dict[str, Any]:
+    """The tiny config as configs were written before the retired keys were removed."""
+    d = load_config("tiny").to_dict()
+    d["guidance"]["cond_source"] = "gt_noisy"
+    d["loss"].update({"sigma_p": 1.0, "sigma_s": 0.2, **loss})
+    return d
+
+
+def test_old_style_dict_loads_without_retired_keys() -> None:
+    old = _old_style()
+    kept = copy.deepcopy(old)
+    config = Config.from_dict(old)
+    assert old == kept  # the caller's dict is not changed
+    assert config.to_dict() == load_config("tiny").to_dict()
+    assert "cond_source" not in config.to_dict()["guidance"] and set(config.to_dict()["loss"]) == {"lambda_p", "lambda_s"}
+    assert set(RETIRED_KEYS) == {("guidance", "cond_source"), ("loss", "sigma_p"), ("loss", "sigma_s")}
+
+
+def test_shipped_model_configs_load() -> None:
+    """The shipped model's manifest, config_*.json and checkpoints still hold the retired keys."""
+    manifest = json.loads((MODEL / "manifest.json").read_text())
+    assert manifest["configs"]["diffusion"]["guidance"]["cond_source"] == "gt_noisy"
+    for net, d in manifest["configs"].items():
+        assert Config.from_dict(d).to_dict() == load_config(MODEL / f"config_{net}.json").to_dict()
+        assert load_checkpoint(MODEL / "checkpoints" / net, with_state=False).config.to_dict() == Config.from_dict(d).to_dict()
+
+
+def test_retired_key_follows_the_diffusion_section() -> None:
+    d = _old_style(sigma_p=0.5, sigma_s=0.3)
+    d["diffusion"].update({"sigma_p": 0.5, "sigma_s": 0.3})
+    assert Config.from_dict(d).diffusion.sigma_p == 0.5
+
+
+@pytest.mark.parametrize("section, key, value", [
+    ("guidance", "cond_source", "segmenter"),
+    ("loss", "sigma_p", 0.5),
+    ("loss", "sigma_s", 1.0),
+    ("loss", "sigma_p", True),
+])
+def test_retired_key_with_another_value_is_refused(section: str, key: str, value: Any) -> None:
+    d = _old_style()
+    d[section][key] = value
+    with pytest.raises(InputError, match=rf"retired key {section}\.{key} = .* accepted only with its former value"):
+        Config.from_dict(d)
+
+
+def test_unknown_key_is_refused() -> None:
+    d = load_config("tiny").to_dict()
+    d["guidance"]["cond_sorce"] = "gt_noisy"
+    with pytest.raises(InputError, match=r"unknown GuidanceConfig keys \['cond_sorce'\]; known keys: \[.*'drop_prob'"):
+        Config.from_dict(d)
+    with pytest.raises(InputError, match=r"unknown Config keys \['base'\]"):
+        Config.from_dict({**load_config("tiny").to_dict(), "base": "tiny.json"})
