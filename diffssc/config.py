@@ -10,6 +10,10 @@ Shipped configs (``diffssc/configs/*.json``, loaded by :func:`load_config`):
 - ``cpu``: a useful model on 2 CPU cores within ~45 minutes per net on synthetic data.
 - ``paper``: the paper / LiDiff setting (cosine schedule, 20 epochs, LiDiff MinkUNet widths
   [32, 32, 64, 128, 256] / [256, 128, 96, 96] at 0.05 m, 18k points x 10 = 180k, 5 levels).
+
+A config file may name a ``base`` file and hold only the keys that differ (:func:`load_config`).
+Keys removed from the schema that older configs and checkpoints still hold are listed, with their
+one former value, in :data:`RETIRED_KEYS`.
 """
 
 from __future__ import annotations
@@ -40,12 +44,15 @@ __all__ = [
     "Config",
     "RETIRED_KEYS",
     "load_config",
+    "merge_config",
     "config_names",
     "NETS",
 ]
 
 NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+#: top-level key of a config file naming the file it overrides (see :func:`load_config`)
+BASE_KEY = "base"
 
 
 _Section = ConfigSection
@@ -343,16 +350,49 @@ def config_names() -> list[str]:
 
 
 def load_config(name_or_path: str | Path) -> Config:
-    """A shipped config by name (``tiny``, ``cpu``, ``paper``) or a JSON file path."""
+    """A shipped config by name (``tiny``, ``cpu``, ``paper``) or a JSON file path.
+
+    A file may name another as ``"base": "other.json"`` (a path relative to the file) and hold
+    only the keys that differ: its sections are deep-merged into the base's (:func:`merge_config`),
+    then the result is validated strictly. The Config returned is the resolved one (no ``base``).
+    """
     path = Path(name_or_path)
     if not path.suffix and not path.exists():
         path = CONFIG_DIR / f"{name_or_path}.json"
         if not path.is_file():
             raise InputError(f"unknown config {name_or_path!r}; shipped configs: {config_names()} (or pass a JSON file)")
+    data = _read_config_file(path, ())
+    try:
+        return Config.from_dict(data)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from exc
+
+
+def merge_config(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` applied: objects merge key by key (recursively), any other
+    value (lists included) replaces the base's. Neither argument is changed."""
+    out = dict(base)
+    for key, value in overrides.items():
+        below = out.get(key)
+        out[key] = merge_config(below, value) if isinstance(value, dict) and isinstance(below, dict) else value
+    return out
+
+
+def _read_config_file(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    """The JSON object of a config file with its ``base`` chain merged in."""
     if not path.is_file():
-        raise InputError(f"config file not found: {path}")
+        raise InputError(f"config file not found: {path}" + (f" (the base of {chain[-1]})" if chain else ""))
+    if path.resolve() in chain:
+        raise InputError(f"{path}: config bases form a cycle: {' -> '.join(str(p) for p in (*chain, path.resolve()))}")
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from exc
-    return Config.from_dict(data)
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a config must be a JSON object, got {type(data).__name__}")
+    base = data.pop(BASE_KEY, None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise InputError(f"{path}: {BASE_KEY!r} must be a file path relative to {path.parent}, got {base!r}")
+    return merge_config(_read_config_file(path.parent / base, (*chain, path.resolve())), data)

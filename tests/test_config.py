@@ -69,3 +69,40 @@ def test_unknown_key_is_refused() -> None:
         Config.from_dict(d)
     with pytest.raises(InputError, match=r"unknown Config keys \['base'\]"):
         Config.from_dict({**load_config("tiny").to_dict(), "base": "tiny.json"})
+
+
+def _write(path: Path, data: dict[str, Any]) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_base_file_with_overrides(tmp_path: Path) -> None:
+    _write(tmp_path / "bases" / "root.json", {**load_config("tiny").to_dict(), "name": "root"})
+    _write(tmp_path / "bases" / "mid.json", {"base": "root.json", "denoiser": {"unet": {"enc": [4, 4]}}})
+    leaf = _write(tmp_path / "leaf.json", {
+        "base": "bases/mid.json", "name": "leaf",
+        "denoiser": {"voxel_size": 0.3, "unet": {"dec": [4]}},  # nested sections merge key by key
+        "data": {"train_sequences": ["05"]},  # lists replace
+    })
+    expected = load_config("tiny").to_dict()
+    expected["name"] = "leaf"
+    expected["denoiser"].update({"voxel_size": 0.3, "unet": {"enc": [4, 4], "dec": [4]}})
+    expected["data"]["train_sequences"] = ["05"]
+    config = load_config(leaf)
+    assert config.to_dict() == expected and "base" not in config.to_json()  # the resolved config
+
+
+@pytest.mark.parametrize("leaf, match", [
+    ({"base": "root.json", "denoiser": {"voxel_sise": 0.3}}, r"leaf\.json: .*unknown DenoiserConfig keys \['voxel_sise'\]"),
+    ({"base": "root.json", "denoiser": {"unet": {"enc": [4, 4]}}}, r"leaf\.json: .*need positive widths"),
+    ({"base": "missing.json"}, r"config file not found: .*missing\.json \(the base of .*leaf\.json\)"),
+    ({"base": 3}, r"leaf\.json: 'base' must be a file path"),
+    ({"base": "leaf.json"}, r"config bases form a cycle"),
+    ({"base": "root.json", "guidance": {"base": "root.json"}}, r"unknown GuidanceConfig keys \['base'\]"),
+])
+def test_base_file_errors(tmp_path: Path, leaf: dict[str, Any], match: str) -> None:
+    _write(tmp_path / "root.json", load_config("tiny").to_dict())
+    with pytest.raises(InputError, match=match):
+        load_config(_write(tmp_path / "leaf.json", leaf))
+
