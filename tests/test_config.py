@@ -106,3 +106,30 @@ def test_base_file_errors(tmp_path: Path, leaf: dict[str, Any], match: str) -> N
     with pytest.raises(InputError, match=match):
         load_config(_write(tmp_path / "leaf.json", leaf))
 
+
+#: what the ablation configs of the shipped model differ by, taken from their former full copies:
+#: ``short`` from ``synth-cpu``, the others from ``short``
+ABLATION_CHANGES: dict[str, dict[str, Any]] = {
+    "short": {"upsample.num_points": 3000, "data.crop_size": 0.0, "training.segmenter.ckpt_interval": 25,
+              "training.diffusion.max_steps": 60, "training.diffusion.warmup_steps": 20,
+              "training.diffusion.ckpt_interval": 25, "training.refiner.max_steps": 250,
+              "training.refiner.ckpt_interval": 25},
+    "linear": {"diffusion.schedule.name": "linear", "diffusion.schedule.truncation": 316},
+    "noreg": {"loss.lambda_p": 0.0, "loss.lambda_s": 0.0},
+    "sigmoid": {"diffusion.schedule.name": "sigmoid", "diffusion.schedule.truncation": 482},
+}
+
+
+@pytest.mark.parametrize("name", sorted(ABLATION_CHANGES))
+def test_ablation_configs_are_base_plus_changes(name: str) -> None:
+    expected = load_config(MODEL / "configs" / "synth-cpu.json").to_dict()
+    for changes in {**ABLATION_CHANGES["short"], "name": f"synth-cpu-{name}"}, ABLATION_CHANGES[name]:
+        for dotted, value in changes.items():
+            *sections, key = dotted.split(".")
+            target = expected
+            for s in sections:
+                target = target[s]
+            target[key] = value
+    path = MODEL / "configs" / f"synth-cpu-{name}.json"
+    assert "base" in json.loads(path.read_text())
+    assert load_config(path).to_dict() == expected
