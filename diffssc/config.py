@@ -10,6 +10,10 @@ Shipped configs (``diffssc/configs/*.json``, loaded by :func:`load_config`):
 - ``cpu``: a useful model on 2 CPU cores within ~45 minutes per net on synthetic data.
 - ``paper``: the paper / LiDiff setting (cosine schedule, 20 epochs, LiDiff MinkUNet widths
   [32, 32, 64, 128, 256] / [256, 128, 96, 96] at 0.05 m, 18k points x 10 = 180k, 5 levels).
+
+A config file may name a ``base`` file and hold only the keys that differ (:func:`load_config`).
+Keys removed from the schema that older configs and checkpoints still hold are listed, with their
+one former value, in :data:`RETIRED_KEYS`.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from diffssc_runtime.config_base import ConfigSection, to_plain
 from diffssc_runtime.errors import InputError
@@ -39,13 +43,17 @@ __all__ = [
     "TrainConfig",
     "TrainingConfig",
     "Config",
+    "RETIRED_KEYS",
     "load_config",
+    "merge_config",
     "config_names",
     "NETS",
 ]
 
 NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+#: top-level key of a config file naming the file it overrides (see :func:`load_config`)
+BASE_KEY = "base"
 
 
 _Section = ConfigSection
@@ -159,26 +167,22 @@ class UpsampleConfig(_Section):
 
 @dataclass
 class GuidanceConfig(_Section):
-    """Classifier-free guidance and the training condition.
+    """Classifier-free guidance and the training condition. The training condition is the GT
+    labels of the partial scan -> logit map + Gaussian noise (not the segmenter's logits).
 
     Args:
         drop_prob: probability a scan's condition is replaced by the NULL row (LiDiff 0.1).
         weight: default guidance weight w (LiDiff 6; 1.0 = no guidance, one pass).
-        cond_source: ``gt_noisy`` (GT labels -> logit map + Gaussian noise; fast, default) or
-            ``segmenter`` (not implemented yet).
-        cond_logit_noise: std of the Gaussian noise on the condition logits (``gt_noisy``).
+        cond_logit_noise: std of the Gaussian noise on the condition logits.
     """
 
     drop_prob: float = 0.1
     weight: float = 1.0
-    cond_source: str = "gt_noisy"
     cond_logit_noise: float = 1.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.drop_prob <= 1.0:
             raise InputError(f"guidance drop_prob must be in [0, 1], got {self.drop_prob}")
-        if self.cond_source not in ("gt_noisy",):
-            raise InputError(f"cond_source {self.cond_source!r} is not supported; use 'gt_noisy'")
 
 
 @dataclass
@@ -266,6 +270,28 @@ class TrainingConfig(_Section):
     refiner: TrainConfig = field(default_factory=TrainConfig)
 
 
+#: Keys that older configs still hold (checkpoints, the shipped model's ``manifest.json``,
+#: ``config_*.json`` and ONNX metadata), each mapped to its one former value as a function of
+#: the loaded :class:`Config`. :meth:`Config.from_dict` accepts such a key only when it holds that
+#: value and drops it; another value is refused, as is any other unknown key.
+RETIRED_KEYS: dict[tuple[str, str], Callable[["Config"], Any]] = {
+    ("guidance", "cond_source"): lambda c: "gt_noisy",  # the one condition source there was
+    ("loss", "sigma_p"): lambda c: c.diffusion.sigma_p,  # a copy of the diffusion section's W
+    ("loss", "sigma_s"): lambda c: c.diffusion.sigma_s,
+}
+
+
+def _split_retired(data: dict[str, Any]) -> tuple[dict[str, Any], dict[tuple[str, str], Any]]:
+    """``data`` without the :data:`RETIRED_KEYS` it holds (copied, not changed), and those keys."""
+    data, found = dict(data), {}
+    for section, key in RETIRED_KEYS:
+        sec = data.get(section)
+        if isinstance(sec, dict) and key in sec:
+            data[section] = {k: v for k, v in sec.items() if k != key}
+            found[section, key] = sec[key]
+    return data, found
+
+
 @dataclass
 class Config(_Section):
     """Every section of a DiffSSC run. ``num_classes`` must equal ``diffusion.num_classes``."""
@@ -290,6 +316,20 @@ class Config(_Section):
                 f"num_classes ({self.num_classes}) != diffusion.num_classes ({self.diffusion.num_classes})"
             )
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        """Strict inverse of ``to_dict``; :data:`RETIRED_KEYS` pass only with their former value."""
+        data, retired = _split_retired(data)
+        config = super().from_dict(data)
+        for (section, key), value in retired.items():
+            former = RETIRED_KEYS[section, key](config)
+            if value != former or isinstance(value, bool):
+                raise InputError(
+                    f"retired key {section}.{key} = {value!r} is accepted only with its former value "
+                    f"{former!r}; remove it from the config"
+                )
+        return config
+
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=False) + "\n"
 
@@ -311,16 +351,49 @@ def config_names() -> list[str]:
 
 
 def load_config(name_or_path: str | Path) -> Config:
-    """A shipped config by name (``tiny``, ``cpu``, ``paper``) or a JSON file path."""
+    """A shipped config by name (``tiny``, ``cpu``, ``paper``) or a JSON file path.
+
+    A file may name another as ``"base": "other.json"`` (a path relative to the file) and hold
+    only the keys that differ: its sections are deep-merged into the base's (:func:`merge_config`),
+    then the result is validated strictly. The Config returned is the resolved one (no ``base``).
+    """
     path = Path(name_or_path)
     if not path.suffix and not path.exists():
         path = CONFIG_DIR / f"{name_or_path}.json"
         if not path.is_file():
             raise InputError(f"unknown config {name_or_path!r}; shipped configs: {config_names()} (or pass a JSON file)")
+    data = _read_config_file(path, ())
+    try:
+        return Config.from_dict(data)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from exc
+
+
+def merge_config(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` applied: objects merge key by key (recursively), any other
+    value (lists included) replaces the base's. Neither argument is changed."""
+    out = dict(base)
+    for key, value in overrides.items():
+        below = out.get(key)
+        out[key] = merge_config(below, value) if isinstance(value, dict) and isinstance(below, dict) else value
+    return out
+
+
+def _read_config_file(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:
+    """The JSON object of a config file with its ``base`` chain merged in."""
     if not path.is_file():
-        raise InputError(f"config file not found: {path}")
+        raise InputError(f"config file not found: {path}" + (f" (the base of {chain[-1]})" if chain else ""))
+    if path.resolve() in chain:
+        raise InputError(f"{path}: config bases form a cycle: {' -> '.join(str(p) for p in (*chain, path.resolve()))}")
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: not valid JSON ({exc})") from exc
-    return Config.from_dict(data)
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: a config must be a JSON object, got {type(data).__name__}")
+    base = data.pop(BASE_KEY, None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise InputError(f"{path}: {BASE_KEY!r} must be a file path relative to {path.parent}, got {base!r}")
+    return merge_config(_read_config_file(path.parent / base, (*chain, path.resolve())), data)
