@@ -8,8 +8,8 @@ inside the norm. Both carry the same information (the scale is a known function 
 the unit noise has the statistics the global regularisers enforce (mean 0, std 1, skew 0): the
 scaled noise has std ``sigma_t sigma_{p|s}``, so "std = 1" would be wrong for it. Hence
 ``L2 = mean((eps_theta - eps)^2)`` over all points and all 3 + C channels (mean, not sum, so the
-loss scale does not depend on N or C). :func:`literal_local_loss` gives Eq. (local loss) as
-written, for comparison only.
+loss scale does not depend on N or C). Eq. (local loss) as written is this loss with each
+channel's error weighted by ``(sqrt(1 - abar_t) W)^2``.
 
 Global statistics (per batch, global): ``eps_p`` = all point channels (first 3) of ALL points in
 the batch pooled into one population; ``eps_s`` = all semantic channels (the remaining C) of all
@@ -41,9 +41,8 @@ import torch
 from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
 
-from .diffusion import DiffusionConfig
 
-__all__ = ["LossConfig", "LossTerms", "moments", "diffusion_loss", "literal_local_loss"]
+__all__ = ["LossConfig", "LossTerms", "moments", "diffusion_loss"]
 
 _STD_FLOOR = 1e-12  # guards skew = m3 / std^3 for a constant prediction
 
@@ -125,22 +124,3 @@ def diffusion_loss(
     s_mean, s_var, s_skew = s_mu**2, (s_std - 1.0) ** 2, s_sk**2
     total = l2 + cfg.lambda_p * (p_mean + p_var) + cfg.lambda_s * (s_mean + s_var + s_skew)
     return LossTerms(l2, p_mean, p_var, s_mean, s_var, s_skew, total)
-
-
-def literal_local_loss(
-    pred: torch.Tensor, eps: torch.Tensor, sigma_t: torch.Tensor, diffusion: DiffusionConfig | None = None
-) -> torch.Tensor:
-    """Eq. (local loss) AS WRITTEN: ``mean(||sqrt(1 - abar_t) W eps - pred||^2)``.
-
-    For comparison only (``pred`` is then the scaled noise). ``sigma_t`` broadcasts against
-    ``eps`` ([..., 1] per point/sample or a scalar). ``W = diag(sigma_p I_3, sigma_s I_C)`` comes
-    from ``diffusion`` (paper defaults). Mean over points and channels.
-    """
-    cfg = diffusion if diffusion is not None else DiffusionConfig()
-    _check(pred, eps)
-    c = eps.shape[-1] - 3
-    w = torch.cat(
-        [eps.new_full((3,), cfg.sigma_p), eps.new_full((c,), cfg.sigma_s)]
-    )  # [3 + C]
-    target = sigma_t * (w * eps)
-    return ((target - pred) ** 2).mean()

@@ -62,7 +62,7 @@ class GroundTruthConfig(ConfigSection):
 
     every: int = 5
     volumes: tuple[str, ...] = ("kitti", "pano")
-    sphere_radius: float = 60.0
+    sphere_radius: float = formats.V_SPHERE_RADIUS
     map_voxel: float = 0.1
     ray_step: float = 0.1
     ray_stride: int = 8

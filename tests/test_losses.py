@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from diffssc.diffusion import DiffusionConfig
-from diffssc.losses import LossConfig, diffusion_loss, literal_local_loss, moments
+from diffssc.losses import LossConfig, diffusion_loss, moments
 from diffssc_runtime.errors import InputError
 
 
@@ -65,17 +64,7 @@ def test_unit_gaussian_prediction_has_tiny_regularisers_and_grads_flow() -> None
     assert pred.grad is not None and torch.isfinite(pred.grad).all()
 
 
-def test_literal_local_loss_and_config() -> None:
-    rng = np.random.default_rng(2)
-    eps, pred = rng.standard_normal((10, 8)), rng.standard_normal((10, 8))
-    sig = rng.uniform(0.1, 1.0, (10, 1))
-    w = np.array([1.0] * 3 + [0.2] * 5)
-    got = literal_local_loss(torch.from_numpy(pred), torch.from_numpy(eps), torch.from_numpy(sig))
-    assert float(got) == pytest.approx(((sig * w * eps - pred) ** 2).mean(), rel=1e-12)
-    diff = DiffusionConfig(sigma_p=0.5, sigma_s=0.1)  # W is the diffusion section's
-    got = literal_local_loss(torch.from_numpy(pred), torch.from_numpy(eps), torch.from_numpy(sig), diff)
-    w = np.array([0.5] * 3 + [0.1] * 5)
-    assert float(got) == pytest.approx(((sig * w * eps - pred) ** 2).mean(), rel=1e-12)
+def test_loss_config_and_shapes() -> None:
     cfg = LossConfig(1.0, 2.0)
     assert LossConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(InputError, match="unknown LossConfig keys"):
