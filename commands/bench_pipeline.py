@@ -1,4 +1,5 @@
-"""``diffssc bench pipeline``: one end-to-end completion of the benchmark scan (torch-free).
+"""``diffssc bench pipeline``: one end-to-end completion of the benchmark scan (torch-free;
+``--config NAME`` first exports a model of that config with random weights, which needs torch).
 
 The completion runs in a fresh Python process (``python -m diffssc_commands.bench_pipeline
 MODEL THREADS STEPS``), so ``peak_rss_mb`` is the pipeline's own peak and not the parent's.
@@ -16,6 +17,7 @@ import sys
 import time
 
 from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
+from diffssc_runtime.errors import InputError
 from diffssc_runtime.shipped import shipped_model
 
 
@@ -45,9 +47,22 @@ def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _bench_model(args: argparse.Namespace) -> str | None:
+    """``--model``, or with ``--config`` a model of that config with seeded random weights."""
+    if args.config is None:
+        return args.model
+    try:
+        from diffssc_export.bench_models import random_model
+    except ImportError as exc:
+        raise InputError("bench pipeline --config exports a model with random weights first: install the "
+                         f"'export' extra (pip install 'diffssc[export]'): {exc}") from None
+    return str(random_model(args.config))
+
+
 def bench_pipeline_main(args: argparse.Namespace) -> int:
-    """``diffssc bench pipeline [--model M] [--steps S] [--json]``."""
-    result = bench_pipeline(args.model, args.steps or 20)
+    """``diffssc bench pipeline [--model M | --config NAME] [--steps S] [--json]``."""
+    result = bench_pipeline(_bench_model(args), args.steps or 20)
+    result["config"] = args.config or "shipped"
     if args.json:
         print(json.dumps(result))
     else:

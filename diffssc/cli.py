@@ -205,7 +205,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--model", default=None, help="model folder (step/pipeline)")
-    b.add_argument("--config", default=None, help="train: training config (default: cpu)")
+    b.add_argument("--config", default=None,
+                   help="step/pipeline: a model of this config (tiny, cpu, paper or JSON) with seeded random weights; "
+                        "train: the training config (default: cpu)")
+    b.add_argument("--points", type=int, default=None, help="step: denoiser points (default: the model's anchor)")
     b.add_argument("--data", default=None, help="train: dataset root (default: a synthetic sequence made on the spot)")
     b.add_argument("--device", default=None, help="train: auto | cpu | cuda | cuda:N (default: cpu)")
     b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import sys
 import tempfile
 from pathlib import Path
@@ -32,14 +33,16 @@ def _session(path: Path | bytes):
     return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
 
 
-def _gemm_session(c: int):
+def _gemm_session(cin: int, cout: int | None = None):
+    """A session of one dense ``[rows, cin] x [cin, cout]`` MatMul (the GEMM bound)."""
     from onnx import TensorProto, helper, numpy_helper
 
-    w = np.random.default_rng(0).standard_normal((c, c)).astype(np.float32)
+    cout = cin if cout is None else cout
+    w = np.random.default_rng(0).standard_normal((cin, cout)).astype(np.float32)
     graph = helper.make_graph(
         [helper.make_node("MatMul", ["a", "w"], ["y"])], "gemm",
-        [helper.make_tensor_value_info("a", TensorProto.FLOAT, ["rows", c])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["rows", c])],
+        [helper.make_tensor_value_info("a", TensorProto.FLOAT, ["rows", cin])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["rows", cout])],
         [numpy_helper.from_array(w, "w")],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
@@ -130,43 +133,67 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     return rows
 
 
-def bench_step(model_dir: str | None, repeats: int = 10) -> dict:
-    """One denoiser step on the benchmark scan: ORT vs torch eager vs the numpy map build."""
+def _useful_gemm_ms(net, maps: dict[str, np.ndarray], repeats: int) -> float:  # noqa: ANN001
+    """The GEMM bound of a net's convs: each conv's useful product ``[pairs, C_in] x [C_in, C_out]``
+    (pairs incl. the centre = the rows a perfect sparse conv multiplies) as one dense MatMul in
+    onnxruntime, timed and summed over the convs."""
+    from diffssc.sparse import SparseConv3d
+
+    sessions: dict[tuple[int, int], object] = {}
+    timed: dict[tuple[int, int, int], float] = {}  # [rows, C_in, C_out] -> ms (repeated convs timed once)
+    total = 0.0
+    for conv in (m for m in net.modules() if isinstance(m, SparseConv3d)):
+        shape = (int(maps[f"{conv.key}_pairs"].shape[0]), conv.cin, conv.cout)
+        if shape not in timed:
+            gemm = sessions.setdefault(shape[1:], _gemm_session(*shape[1:]))
+            a = np.random.default_rng(2).standard_normal(shape[:2]).astype(np.float32)
+            timed[shape] = median_ms(lambda: gemm.run(None, {"a": a}), repeats)
+        total += timed[shape]
+    return total
+
+
+def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = None,
+               points: int | None = None) -> dict:
+    """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
+    map build, next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
+    model of that config with seeded random weights (``bench_models``); ``points``: the
+    denoiser's point count (the anchor of ``points x 1``; default the model's)."""
+    import onnx
     import torch
 
     from diffssc.config import Config
     from diffssc.models.denoiser import maps_to_torch
-    from diffssc.train import build_model
+    from diffssc.tasks import build_model
     from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
     from diffssc_runtime.pipeline import Pipeline
 
+    from .bench_models import random_model
+
     torch.set_num_threads(THREADS)
-    model = shipped_model(model_dir)
+    model = random_model(config) if config else shipped_model(model_dir)
     pipe = Pipeline.from_dir(model, threads=THREADS)
     scan, source = reference_scan()
-    feeds = pipe.graph_feeds(scan)
-    feed, y_t, t = feeds["denoiser"], feeds["denoiser"]["y_t"], int(feeds["denoiser"]["t"][0])
-    feats = feed["cond_feats"]
+    feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
+    feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
     g, gc = pipe.graphs["denoiser"], pipe.graphs["condition"]
     cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"])
-
-    def build() -> dict:
-        return denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"])
-
-    numpy_ms = median_ms(build, repeats)
-    maps = build()
+    numpy_ms = median_ms(lambda: denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"]), repeats)
     ort_ms = median_ms(lambda: pipe.sessions["denoiser"].run(feed), repeats)
     torch.manual_seed(0)
     net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()
-    tmaps = maps_to_torch(maps)
-    ty, tt, tf = torch.from_numpy(y_t), torch.tensor([t]), torch.from_numpy(feats)
+    tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_feats")})
+    args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_feats"]), tmaps)
     with torch.no_grad():
-        torch_ms = median_ms(lambda: net(ty, tt, tf, tmaps), repeats)
+        torch_ms = median_ms(lambda: net(*args), repeats)
+        gemm_ms = _useful_gemm_ms(net, feed, repeats)
     return {
-        "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2),
-        "numpy_step_ms": round(numpy_ms, 2), "numpy_share": round(numpy_ms / (numpy_ms + ort_ms), 3),
-        "ort_speedup_vs_torch": round(torch_ms / ort_ms, 2), "points": int(y_t.shape[0]),
-        "voxels_s1": int(maps["subm_s1_unperm"].shape[0]), "threads": THREADS, "source": source, "model": str(model),
+        "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2), "gemm_bound_ms": round(gemm_ms, 2),
+        "ort_over_gemm_bound": round(ort_ms / gemm_ms, 2), "numpy_step_ms": round(numpy_ms, 2),
+        "numpy_share": round(numpy_ms / (numpy_ms + ort_ms), 3), "ort_speedup_vs_torch": round(torch_ms / ort_ms, 2),
+        "points": int(feed["y_t"].shape[0]), "voxels_s1": int(feed["subm_s1_unperm"].shape[0]),
+        "nodes": len(onnx.load(str(Path(model) / "denoiser.onnx")).graph.node),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "threads": THREADS, "source": source, "model": str(model), "config": config or "shipped",
     }
 
 
@@ -186,7 +213,7 @@ def bench_main(args: argparse.Namespace) -> int:
     if args.what == "sparse":
         result: object = bench_sparse(repeats)
     else:
-        result = bench_step(args.model, repeats)
+        result = bench_step(args.model, repeats, args.config, args.points)
     if args.json:
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

@@ -196,14 +196,17 @@ class Pipeline:
         feats = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_feats"]
         return feats, cond
 
-    def graph_feeds(self, scan: np.ndarray, seed: int = 0) -> dict[str, dict[str, np.ndarray]]:
+    def graph_feeds(self, scan: np.ndarray, seed: int = 0, num_points: int | None = None,
+                    repeats: int | None = None) -> dict[str, dict[str, np.ndarray]]:
         """The inputs of each of the four graphs on one scan, exactly as a completion builds them
-        (the denoiser's at a mid-schedule ``t`` on the noised anchor, the refiner's on the anchor
-        with softmax probabilities): what ``diffssc verify`` compares and ``bench step`` times."""
+        (the denoiser's at a mid-schedule ``t`` on the noised anchor of ``num_points x repeats``
+        points, default the manifest's; the refiner's on the anchor with softmax probabilities):
+        what ``diffssc verify`` compares and ``bench step`` times."""
         scan, _ = self.prepare_scan(scan, seed)
         g = self.graphs
         seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
-        anchor, cond_x = self.diffusion_inputs(scan, self.sessions["segmenter"].run(seg)["logits"], seed)
+        logits = self.sessions["segmenter"].run(seg)["logits"]
+        anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
         cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
         cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
         t = self.schedule.num_train_timesteps // 2

@@ -1,0 +1,48 @@
+"""Models with seeded random weights for the benchmarks at a named config's scale.
+
+``diffssc bench step|pipeline --config paper`` measures the paper's network sizes without a
+trained paper model: speed and memory do not depend on the weights. The three nets are built
+with ``torch.manual_seed(seed)``, saved as step-0 checkpoints and exported like a trained
+model, into a cache folder keyed by the resolved config and the seed (``$DIFFSSC_CACHE``, else
+``~/.cache/diffssc``); a second run reuses it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+__all__ = ["cache_root", "random_model"]
+
+
+def cache_root() -> Path:
+    """``$DIFFSSC_CACHE``, else ``~/.cache/diffssc``."""
+    env = os.environ.get("DIFFSSC_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "diffssc"
+
+
+def random_model(config: str, seed: int = 0, cache: Path | None = None) -> Path:
+    """The model folder of ``config`` (a name or a JSON file) with seeded random weights."""
+    import torch
+
+    from diffssc.checkpoint import save_checkpoint
+    from diffssc.config import NETS, load_config
+    from diffssc.tasks import build_model
+
+    from .onnx_export import export_model
+
+    cfg = load_config(config)
+    key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}".encode()).hexdigest()[:12]
+    folder = (cache or cache_root()) / "bench-models" / f"{Path(config).stem}-{key}"
+    if (folder / "manifest.json").is_file():
+        return folder
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder.parent) as tmp:
+        for net in NETS:
+            torch.manual_seed(seed)
+            model = build_model(net, cfg)
+            save_checkpoint(Path(tmp) / net, net, 0, model, torch.optim.SGD(model.parameters(), lr=0.0), cfg)
+        export_model(tmp, folder, seed)
+    return folder
