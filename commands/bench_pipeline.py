@@ -18,29 +18,30 @@ import time
 
 from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.sessions import SessionOptions
 from diffssc_runtime.shipped import shipped_model
 
 
-def measure(model: str, threads: int, steps: int) -> dict:
+def measure(model: str, threads: int, steps: int, provider: str = "cpu") -> dict:
     """One completion of the benchmark scan in this process (the child's job)."""
     from diffssc_runtime.options import CompletionOptions
     from diffssc_runtime.pipeline import Pipeline
 
     scan, source = reference_scan()
-    pipe = Pipeline.from_dir(model, threads=threads)
+    pipe = Pipeline.from_dir(model, threads, provider)
     t0 = time.perf_counter()
     res = pipe.complete(scan, CompletionOptions(steps=steps, seed=0))
     seconds = time.perf_counter() - t0
     return {"pipeline_s": round(seconds, 2), "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "steps": steps, "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
             "sampler": res.settings["sampler"], "timings": {k: round(v, 3) for k, v in res.timings.items()},
-            "source": source, "threads": threads, "model": model}
+            "source": source, "threads": threads, "provider": provider, "model": model}
 
 
-def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_THREADS) -> dict:
+def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_THREADS, provider: str = "cpu") -> dict:
     """:func:`measure` in a fresh process; its JSON line."""
     model = str(shipped_model(model_dir))
-    out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", model, str(threads), str(steps)],
+    out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", model, str(threads), str(steps), provider],
                          capture_output=True, text=True)
     if out.returncode != 0:
         raise RuntimeError(f"bench pipeline: the completion process failed:\n{out.stderr.strip()}")
@@ -61,7 +62,8 @@ def _bench_model(args: argparse.Namespace) -> str | None:
 
 def bench_pipeline_main(args: argparse.Namespace) -> int:
     """``diffssc bench pipeline [--model M | --config NAME] [--steps S] [--json]``."""
-    result = bench_pipeline(_bench_model(args), args.steps or 20)
+    SessionOptions(BENCH_THREADS, args.provider)  # refuse an unavailable --provider before the export
+    result = bench_pipeline(_bench_model(args), args.steps or 20, provider=args.provider)
     result["config"] = args.config or "shipped"
     if args.json:
         print(json.dumps(result))
@@ -72,4 +74,4 @@ def bench_pipeline_main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    print(json.dumps(measure(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]))))
+    print(json.dumps(measure(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])))

@@ -21,6 +21,7 @@ from diffssc_runtime.errors import InputError
 from diffssc_runtime.io_utils import check_writable_dir
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.scans import Shard, find_scans
+from diffssc_runtime.sessions import SessionOptions
 
 
 def completion_options(args: argparse.Namespace) -> CompletionOptions:
@@ -58,8 +59,9 @@ def complete_main(args: argparse.Namespace) -> int:
     items = shard.select(find_scans(src, tuple(args.sequences or ()))[::args.every])
     if args.labels is not None and (not src.is_file()):
         raise InputError("--labels works with a single scan file, not a folder")
+    SessionOptions(args.threads, args.provider)  # refuse bad --threads / --provider before any work
     spec = RunSpec(model_dir=Path(args.model), out=out, options=completion_options(args), threads=args.threads,
-                   gate=_gate(args), labels=Path(args.labels) if args.labels else None,
+                   provider=args.provider, gate=_gate(args), labels=Path(args.labels) if args.labels else None,
                    progress=args.ray is None and sys.stderr.isatty())
     check_writable_dir(out, "--out")
     _stop_on_sigterm()

@@ -61,6 +61,13 @@ def _nonneg_int(text: str) -> int:
     return value
 
 
+def provider_names() -> tuple[str, ...]:
+    """The runtime's ``--provider`` names (``diffssc_runtime.sessions.PROVIDERS``)."""
+    from diffssc_runtime.sessions import PROVIDERS
+
+    return tuple(PROVIDERS)
+
+
 def sampler_names() -> tuple[str, ...]:
     """The runtime's sampler names (imported when the parser is built)."""
     from diffssc_runtime.samplers import SAMPLER_NAMES
@@ -121,6 +128,8 @@ def _add_verify(sub: argparse._SubParsersAction) -> None:
     v.add_argument("model_dir")
     v.add_argument("--checkpoints", required=True)
     v.add_argument("--json", action="store_true")
+    v.add_argument("--provider", choices=list(provider_names()), default="cpu",
+                   help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
     v.set_defaults(target="verify")
 
 
@@ -130,6 +139,8 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("scan", help="velodyne .bin / .ply / .npz file, a folder of them, or a dataset root "
                                 "(sequences/SS/velodyne/)")
     c.add_argument("--model", required=True, help="exported model folder")
+    c.add_argument("--provider", choices=list(provider_names()), default="cpu",
+                   help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
     c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
     c.add_argument("--sampler", choices=list(sampler_names()), default=None)
     c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
@@ -205,6 +216,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--model", default=None, help="model folder (step/pipeline)")
+    b.add_argument("--provider", choices=list(provider_names()), default="cpu",
+                   help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
     b.add_argument("--config", default=None,
                    help="step/pipeline: a model of this config (tiny, cpu, paper or JSON) with seeded random weights; "
                         "train: the training config (default: cpu)")

@@ -153,7 +153,7 @@ def _useful_gemm_ms(net, maps: dict[str, np.ndarray], repeats: int) -> float:  #
 
 
 def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = None,
-               points: int | None = None) -> dict:
+               points: int | None = None, provider: str = "cpu") -> dict:
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
     map build, next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
     model of that config with seeded random weights (``bench_models``); ``points``: the
@@ -171,7 +171,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
 
     torch.set_num_threads(THREADS)
     model = random_model(config) if config else shipped_model(model_dir)
-    pipe = Pipeline.from_dir(model, threads=THREADS)
+    pipe = Pipeline.from_dir(model, THREADS, provider)
     scan, source = reference_scan()
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
     feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
@@ -193,7 +193,8 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
         "points": int(feed["y_t"].shape[0]), "voxels_s1": int(feed["subm_s1_unperm"].shape[0]),
         "nodes": len(onnx.load(str(Path(model) / "denoiser.onnx")).graph.node),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "threads": THREADS, "source": source, "model": str(model), "config": config or "shipped",
+        "threads": THREADS, "provider": provider, "source": source, "model": str(model),
+        "config": config or "shipped",
     }
 
 
@@ -213,7 +214,7 @@ def bench_main(args: argparse.Namespace) -> int:
     if args.what == "sparse":
         result: object = bench_sparse(repeats)
     else:
-        result = bench_step(args.model, repeats, args.config, args.points)
+        result = bench_step(args.model, repeats, args.config, args.points, args.provider)
     if args.json:
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

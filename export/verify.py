@@ -175,7 +175,7 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
 
 
 def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarray | None = None,
-                 steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2) -> Report:
+                 steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2, provider: str = "cpu") -> Report:
     """Run every check; raises ``VerifyError`` listing all failures, else returns the report."""
     from diffssc_runtime.pipeline import Pipeline
 
@@ -185,7 +185,7 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     from .specs import graph_specs
 
     torch.set_num_threads(threads)
-    pipe = Pipeline.from_dir(model_dir, threads=threads)
+    pipe = Pipeline.from_dir(model_dir, threads, provider)
     trained = load_trained(checkpoints)
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
@@ -213,7 +213,7 @@ def format_report(report: Report) -> str:
 
 
 def verify_main(args: argparse.Namespace) -> int:
-    report = verify_model(args.model_dir, args.checkpoints)
+    report = verify_model(args.model_dir, args.checkpoints, provider=args.provider)
     if args.json:
         print(json.dumps(report.to_dict()))
     else:

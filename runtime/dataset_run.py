@@ -37,6 +37,7 @@ class RunSpec:
     Attributes:
         model_dir: exported model folder.  out: output root.  options: completion settings.
         threads: onnxruntime intra-op threads per worker (None: onnxruntime's default).
+        provider: onnxruntime execution provider (``--provider``: cpu, cuda, tensorrt, openvino).
         gate: ``"model"`` (the model folder's ``support_gate.json`` if any), ``"none"``, or the
             path of another gate JSON (``--support-gate``).
         labels: external labels / logits file (a single-scan run only).
@@ -48,6 +49,7 @@ class RunSpec:
     out: Path
     options: CompletionOptions = CompletionOptions()
     threads: int | None = None
+    provider: str = "cpu"
     gate: str = "model"
     labels: Path | None = None
     png: bool = True
@@ -68,7 +70,7 @@ class ScanOutcome:
 
 def load_pipeline(spec: RunSpec) -> Pipeline:
     """The run's ``Pipeline`` with the support gate ``spec.gate`` chose."""
-    pipe = Pipeline.from_dir(spec.model_dir, threads=spec.threads, load_gate=spec.gate == "model")
+    pipe = Pipeline.from_dir(spec.model_dir, spec.threads, spec.provider, load_gate=spec.gate == "model")
     if spec.gate not in ("model", "none"):
         pipe.support_gate = read_gate(spec.gate, str(pipe.manifest.get("weights_sha256", "")))
     return pipe

@@ -93,13 +93,13 @@ class Pipeline:
         self.graphs = manifest["graphs"]
 
     @classmethod
-    def from_dir(cls, model_dir: str | Path, threads: int | None = None,
-                 providers: tuple[str, ...] = ("CPUExecutionProvider",), load_gate: bool = True) -> "Pipeline":
+    def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
+                 load_gate: bool = True) -> "Pipeline":
         """Load ``model_dir`` (checks files, format version, manifest and class counts) and, with
         ``load_gate``, its support gate when the folder has one (``diffssc calibrate``; a gate
         of another export is refused). ``load_gate=False`` ignores the file (calibration, or
-        runs that bring their own gate or none)."""
-        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, providers))
+        runs that bring their own gate or none). ``provider``: ``--provider`` (``sessions.PROVIDERS``)."""
+        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, provider))
         gate_path = Path(model_dir) / GATE_FILE
         gate = None
         if load_gate and gate_path.is_file():

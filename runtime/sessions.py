@@ -32,12 +32,31 @@ REQUIRED: dict[str, type] = {
 }
 
 
+#: ``--provider`` -> the onnxruntime execution providers a session asks for, in priority order
+#: (nodes a GPU provider cannot run fall back to the next one, the CPU last).
+PROVIDERS: dict[str, tuple[str, ...]] = {
+    "cpu": ("CPUExecutionProvider",),
+    "cuda": ("CUDAExecutionProvider", "CPUExecutionProvider"),
+    "tensorrt": ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"),
+    "openvino": ("OpenVINOExecutionProvider", "CPUExecutionProvider"),
+}
+
+
+def available_providers() -> list[str]:
+    """The ``--provider`` names this onnxruntime build can run."""
+    import onnxruntime as ort
+
+    have = set(ort.get_available_providers())
+    return [name for name, eps in PROVIDERS.items() if eps[0] in have]
+
+
 @dataclass(frozen=True)
 class SessionOptions:
-    """onnxruntime settings: intra-op threads (None = onnxruntime's default) and providers."""
+    """onnxruntime settings: intra-op threads (None = onnxruntime's default) and the execution
+    provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``)."""
 
     threads: int | None = None
-    providers: tuple[str, ...] = ("CPUExecutionProvider",)
+    provider: str = "cpu"
 
     def __post_init__(self) -> None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -45,6 +64,18 @@ class SessionOptions:
         if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= cpus):
             raise InputError(f"--threads must be an integer between 1 and {cpus} (the CPUs this process may use; "
                              f"more threads than CPUs only slow onnxruntime down), got {t!r}")
+        if self.provider not in PROVIDERS:
+            raise InputError(f"--provider {self.provider!r} is not one of {', '.join(PROVIDERS)}")
+        have = available_providers()
+        if self.provider not in have:
+            raise InputError(f"--provider {self.provider}: this onnxruntime has no {PROVIDERS[self.provider][0]} "
+                             f"(available here: {', '.join(have)}); install the onnxruntime build for it "
+                             "(onnxruntime-gpu for cuda/tensorrt, onnxruntime-openvino) or choose one of those")
+
+    @property
+    def providers(self) -> list[str]:
+        """The onnxruntime provider list of :attr:`provider`."""
+        return list(PROVIDERS[self.provider])
 
 
 def file_sha256(path: Path) -> str:
@@ -111,7 +142,7 @@ class GraphSession:
             opts.intra_op_num_threads = int(options.threads)
         opts.inter_op_num_threads = 1
         try:
-            self.session = ort.InferenceSession(str(path), opts, providers=list(options.providers))
+            self.session = ort.InferenceSession(str(path), opts, providers=options.providers)
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
             raise ModelError(f"cannot load {path}: {str(exc).splitlines()[0]} (file corrupt? re-export it)") from exc
         meta = self.session.get_modelmeta().custom_metadata_map

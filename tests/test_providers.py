@@ -1,0 +1,47 @@
+"""``--provider``: execution providers by name, refused when this onnxruntime lacks them."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import onnxruntime as ort
+import pytest
+
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.sessions import PROVIDERS, SessionOptions, available_providers
+
+from helpers import scan_folder
+
+MODEL = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
+
+
+def test_cpu_is_always_there_and_gpu_lists_fall_back_to_the_cpu() -> None:
+    assert "cpu" in available_providers()
+    assert SessionOptions(provider="cpu").providers == ["CPUExecutionProvider"]
+    for name, eps in PROVIDERS.items():
+        assert eps[-1] == "CPUExecutionProvider", name  # nodes a GPU provider lacks still run
+
+
+def test_a_provider_is_offered_only_when_onnxruntime_has_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert available_providers() == ["cpu", "cuda"]
+    assert SessionOptions(provider="cuda").providers == ["CUDAExecutionProvider", "CPUExecutionProvider"]
+    with pytest.raises(InputError, match=r"--provider tensorrt: this onnxruntime has no TensorrtExecutionProvider "
+                                         r"\(available here: cpu, cuda\)"):
+        SessionOptions(provider="tensorrt")
+    with pytest.raises(InputError, match="is not one of cpu, cuda, tensorrt, openvino"):
+        SessionOptions(provider="gpu")
+
+
+@pytest.mark.skipif("CUDAExecutionProvider" in ort.get_available_providers(), reason="this onnxruntime has CUDA")
+def test_complete_refuses_a_missing_provider_before_any_work(tmp_path) -> None:  # noqa: ANN001
+    scans = scan_folder(tmp_path / "in", 1)
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "diffssc.cli", "complete", str(scans), "--model",
+                          str(MODEL), "--out", str(out), "--provider", "cuda"],
+                         capture_output=True, text=True)
+    assert run.returncode == 2
+    assert "--provider cuda: this onnxruntime has no CUDAExecutionProvider (available here: cpu" in run.stderr
+    assert not out.exists()
