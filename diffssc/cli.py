@@ -222,6 +222,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
                    help="step/pipeline: a model of this config (tiny, cpu, paper or JSON) with seeded random weights; "
                         "train: the training config (default: cpu)")
     b.add_argument("--points", type=int, default=None, help="step: denoiser points (default: the model's anchor)")
+    b.add_argument("--profile", action="store_true", help="step: add onnxruntime's profile of the denoiser (time by op type)")
     b.add_argument("--data", default=None, help="train: dataset root (default: a synthetic sequence made on the spot)")
     b.add_argument("--device", default=None, help="train: auto | cpu | cuda | cuda:N (default: cpu)")
     b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")

@@ -152,8 +152,34 @@ def _useful_gemm_ms(net, maps: dict[str, np.ndarray], repeats: int) -> float:  #
     return total
 
 
+def op_profile(onnx_path: Path, feed: dict[str, np.ndarray], runs: int = 3) -> dict:
+    """onnxruntime's profiler on ``runs`` runs of one graph: node time by op type (share of the
+    node total), node executions per run and the share of nodes under 20 us."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = THREADS, 1
+    opts.enable_profiling = True
+    with tempfile.TemporaryDirectory() as tmp:
+        opts.profile_file_prefix = str(Path(tmp) / "step")
+        sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+        names = [i.name for i in sess.get_inputs()]
+        for _ in range(runs):
+            sess.run(None, {n: feed[n] for n in names})
+        events = json.loads(Path(sess.end_profiling()).read_text())
+    nodes = [e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")]
+    by_op: dict[str, float] = {}
+    for e in nodes:
+        by_op[e["args"]["op_name"]] = by_op.get(e["args"]["op_name"], 0.0) + e["dur"]
+    total = sum(by_op.values()) or 1.0
+    top = sorted(by_op.items(), key=lambda kv: -kv[1])[:8]
+    return {"node_ms_per_run": round(total / runs / 1e3, 1), "node_executions_per_run": len(nodes) // runs,
+            "share_by_op": {k: round(v / total, 3) for k, v in top},
+            "share_of_nodes_under_20us": round(sum(e["dur"] for e in nodes if e["dur"] < 20) / total, 3)}
+
+
 def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = None,
-               points: int | None = None, provider: str = "cpu") -> dict:
+               points: int | None = None, provider: str = "cpu", profile: bool = False) -> dict:
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
     map build, next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
     model of that config with seeded random weights (``bench_models``); ``points``: the
@@ -186,7 +212,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     with torch.no_grad():
         torch_ms = median_ms(lambda: net(*args), repeats)
         gemm_ms = _useful_gemm_ms(net, feed, repeats)
-    return {
+    result = {
         "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2), "gemm_bound_ms": round(gemm_ms, 2),
         "ort_over_gemm_bound": round(ort_ms / gemm_ms, 2), "numpy_step_ms": round(numpy_ms, 2),
         "numpy_share": round(numpy_ms / (numpy_ms + ort_ms), 3), "ort_speedup_vs_torch": round(torch_ms / ort_ms, 2),
@@ -196,6 +222,9 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
         "threads": THREADS, "provider": provider, "source": source, "model": str(model),
         "config": config or "shipped",
     }
+    if profile:
+        result["profile"] = op_profile(Path(model) / "denoiser.onnx", feed)
+    return result
 
 
 def _print_table(rows: list[dict]) -> None:
@@ -214,7 +243,7 @@ def bench_main(args: argparse.Namespace) -> int:
     if args.what == "sparse":
         result: object = bench_sparse(repeats)
     else:
-        result = bench_step(args.model, repeats, args.config, args.points, args.provider)
+        result = bench_step(args.model, repeats, args.config, args.points, args.provider, args.profile)
     if args.json:
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")
