@@ -52,11 +52,15 @@ def available_providers() -> list[str]:
 
 @dataclass(frozen=True)
 class SessionOptions:
-    """onnxruntime settings: intra-op threads (None = onnxruntime's default) and the execution
-    provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``)."""
+    """onnxruntime settings: intra-op threads (None = onnxruntime's default), the execution
+    provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``) and
+    whether the CPU memory arena is on. The arena keeps every buffer a session ever allocated
+    for reuse and never returns it; with point counts that change from step to step and four
+    sessions it holds the sum of each session's peak (docs/benchmarks.md, "Memory")."""
 
     threads: int | None = None
     provider: str = "cpu"
+    cpu_arena: bool = True
 
     def __post_init__(self) -> None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -141,6 +145,7 @@ class GraphSession:
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
         opts.inter_op_num_threads = 1
+        opts.enable_cpu_mem_arena = options.cpu_arena
         try:
             self.session = ort.InferenceSession(str(path), opts, providers=options.providers)
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
