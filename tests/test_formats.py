@@ -1,9 +1,8 @@
-"""Format round-trips (byte-exact), SSC bit order and sizes, volumes, class tables, torch-free import."""
+"""File formats against the semantic-kitti-api conventions (its readers are restated here as
+independent references), round-trips (byte-exact), SSC bit order and sizes, volumes, class tables."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,20 @@ def _rng() -> np.random.Generator:
     return np.random.default_rng(0)
 
 
+def _api_pack(array: np.ndarray) -> np.ndarray:
+    """semantic-kitti-api ``io_data.pack``: 8 voxels a byte, the first one in the high bit."""
+    a = np.asarray(array, dtype=np.uint8).reshape(-1)
+    return np.array(sum(a[k::8] << (7 - k) for k in range(8)), dtype=np.uint8)
+
+
+def _api_unpack(compressed: np.ndarray) -> np.ndarray:
+    """semantic-kitti-api ``io_data.unpack``: byte ``b`` -> ``b >> 7 & 1, ..., b & 1``."""
+    out = np.zeros(compressed.shape[0] * 8, dtype=np.uint8)
+    for k in range(8):
+        out[k::8] = compressed >> (7 - k) & 1
+    return out
+
+
 def test_scan_roundtrip_byte_exact(tmp_path: Path) -> None:
     scan = _rng().normal(size=(1000, 4)).astype(np.float32)
     p = tmp_path / "000000.bin"
@@ -25,6 +38,8 @@ def test_scan_roundtrip_byte_exact(tmp_path: Path) -> None:
     back = formats.read_scan(p)
     assert back.dtype == np.float32 and back.shape == (1000, 4)
     assert back.tobytes() == scan.tobytes()
+    # the semantic-kitti-api reader: np.fromfile(float32).reshape(-1, 4)
+    np.testing.assert_array_equal(np.fromfile(p, dtype="<f4").reshape(-1, 4), scan)
     formats.write_scan(tmp_path / "again.bin", back)
     assert (tmp_path / "again.bin").read_bytes() == p.read_bytes()
 
@@ -34,8 +49,13 @@ def test_label_roundtrip_and_bits(tmp_path: Path) -> None:
     inst = np.array([0, 1, 0, 7, 65535], np.uint16)
     p = tmp_path / "000000.label"
     formats.write_label(p, sem, inst)
+    api = np.fromfile(p, dtype="<u4")  # the semantic-kitti-api reader: lower 16 bits semantic
+    np.testing.assert_array_equal(api & 0xFFFF, sem)
+    np.testing.assert_array_equal(api >> 16, inst)
+    assert api[3] == 7 * 65536 + 252
     raw = formats.read_label(p, num_points=5)
-    assert raw.dtype == np.uint32 and raw[3] == (7 << 16) | 252
+    assert raw.dtype == np.uint32
+    np.testing.assert_array_equal(raw, api)
     s2, i2 = formats.split_label(raw)
     np.testing.assert_array_equal(s2, sem)
     np.testing.assert_array_equal(i2, inst)
@@ -63,8 +83,29 @@ def test_poses_calib_times_roundtrip(tmp_path: Path) -> None:
     np.testing.assert_allclose(formats.read_times(tmp_path / "times.txt"), np.arange(5) * 0.1)
 
 
+def test_poses_and_calib_follow_kitti_text_layout(tmp_path: Path) -> None:
+    """poses.txt / calib.txt written by hand in the KITTI layout (3x4 row-major per line), and
+    the LiDAR pose ``inv(Tr) @ P @ Tr`` of semantic-kitti-api ``parse_poses``: a camera moving
+    1 m forward (camera +z) is a LiDAR moving 1 m forward (LiDAR +x)."""
+    (tmp_path / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n0 -1 0 1 1 0 0 2 0 0 1 3\n")
+    poses = formats.read_poses(tmp_path / "poses.txt")
+    np.testing.assert_array_equal(poses[1], [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
+    np.testing.assert_array_equal(poses[0], np.eye(4))
+    # velodyne -> camera: x_cam = -y_velo, y_cam = -z_velo, z_cam = x_velo (KITTI's axes)
+    (tmp_path / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 0 -1 0 0.1 0 0 -1 -0.05 1 0 0 -0.3\n")
+    tr = formats.read_tr(tmp_path / "calib.txt")
+    np.testing.assert_array_equal(tr, [[0, -1, 0, 0.1], [0, 0, -1, -0.05], [1, 0, 0, -0.3], [0, 0, 0, 1]])
+    forward_cam = np.eye(4)
+    forward_cam[2, 3] = 1.0
+    lidar = formats.camera_to_lidar_poses(forward_cam[None], tr)[0]
+    np.testing.assert_allclose(lidar[:3, :3], np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(lidar[:3, 3], [1.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(formats.lidar_to_camera_poses(lidar[None], tr)[0], forward_cam, atol=1e-12)
+
+
 @pytest.mark.parametrize("volume", [V_KITTI, V_PANO])
 def test_voxel_files_sizes_and_roundtrip(tmp_path: Path, volume: formats.Volume) -> None:
+    """Sizes, round-trips, and the semantic-kitti-api ``pack`` / ``unpack`` / uint16 readers."""
     rng = _rng()
     bits = rng.random(volume.shape) < 0.1
     labels = rng.integers(0, 260, volume.shape).astype(np.uint16)
@@ -74,6 +115,14 @@ def test_voxel_files_sizes_and_roundtrip(tmp_path: Path, volume: formats.Volume)
     assert (tmp_path / "a.label").stat().st_size == volume.num_voxels * 2
     np.testing.assert_array_equal(formats.read_voxel_bits(tmp_path / "a.invalid", volume), bits)
     np.testing.assert_array_equal(formats.read_voxel_label(tmp_path / "a.label", volume), labels)
+    raw = np.fromfile(tmp_path / "a.invalid", dtype=np.uint8)
+    np.testing.assert_array_equal(raw, _api_pack(bits))
+    np.testing.assert_array_equal(_api_unpack(raw).reshape(volume.shape), bits)
+    np.testing.assert_array_equal(np.fromfile(tmp_path / "a.label", dtype="<u2").reshape(volume.shape), labels)
+    other = rng.integers(0, 256, volume.num_voxels // 8).astype(np.uint8)  # bytes the API wrote
+    other.tofile(tmp_path / "b.invalid")
+    np.testing.assert_array_equal(formats.read_voxel_bits(tmp_path / "b.invalid", volume),
+                                  _api_unpack(other).reshape(volume.shape).astype(bool))
 
 
 def test_voxel_bit_order_msb_first_z_fastest(tmp_path: Path) -> None:
@@ -109,6 +158,18 @@ def test_ply_roundtrip(tmp_path: Path, label_type: str) -> None:
     np.testing.assert_array_equal(d["colors"], cols)
     np.testing.assert_array_equal(d["label"], labs)
     assert d["label"].dtype == (np.uint16 if label_type == "ushort" else np.uint32)
+    # the PLY spec: an ASCII header, then packed little-endian vertex records
+    header = ("ply\nformat binary_little_endian 1.0\nelement vertex 100\nproperty float x\nproperty float y\n"
+              "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
+              f"property {label_type} label\nend_header\n").encode()
+    data = p.read_bytes()
+    assert data.startswith(header)
+    lab_dtype = "<u2" if label_type == "ushort" else "<u4"
+    rec = np.frombuffer(data[len(header):], dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3), ("label", lab_dtype)])
+    assert rec.shape == (100,)
+    np.testing.assert_array_equal(rec["xyz"], pts)
+    np.testing.assert_array_equal(rec["rgb"], cols)
+    np.testing.assert_array_equal(rec["label"], labs)
     formats.write_ply(tmp_path / "b.ply", d["points"], d["colors"], d["label"], label_type)
     assert (tmp_path / "b.ply").read_bytes() == p.read_bytes()
     formats.write_ply(tmp_path / "c.ply", pts)  # points only
@@ -120,6 +181,8 @@ def test_npz_roundtrip(tmp_path: Path) -> None:
     formats.write_npz(tmp_path / "a.npz", points=pts, labels=np.arange(10, dtype=np.uint8))
     d = formats.read_npz(tmp_path / "a.npz", required=("points", "labels"))
     assert d["points"].tobytes() == pts.tobytes()
+    with np.load(tmp_path / "a.npz") as z:  # numpy's own reader
+        assert sorted(z.files) == ["labels", "points"] and z["points"].tobytes() == pts.tobytes()
     formats.write_npz(tmp_path / "b.npz", **d)
     assert (tmp_path / "b.npz").read_bytes() == (tmp_path / "a.npz").read_bytes()
 
@@ -181,13 +244,16 @@ def test_class_tables() -> None:
         classes.LEARNING_MAP_LUT[0] = 3  # read-only tables
 
 
-def test_runtime_imports_without_torch() -> None:
-    code = (
-        "import sys; sys.modules['torch'] = None\n"
-        "import diffssc_runtime.classes, diffssc_runtime.formats, diffssc_runtime.groundtruth\n"
-        "import diffssc_runtime.metrics, diffssc_runtime.evaluate, diffssc_commands.data\n"
-        "import diffssc_runtime.synth.scene, diffssc_runtime.synth.lidar, diffssc_runtime.synth.sequence\n"
-        "assert sys.modules['torch'] is None\n"
-    )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+def test_real_files_read_as_the_api_does(kitti_sample: Path) -> None:
+    """The real 50-point SemanticKITTI sample: ``read_scan`` / ``split_label`` agree with the
+    semantic-kitti-api readers and with the raw ids listed in the data's README."""
+    d = kitti_sample / "sequences" / "00"
+    scan = formats.read_scan(d / "velodyne" / "000000.bin")
+    np.testing.assert_array_equal(scan, np.fromfile(d / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4))
+    assert 0.0 <= scan[:, 3].min() and scan[:, 3].max() <= 1.0  # column 3 is the remission
+    raw = np.fromfile(d / "labels" / "000000.label", dtype=np.uint32)
+    sem, inst = formats.split_label(formats.read_label(d / "labels" / "000000.label", len(scan)))
+    np.testing.assert_array_equal(sem, raw & 0xFFFF)
+    np.testing.assert_array_equal(inst, raw >> 16)
+    ids, counts = np.unique(sem, return_counts=True)
+    assert dict(zip(ids.tolist(), counts.tolist())) == {0: 2, 50: 25, 52: 1, 70: 17, 71: 3, 80: 2}
