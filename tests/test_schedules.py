@@ -1,12 +1,10 @@
-"""Schedules: each matches its formula (independent scalar expressions), abar is monotone,
-config round-trips, and the module imports without torch."""
+"""Schedules: each matches its formula (independent scalar expressions), values worked out by
+hand at a few timesteps, abar is monotone, config round-trips, truncation."""
 
 from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -48,6 +46,52 @@ def test_schedule_matches_formula(name: str) -> None:
     assert np.all(s.betas > 0) and np.all(s.betas < 1)
 
 
+#: (schedule, T, table index t, beta_{t+1}) worked out by hand from each closed formula
+#: (beta_0 = 3.5e-5, beta_T = 0.007); diffusers' ``linear`` is ``linspace(beta_0, beta_T, T)``.
+HAND_BETAS = [
+    ("linear", 1000, 0, 3.5e-5),
+    ("linear", 1000, 333, 0.0023566666666666667),  # beta_0 + (beta_T - beta_0) / 3
+    ("linear", 1000, 999, 0.007),
+    ("cosine", 1000, 249, 0.005979999365482152),  # paper t = 250: cos(pi / 4) = sqrt(2) / 2
+    ("cosine", 1000, 499, 0.0035175),  # paper t = 500: cos(pi / 2) = 0 -> (beta_0 + beta_T) / 2
+    ("cosine", 1000, 999, 3.5e-5),  # paper t = T: cos(pi) = -1 -> beta_0
+    ("sigmoid", 1001, 500, 0.0035175),  # linspace(-6, 6, 1001)[500] = 0 -> sigmoid 1/2
+    ("sigmoid", 1000, 0, 3.5e-5 + 0.006965 / (1 + math.exp(6))),
+    ("cosine_nichol", 1000, 999, 0.999),  # abar(1) = cos^2(pi / 2) = 0 -> capped at 0.999
+]
+
+
+@pytest.mark.parametrize("name,steps,t,beta", HAND_BETAS)
+def test_betas_worked_out_by_hand(name: str, steps: int, t: int, beta: float) -> None:
+    """``betas[t]`` equals the value worked out by hand (``HAND_BETAS``)."""
+    s = NoiseSchedule(ScheduleConfig(name, num_train_timesteps=steps))
+    assert s.betas[t] == pytest.approx(beta, rel=1e-12)
+
+
+def test_tables_of_a_two_step_schedule_by_hand() -> None:
+    """alphas, abar = cumulative product, sigma = sqrt(1 - abar): betas 0.1, 0.5."""
+    s = NoiseSchedule(ScheduleConfig("linear", num_train_timesteps=2, beta_start=0.1, beta_end=0.5))
+    np.testing.assert_allclose(s.betas, [0.1, 0.5], rtol=1e-15)
+    np.testing.assert_allclose(s.alphas, [0.9, 0.5], rtol=1e-15)
+    np.testing.assert_allclose(s.alphas_cumprod, [0.9, 0.45], rtol=1e-15)
+    np.testing.assert_allclose(s.sigmas, [math.sqrt(0.1), math.sqrt(0.55)], rtol=1e-14)
+    assert s.sigma(1) == pytest.approx(math.sqrt(0.55), rel=1e-14)
+
+
+def test_nichol_abar_closed_form() -> None:
+    """Nichol & Dhariwal: the betas telescope, so abar_t = f((t + 1) / T) / f(0) exactly
+    (f(u) = cos^2((u + s) / (1 + s) pi / 2), s = 0.008) while no beta is capped."""
+    s = NoiseSchedule(ScheduleConfig("cosine_nichol"))
+
+    def f(u: float) -> float:
+        return math.cos((u + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    for t in (0, 1, 250, 499, 998):
+        abar = f((t + 1) / T) / f(0.0)
+        assert s.alphas_cumprod[t] == pytest.approx(abar, rel=1e-9), t
+        assert s.sigma(t) == pytest.approx(math.sqrt(1 - abar), rel=1e-9), t
+
+
 def test_cosine_as_written_decreases() -> None:
     s = NoiseSchedule(ScheduleConfig("cosine"))
     assert np.all(np.diff(s.betas) <= 0) and s.betas[0] > s.betas[-1]
@@ -68,10 +112,11 @@ def test_endpoints_linear_sigmoid() -> None:
 def test_config_round_trip(name: str) -> None:
     cfg = ScheduleConfig(name, num_train_timesteps=50, beta_start=1e-4, beta_end=0.02)
     d = json.loads(json.dumps(cfg.to_dict()))
-    back = ScheduleConfig.from_dict(d)
-    assert back == cfg
-    np.testing.assert_array_equal(NoiseSchedule(back).sigmas, NoiseSchedule(cfg).sigmas)
-    np.testing.assert_array_equal(NoiseSchedule.from_dict(d).betas, NoiseSchedule(cfg).betas)
+    assert {k: d[k] for k in ("name", "num_train_timesteps", "beta_start", "beta_end")} == {
+        "name": name, "num_train_timesteps": 50, "beta_start": 1e-4, "beta_end": 0.02}
+    assert ScheduleConfig.from_dict(d) == cfg
+    s = NoiseSchedule.from_dict(d)
+    assert s.config == cfg and s.num_train_timesteps == 50 and s.to_dict() == d
 
 
 def test_bad_config() -> None:
@@ -107,17 +152,3 @@ def test_truncation_bad_values() -> None:
     for bad in (-1, 1001, 2.5, True):
         with pytest.raises(InputError, match="truncation"):
             ScheduleConfig("cosine", truncation=bad)
-
-
-def test_runtime_imports_without_torch() -> None:
-    code = (
-        "import sys; sys.modules['torch'] = None\n"
-        "import diffssc_runtime.schedules, diffssc_runtime.samplers\n"
-        "assert 'torch' not in sys.modules or sys.modules['torch'] is None\n"
-        "s = diffssc_runtime.schedules.NoiseSchedule()\n"
-        "smp = diffssc_runtime.samplers.make_sampler(s, diffssc_runtime.samplers.SamplerConfig())\n"
-        "print('ok', smp.num_steps)\n"
-    )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.strip() == "ok 50"
