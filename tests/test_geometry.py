@@ -166,6 +166,32 @@ def test_pyramid_copies_tile_one_build():
         assert two.tensors[name].shape == batched.tensors[name].shape
 
 
-def test_offsets_tables():
-    assert g.OFFSETS_3.tolist() == [list(p) for p in itertools.product((-1, 0, 1), repeat=3)]
-    assert g.OFFSETS_3[g.CENTER_3].tolist() == [0, 0, 0]
+def test_offsets_tables() -> None:
+    """The offset tables against their documented layout, and the pairs of a submanifold map
+    against a brute-force search that does not use the tables."""
+    deltas = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+    assert {tuple(o) for o in g.OFFSETS_3.tolist()} == set(deltas) and len(g.OFFSETS_3) == 27
+    for dx, dy, dz in deltas:  # documented index k = 9 (dx+1) + 3 (dy+1) + (dz+1)
+        assert tuple(g.OFFSETS_3[9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)]) == (dx, dy, dz)
+    assert g.CENTER_3 == 13 and not g.OFFSETS_3[g.CENTER_3].any()
+    np.testing.assert_array_equal(g.OFFSETS_3[::-1], -g.OFFSETS_3)  # offset 26 - k is -offset k
+    for ox, oy, oz in itertools.product((0, 1), repeat=3):  # documented k = 4 ox + 2 oy + oz
+        assert tuple(g.OFFSETS_2[4 * ox + 2 * oy + oz]) == (ox, oy, oz)
+    assert len(g.OFFSETS_2) == 8 and g.OFFSETS_2.dtype == g.OFFSETS_3.dtype == np.int64
+    rng = np.random.default_rng(7)
+    for _ in range(3):
+        vox = g.voxelize_coords(rng.integers(-3, 4, size=(60, 3)))
+        kmap = g.submanifold_map(vox.keys)
+        pairs: dict[tuple[int, ...], set[tuple[int, int]]] = {}  # offset -> {(out, in)}
+        others = [k for k in range(27) if k != g.CENTER_3]
+        for group, k in enumerate(others):
+            a, b = kmap.splits[group], kmap.splits[group + 1]
+            pairs[deltas[k]] = set(zip(kmap.out_idx[a:b].tolist(), kmap.in_idx[a:b].tolist()))
+        c = vox.coords.tolist()
+        for d in deltas:  # brute force: input voxel = output voxel + d
+            if d == (0, 0, 0):
+                continue
+            want = {(o, i) for o in range(len(c)) for i in range(len(c))
+                    if all(c[i][a] == c[o][a] + d[a] for a in range(3))}
+            assert pairs[d] == want, d
+            assert pairs[d] == {(i, o) for o, i in pairs[tuple(-v for v in d)]}  # the opposite pair
