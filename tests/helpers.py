@@ -4,6 +4,9 @@ small training configs."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from diffssc.config import Config, load_config
 
@@ -34,7 +37,7 @@ def small_config(net: str, steps: int = 40, batch: int = 1) -> Config:
     return Config.from_dict(d)
 
 
-def small_scan(seed: int = 0) -> "np.ndarray":
+def small_scan(seed: int = 0) -> np.ndarray:
     """A small synthetic scan (16 beams x 400 azimuth steps, about 6k points) ``[N, 4]``."""
     from diffssc_runtime.synth.lidar import LidarConfig
     from diffssc_runtime.synth.sequence import SynthConfig, synthetic_scan
@@ -67,3 +70,24 @@ def journal_records(out: Path, name: str = "journal.jsonl") -> list[dict]:
     import json
 
     return [json.loads(line) for line in (out / name).read_text().splitlines()]
+
+
+class RecordingSession:
+    """Stands in for a graph session (``run(feed) -> dict``) and records copies of every call's
+    feed (only the ``inputs`` named, all when None) and outputs, so a test sees what the
+    pipeline fed the graph and what came back."""
+
+    def __init__(self, session: Any, inputs: tuple[str, ...] | None = None) -> None:
+        self.session = session
+        self.inputs = inputs
+        self.calls: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = []
+
+    def run(self, feed: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run the wrapped session and record the call."""
+        out = self.session.run(feed)
+        kept = {k: np.array(v) for k, v in feed.items() if self.inputs is None or k in self.inputs}
+        self.calls.append((kept, {k: np.array(v) for k, v in out.items()}))
+        return out
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.session, name)

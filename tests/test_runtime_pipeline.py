@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import RecordingSession
+
 from diffssc.cli import main
 from diffssc_runtime import formats, pipeline
 from diffssc_runtime.errors import InputError, ModelError
@@ -64,9 +66,37 @@ def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
         assert res.probs.shape == (n_out, 20) and np.allclose(res.probs.sum(1), 1, atol=1e-4)
 
 
-def test_full_chain_s_equals_t(pipe):
-    res = pipe.complete(_scan(), CompletionOptions(steps=1000, sampler="ddpm", seed=0, stages="no-refine"))
-    assert res.settings["steps"] == 1000 and np.isfinite(res.points).all()
+def test_full_chain_s_equals_t(pipe: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:
+    """DDPM with S = T feeds the denoiser every timestep T-1..0 once, and every step is the VE
+    ancestral step, written here in absolute coordinates (the anchor cancels):
+    ``y_s = y_t - (sigma_t^2 - sigma_s^2) / sigma_t W eps + sigma_s sqrt(sigma_t^2 - sigma_s^2)
+    / sigma_t W z_i`` (sigma_s = 0 after t = 0), with the documented noise ``z_i =
+    default_rng([seed, i + 1])`` and start ``y_T = anchor + sigma_{T-1} W default_rng(seed)``."""
+    T, seed, scan = pipe.manifest["diffusion"]["schedule"]["num_train_timesteps"], 5, _scan()
+    rec = RecordingSession(pipe.sessions["denoiser"], inputs=("t", "y_t"))
+    monkeypatch.setitem(pipe.sessions, "denoiser", rec)
+    opts = CompletionOptions(steps=T, sampler="ddpm", seed=seed, stages="no-refine", merge_input=False, carve=False)
+    res = pipe.complete(scan, opts)
+    assert [int(feed["t"][0]) for feed, _ in rec.calls] == list(range(T - 1, -1, -1))
+    y = np.stack([feed["y_t"] for feed, _ in rec.calls]).astype(np.float64)  # [T, N, 3 + C]
+    eps = np.stack([out["eps"] for _, out in rec.calls]).astype(np.float64)  # [T, N, 3 + C]
+    d = pipe.manifest["diffusion"]
+    w = np.array([d["sigma_p"]] * 3 + [d["sigma_s"]] * pipe.num_classes)  # diag of W
+    sig = np.append(np.sqrt(1 - np.cumprod(1 - pipe.schedule.betas))[::-1], 0.0)  # [T + 1], step i -> t = T-1-i
+    prepared, _ = pipe.prepare_scan(scan, seed)
+    anchor, _ = pipe.diffusion_inputs(prepared, pipe.segment(prepared), seed)
+    np.testing.assert_allclose(y[0], anchor + sig[0] * w * np.random.default_rng(seed).standard_normal(anchor.shape),
+                               rtol=1e-5, atol=1e-5)
+    for i in range(T):
+        st, ss = sig[i], sig[i + 1]
+        nxt = y[i] - (st**2 - ss**2) / st * w * eps[i]
+        if ss > 0:
+            nxt += ss * np.sqrt(st**2 - ss**2) / st * w * np.random.default_rng([seed, i + 1]).standard_normal(y[i].shape)
+        got = y[i + 1] if i + 1 < T else res.diffusion_points
+        np.testing.assert_allclose(got, nxt[:, : got.shape[1]], rtol=1e-5, atol=1e-4, err_msg=f"step {i}")
+    assert np.isfinite(res.points).all() and res.settings["steps"] == T
+    short = pipe.complete(scan, CompletionOptions(steps=10, sampler="ddpm", seed=seed, stages="no-refine"))
+    assert np.abs(short.diffusion_points - res.diffusion_points).max() > 1e-3
 
 
 def test_guidance_batch_and_determinism(pipe):
