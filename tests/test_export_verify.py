@@ -6,21 +6,19 @@ import json
 import shutil
 from pathlib import Path
 
-import numpy as np
 import onnx
 import pytest
 from safetensors.torch import load_file, save_file
+
+from helpers import small_scan as _scan
 
 from diffssc.cli import main
 from diffssc_export.verify import VerifyError, verify_model
 from diffssc_runtime.sessions import GRAPHS, MANIFEST_KEY
 
 
-def _scan(seed: int = 0) -> np.ndarray:
-    from diffssc_runtime.synth.lidar import LidarConfig
-    from diffssc_runtime.synth.sequence import SynthConfig, synthetic_scan
-
-    return synthetic_scan(cfg=SynthConfig(seed=seed, frames=1, lidar=LidarConfig(beams=16, azimuth_steps=400)))[0]
+#: The one ONNX opset the project specifies (DESIGN.md: torch.onnx.export with opset 20).
+SPECIFIED_OPSET = 20
 
 
 def test_export_writes_four_checked_graphs_with_manifest(tiny_model):
@@ -30,7 +28,9 @@ def test_export_writes_four_checked_graphs_with_manifest(tiny_model):
     for g in GRAPHS:
         proto = onnx.load(str(model / f"{g}.onnx"))
         onnx.checker.check_model(proto, full_check=True)
-        assert proto.opset_import[0].version >= 18
+        default_domain = [o.version for o in proto.opset_import if o.domain in ("", "ai.onnx")]
+        assert default_domain == [SPECIFIED_OPSET], (g, default_domain)
+        assert manifest["graphs"][g]["opset"] == SPECIFIED_OPSET
         meta = {p.key: p.value for p in proto.metadata_props}
         assert json.loads(meta[MANIFEST_KEY])["weights_sha256"] == manifest["weights_sha256"]
         assert not {n.op_type for n in proto.graph.node} & {"ScatterND", "ScatterElements"}
