@@ -46,7 +46,7 @@ T-step table (betas, abar and sigmas of those steps are unchanged), so training 
 near-unit noise of step T (truncated diffusion, Zheng et al. 2022, "Truncated Diffusion
 Probabilistic Models"). It fits DiffSSC's local diffusion because the residual origin (the
 upsampled partial scan) is already a coarse sample: with the paper's front-loaded cosine,
-sigma reaches 0.55 at K = 50 and 0.97 at step 500, so the full schedule spends most training
+sigma reaches 0.544 at K = 50 and 0.97 at step 500, so the full schedule spends most training
 steps on noise far larger than the gaps it has to fill. Every sampler works unchanged on the
 truncated table (it is just a schedule with K steps).
 """

@@ -13,20 +13,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import RecordingSession
+from helpers import RecordingSession, small_scan
 
 from diffssc.cli import main
 from diffssc_runtime import formats, pipeline
 from diffssc_runtime.errors import InputError, ModelError
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
-
-
-def _scan(seed: int = 0) -> np.ndarray:
-    from diffssc_runtime.synth.lidar import LidarConfig
-    from diffssc_runtime.synth.sequence import SynthConfig, synthetic_scan
-
-    return synthetic_scan(cfg=SynthConfig(seed=seed, frames=1, lidar=LidarConfig(beams=16, azimuth_steps=400)))[0]
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +29,7 @@ def pipe(tiny_model) -> Pipeline:
 
 def test_complete_with_torch_blocked(tiny_model, tmp_path):
     scan_path = tmp_path / "sequences" / "08" / "velodyne" / "000000.bin"
-    formats.write_scan(scan_path, _scan())
+    formats.write_scan(scan_path, small_scan())
     script = textwrap.dedent(f"""
         import sys
         sys.modules["torch"] = None
@@ -57,7 +50,7 @@ def test_complete_with_torch_blocked(tiny_model, tmp_path):
 
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim", "dpmsolver++"])
 def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
-    scan = _scan()
+    scan = small_scan()
     n_out = pipe.manifest["upsample"]["num_points"] * pipe.manifest["upsample"]["repeats"] * pipe.manifest["refiner"]["k"]
     for steps in (1, 7):
         res = pipe.complete(scan, CompletionOptions(steps=steps, sampler=sampler, seed=3, merge_input=False, carve=False))
@@ -72,7 +65,7 @@ def test_full_chain_s_equals_t(pipe: Pipeline, monkeypatch: pytest.MonkeyPatch) 
     ``y_s = y_t - (sigma_t^2 - sigma_s^2) / sigma_t W eps + sigma_s sqrt(sigma_t^2 - sigma_s^2)
     / sigma_t W z_i`` (sigma_s = 0 after t = 0), with the documented noise ``z_i =
     default_rng([seed, i + 1])`` and start ``y_T = anchor + sigma_{T-1} W default_rng(seed)``."""
-    T, seed, scan = pipe.manifest["diffusion"]["schedule"]["num_train_timesteps"], 5, _scan()
+    T, seed, scan = pipe.manifest["diffusion"]["schedule"]["num_train_timesteps"], 5, small_scan()
     rec = RecordingSession(pipe.sessions["denoiser"], inputs=("t", "y_t"))
     monkeypatch.setitem(pipe.sessions, "denoiser", rec)
     opts = CompletionOptions(steps=T, sampler="ddpm", seed=seed, stages="no-refine", merge_input=False, carve=False)
@@ -100,7 +93,7 @@ def test_full_chain_s_equals_t(pipe: Pipeline, monkeypatch: pytest.MonkeyPatch) 
 
 
 def test_guidance_batch_and_determinism(pipe):
-    scan = _scan()
+    scan = small_scan()
     a = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=3.0))
     b = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=3.0))
     c = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=1.0))
@@ -150,7 +143,7 @@ def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
     with pytest.raises(ModelError, match=match):
         Pipeline.from_dir(model)
     scan = tmp_path / "s.bin"
-    formats.write_scan(scan, _scan())
+    formats.write_scan(scan, small_scan())
     assert main(["complete", str(scan), "--model", str(model), "--out", str(tmp_path / "out")]) == 2
     assert match.split()[0] in capsys.readouterr().err
     assert not (tmp_path / "out" / "sequences").exists()  # no partial output
@@ -165,13 +158,13 @@ def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
 )
 def test_bad_sampler_settings(pipe, kwargs, match):
     with pytest.raises(InputError, match=match):
-        pipe.complete(_scan(), CompletionOptions(**kwargs))
+        pipe.complete(small_scan(), CompletionOptions(**kwargs))
 
 
 def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     with pytest.raises(InputError, match="empty scan"):
         pipe.complete(np.zeros((0, 4), np.float32))
-    bad = _scan()
+    bad = small_scan()
     bad[5, 1] = np.nan
     with pytest.raises(InputError, match="NaN/Inf"):
         pipe.complete(bad)
@@ -188,7 +181,7 @@ def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     scan = tmp_path / "s.bin"
-    formats.write_scan(scan, _scan())
+    formats.write_scan(scan, small_scan())
     model = str(pipe.sessions["denoiser"].path.parent)
     assert main(["complete", str(scan), "--model", model, "--out", str(blocker / "out")]) == 2
     assert "not writable" in capsys.readouterr().err
@@ -196,7 +189,7 @@ def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
 
 
 def test_ablation_stages(pipe):
-    scan = _scan()
+    scan = small_scan()
     up = pipe.manifest["upsample"]
     n_anchor, k = up["num_points"] * up["repeats"], pipe.manifest["refiner"]["k"]
     gen = {"merge_input": False, "carve": False}
@@ -217,7 +210,7 @@ def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
     that survive visibility carving; none of those lies in the scan's observed free space."""
     from diffssc_runtime.visibility import free_space_mask
 
-    scan = _scan()
+    scan = small_scan()
     res = pipe.complete(scan, CompletionOptions(steps=2))
     n_in = res.input_points.shape[0]
     np.testing.assert_array_equal(res.points[:n_in], res.input_points)
@@ -235,7 +228,7 @@ def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe
     never the raw segmenter logits, whose scale the diffusion net never saw."""
     from diffssc_runtime.logits import labels_to_logits
 
-    scan, _ = pipe.prepare_scan(_scan(), 0)
+    scan, _ = pipe.prepare_scan(small_scan(), 0)
     logits = pipe.segment(scan)
     sem = pipe.semantic_scan(scan, logits)
     lm = pipe.logit_map
@@ -251,7 +244,7 @@ def test_nearest_observed_semantics(pipe):
     closest observed point; geometry is unchanged."""
     from scipy.spatial import cKDTree
 
-    scan = _scan()
+    scan = small_scan()
     a = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False))
     b = pipe.complete(scan, CompletionOptions(steps=2, merge_input=False, semantics="nearest-observed"))
     np.testing.assert_array_equal(a.points, b.points)
