@@ -202,7 +202,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
     feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
     g, gc = pipe.graphs["denoiser"], pipe.graphs["condition"]
-    cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"])
+    cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"], workers=THREADS)
     numpy_ms = median_ms(lambda: denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"]), repeats)
     ort_ms = median_ms(lambda: pipe.sessions["denoiser"].run(feed), repeats)
     torch.manual_seed(0)

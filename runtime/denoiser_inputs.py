@@ -99,18 +99,19 @@ def _point_offsets(points: np.ndarray, cond: ConditionIndex, voxel_size: float, 
 
 
 def condition_inputs(
-    cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None
+    cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None, workers: int = 1
 ) -> ConditionIndex:
     """Index inputs of the condition encoder over the partial semantic scan ``[N_c, >=3]``.
 
     Built once per scan (per batch in training); ``.pyramid.tensors`` are the encoder's graph
-    inputs and ``.index`` is passed to :func:`denoiser_inputs` at every sampler step.
+    inputs and ``.index`` is passed to :func:`denoiser_inputs` at every sampler step (its
+    queries run on ``workers`` threads).
     """
     cond_points = np.asarray(cond_points)
     _check_extent(cond_points, voxel_size)
     pyr = build_pyramid(cond_points, voxel_size, levels, batch=batch)
     centres = (2 * pyr.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units, exact integers
-    return ConditionIndex(pyr, NearestIndex(centres), int(pyr.coords[0].shape[0]))
+    return ConditionIndex(pyr, NearestIndex(centres, workers), int(pyr.coords[0].shape[0]))
 
 
 def denoiser_inputs(

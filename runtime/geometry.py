@@ -433,10 +433,11 @@ class NearestIndex:
     """Exact nearest-neighbour queries against a fixed point set (e.g. the condition voxels).
 
     Built once per scan, queried every sampler step (points move, the condition does not).
-    Uses ``scipy.spatial.cKDTree`` (exact, compiled); ties are resolved by the tree.
+    Uses ``scipy.spatial.cKDTree`` (exact, compiled); ties are resolved by the tree. ``workers``
+    threads split the queries (each query is answered alone, so any count gives the same rows).
     """
 
-    def __init__(self, targets: np.ndarray) -> None:
+    def __init__(self, targets: np.ndarray, workers: int = 1) -> None:
         from scipy.spatial import cKDTree
 
         targets = np.asarray(targets, dtype=np.float64)
@@ -445,12 +446,14 @@ class NearestIndex:
         if not np.isfinite(targets).all():
             raise InputError("nearest-neighbour targets contain NaN/Inf")
         self.num_targets = targets.shape[0]
+        self.workers = int(workers)
         self._tree = cKDTree(targets, balanced_tree=False, compact_nodes=False)
 
-    def query(self, queries: np.ndarray, workers: int = 1) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query."""
+    def query(self, queries: np.ndarray, workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query
+        (``workers``: threads, default the index's)."""
         queries = np.asarray(queries, dtype=np.float64)
         if queries.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        dist, idx = self._tree.query(queries, k=1, workers=workers)
+        dist, idx = self._tree.query(queries, k=1, workers=self.workers if workers is None else workers)
         return idx.astype(np.int64), dist

@@ -80,8 +80,10 @@ class Pipeline:
     """Scan completion with an exported model folder (``diffssc export``)."""
 
     def __init__(self, manifest: dict[str, Any], sessions: dict[str, GraphSession],
-                 support_gate: SupportGateConfig | None = None) -> None:
+                 support_gate: SupportGateConfig | None = None, threads: int | None = None) -> None:
         self.manifest = manifest
+        #: threads of the numpy side's parallel parts (the condition queries of every step)
+        self.threads = int(threads or 1)
         #: the calibrated per-class support gate (``support_gate.json`` of the model folder)
         self.support_gate = support_gate
         self.sessions = sessions
@@ -104,7 +106,7 @@ class Pipeline:
         gate = None
         if load_gate and gate_path.is_file():
             gate = read_gate(gate_path, str(manifest.get("weights_sha256", "")))
-        return cls(manifest, sessions, gate)
+        return cls(manifest, sessions, gate, threads)
 
     # -- stages --------------------------------------------------------------------------
 
@@ -192,7 +194,7 @@ class Pipeline:
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
         g = self.graphs["condition"]
-        cond = condition_inputs(cond_x, g["voxel_size"], g["levels"])
+        cond = condition_inputs(cond_x, g["voxel_size"], g["levels"], workers=self.threads)
         feats = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_feats"]
         return feats, cond
 
@@ -207,7 +209,7 @@ class Pipeline:
         seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
         logits = self.sessions["segmenter"].run(seg)["logits"]
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
-        cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"])
+        cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"], workers=self.threads)
         cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
         t = self.schedule.num_train_timesteps // 2
         noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]

@@ -42,6 +42,22 @@ PROVIDERS: dict[str, tuple[str, ...]] = {
 }
 
 
+CPU_ARENAS = ("shared", "session", "off")
+_SHARED_ARENA: list[bool] = []  # registered once per process
+
+
+def _use_shared_cpu_arena(opts: Any) -> None:
+    """Register the process-wide CPU arena (once) and let the session ``opts`` allocate from it."""
+    import onnxruntime as ort
+
+    if not _SHARED_ARENA:
+        info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+        # max_mem 0 = no cap, extend strategy 1 = kSameAsRequested, the rest onnxruntime's defaults
+        ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, 1, -1, -1))
+        _SHARED_ARENA.append(True)
+    opts.add_session_config_entry("session.use_env_allocators", "1")
+
+
 def available_providers() -> list[str]:
     """The ``--provider`` names this onnxruntime build can run."""
     import onnxruntime as ort
@@ -53,14 +69,16 @@ def available_providers() -> list[str]:
 @dataclass(frozen=True)
 class SessionOptions:
     """onnxruntime settings: intra-op threads (None = onnxruntime's default), the execution
-    provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``) and
-    whether the CPU memory arena is on. The arena keeps every buffer a session ever allocated
-    for reuse and never returns it; with point counts that change from step to step and four
-    sessions it holds the sum of each session's peak (docs/benchmarks.md, "Memory")."""
+    provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``) and the
+    CPU memory arena: ``shared`` (default: one arena for every session of the process, grown by
+    exactly what is requested), ``session`` (onnxruntime's default: one arena per session,
+    grown in powers of two) or ``off``. An arena keeps what it allocated for reuse and never
+    returns it, so per-session arenas hold the sum of the four graphs' peaks; measured in
+    docs/benchmarks.md ("Memory")."""
 
     threads: int | None = None
     provider: str = "cpu"
-    cpu_arena: bool = True
+    cpu_arena: str = "shared"
 
     def __post_init__(self) -> None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -68,6 +86,8 @@ class SessionOptions:
         if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= cpus):
             raise InputError(f"--threads must be an integer between 1 and {cpus} (the CPUs this process may use; "
                              f"more threads than CPUs only slow onnxruntime down), got {t!r}")
+        if self.cpu_arena not in CPU_ARENAS:
+            raise InputError(f"cpu_arena {self.cpu_arena!r} is not one of {', '.join(CPU_ARENAS)}")
         if self.provider not in PROVIDERS:
             raise InputError(f"--provider {self.provider!r} is not one of {', '.join(PROVIDERS)}")
         have = available_providers()
@@ -145,7 +165,9 @@ class GraphSession:
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
         opts.inter_op_num_threads = 1
-        opts.enable_cpu_mem_arena = options.cpu_arena
+        opts.enable_cpu_mem_arena = options.cpu_arena != "off"
+        if options.cpu_arena == "shared":
+            _use_shared_cpu_arena(opts)
         try:
             self.session = ort.InferenceSession(str(path), opts, providers=options.providers)
         except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
