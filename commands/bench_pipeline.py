@@ -17,7 +17,7 @@ import sys
 import time
 
 from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
-from diffssc_runtime.errors import InputError
+from diffssc_runtime.errors import DiffsscError, InputError
 from diffssc_runtime.sessions import SessionOptions
 from diffssc_runtime.shipped import shipped_model
 
@@ -43,8 +43,11 @@ def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_
     model = str(shipped_model(model_dir))
     out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", model, str(threads), str(steps), provider],
                          capture_output=True, text=True)
+    if out.returncode < 0:
+        raise DiffsscError(f"bench pipeline: the completion process was killed by signal {-out.returncode} "
+                           "(SIGKILL: most likely out of memory; try fewer --steps or a smaller model)")
     if out.returncode != 0:
-        raise RuntimeError(f"bench pipeline: the completion process failed:\n{out.stderr.strip()}")
+        raise DiffsscError(f"bench pipeline: the completion process failed (exit {out.returncode}):\n{out.stderr.strip()}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
