@@ -2,7 +2,7 @@
 ``--config NAME`` first exports a model of that config with random weights, which needs torch).
 
 The completion runs in a fresh Python process (``python -m diffssc_commands.bench_pipeline
-MODEL THREADS STEPS``), so ``peak_rss_mb`` is the pipeline's own peak and not the parent's.
+MODEL THREADS STEPS PROVIDER``), so ``peak_rss_mb`` is the pipeline's own peak and not the parent's.
 Reports wall seconds, peak RSS, the stage split (``timings``: segmentation, condition, the loop's
 ORT and numpy seconds, refinement, filtering) and the point counts.
 """
@@ -57,10 +57,11 @@ def _bench_model(args: argparse.Namespace) -> str | None:
         return args.model
     try:
         from diffssc_export.bench_models import random_model
-    except ImportError as exc:
+
+        return str(random_model(args.config))
+    except ImportError as exc:  # torch or onnx missing (the base install)
         raise InputError("bench pipeline --config exports a model with random weights first: install the "
                          f"'export' extra (pip install 'diffssc[export]'): {exc}") from None
-    return str(random_model(args.config))
 
 
 def bench_pipeline_main(args: argparse.Namespace) -> int:

@@ -209,12 +209,12 @@ class Pipeline:
         seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
         logits = self.sessions["segmenter"].run(seg)["logits"]
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
-        cond = condition_inputs(cond_x, g["condition"]["voxel_size"], g["condition"]["levels"], workers=self.threads)
+        cond_feats, cond = self.encode_condition(cond_x)  # [M_c, D]
         cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
         t = self.schedule.num_train_timesteps // 2
         noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]
         y_t = self.schedule.add_noise(anchor, t, noise, self.w_diag).astype(np.float32)  # [N*, 3 + C]
-        den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": self.sessions["condition"].run(cnd)["cond_feats"],
+        den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": cond_feats,
                **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}
         x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)  # [N*, 3 + C]
         ref = {"x": x, **build_pyramid(x, g["refiner"]["voxel_size"], g["refiner"]["levels"]).tensors}

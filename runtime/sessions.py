@@ -52,9 +52,9 @@ def _use_shared_cpu_arena(opts: Any) -> None:
 
     if not _SHARED_ARENA:
         info = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
-        # max_mem 0 = no cap, extend strategy 0 = kNextPowerOfTwo (regions sized exactly to each
-        # request fragment as the point count changes from step to step: measured to grow every
-        # step), the rest onnxruntime's defaults
+        # max_mem 0 = no cap; extend strategy 0 = kNextPowerOfTwo (exact-size regions, strategy 1,
+        # fragmented as the point count changes from step to step and grew every step); the rest
+        # onnxruntime's defaults
         ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, 0, -1, -1))
         _SHARED_ARENA.append(True)
     opts.add_session_config_entry("session.use_env_allocators", "1")
@@ -74,9 +74,8 @@ class SessionOptions:
     provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``) and the
     CPU memory arena: ``shared`` (default: one arena for every session of the process),
     ``session`` (onnxruntime's default: one arena per session) or ``off``; arenas grow in powers
-    of two. An arena keeps what it allocated for reuse and never
-    returns it, so per-session arenas hold the sum of the four graphs' peaks; measured in
-    docs/benchmarks.md ("Memory")."""
+    of two. An arena keeps what it allocated for reuse and never returns it, so per-session
+    arenas hold the sum of the four graphs' peaks (measured in docs/benchmarks.md, "Memory")."""
 
     threads: int | None = None
     provider: str = "cpu"
