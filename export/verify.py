@@ -89,11 +89,9 @@ def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Rep
 
 @dataclass
 class _LoopInputs:
-    """What every loop on one scan shares: anchor, start noise, condition (ORT and torch)."""
+    """What every loop on one scan shares: anchor, condition (ORT and torch), noise seed."""
 
     anchor: np.ndarray  # [N*, 3 + C] float64
-    z: np.ndarray  # [N*, 3 + C] start noise
-    step_noise: Any  # step_noise(i, shape) -> [N*, 3 + C]
     ort_feats: np.ndarray  # [M_c, D]
     cond: Any  # ConditionIndex
     adapter: Any  # DenoiserAdapter of the torch model
@@ -102,7 +100,6 @@ class _LoopInputs:
 
 def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInputs:  # noqa: ANN001
     from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
-    from diffssc_runtime.samplers import seeded_noise
 
     diff_model, _ = trained["diffusion"]
     scan, _ = pipe.prepare_scan(scan, seed)
@@ -112,14 +109,12 @@ def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInput
         t_feats = diff_model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
     g = pipe.graphs["denoiser"]
     adapter = DenoiserAdapter(diff_model.denoiser, t_feats, cond, g["voxel_size"], g["levels"], 1.0)
-    start, step_noise = seeded_noise(seed)
-    anchor = anchor.astype(np.float64)
-    return _LoopInputs(anchor, start(anchor.shape), step_noise, ort_feats, cond, adapter, seed)
+    return _LoopInputs(anchor.astype(np.float64), ort_feats, cond, adapter, seed)
 
 
 def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float]:  # noqa: ANN001
     """The runtime loop, each step's ``y_t`` also given to torch: ``(y_0, max abs, outlier fraction)``."""
-    from diffssc_runtime.samplers import residual_sample
+    from diffssc_runtime.samplers import residual_sample, seeded_noise
 
     seen: list[tuple[np.ndarray, int, np.ndarray]] = []
     raw = pipe.raw_denoiser(inp.ort_feats, inp.cond)
@@ -129,7 +124,9 @@ def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.n
         seen.append((y_t.copy(), t, eps))
         return eps
 
-    y_ort = residual_sample(recording, inp.anchor, inp.z, pipe.sampler(name, steps), pipe.w_diag, inp.step_noise)
+    start, step_noise = seeded_noise(inp.seed)  # the noise of Pipeline.diffuse and seeded_reference_sample
+    y_ort = residual_sample(recording, inp.anchor, start(inp.anchor.shape), pipe.sampler(name, steps), pipe.w_diag,
+                            step_noise)
     step_max, step_outliers = 0.0, 0.0  # outliers: worst step's fraction of entries beyond the allclose bar
     for y_t, t, eps in seen:
         e_t = inp.adapter(torch.from_numpy(y_t), t).numpy()

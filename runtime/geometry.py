@@ -449,11 +449,10 @@ class NearestIndex:
         self.workers = int(workers)
         self._tree = cKDTree(targets, balanced_tree=False, compact_nodes=False)
 
-    def query(self, queries: np.ndarray, workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query
-        (``workers``: threads, default the index's)."""
+    def query(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query."""
         queries = np.asarray(queries, dtype=np.float64)
         if queries.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        dist, idx = self._tree.query(queries, k=1, workers=self.workers if workers is None else workers)
+        dist, idx = self._tree.query(queries, k=1, workers=self.workers)
         return idx.astype(np.int64), dist

@@ -232,7 +232,8 @@ class Pipeline:
             t0 = time.perf_counter()
             maps = denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"], copies=copies)
             t1 = time.perf_counter()
-            y_in = np.ascontiguousarray(np.tile(y_t.astype(np.float32), (copies, 1)))  # [copies N, 3 + C]
+            y32 = y_t.astype(np.float32)  # [N, 3 + C], a C-contiguous copy
+            y_in = y32 if copies == 1 else np.tile(y32, (copies, 1))  # [copies N, 3 + C]
             feed = {"y_t": y_in, "t": np.array([t], np.int64), "cond_feats": cond_feats, **maps}
             eps = self.sessions["denoiser"].run(feed)["eps"].astype(np.float64)  # [copies N, 3 + C]
             timer["numpy_s"] = timer.get("numpy_s", 0.0) + (t1 - t0)
@@ -370,7 +371,7 @@ class Pipeline:
         settings["gate"] = use_gate
         t5 = time.perf_counter()
         if (opts.semantics == "nearest-observed" or use_gate) and out_pts.shape[0]:
-            nearest, dist = NearestIndex(scan[:, :3]).query(out_pts)  # [M] closest observed point, metres
+            nearest, dist = NearestIndex(scan[:, :3], self.threads).query(out_pts)  # [M] closest observed point, m
             if opts.semantics == "nearest-observed":
                 probs = input_probs[nearest]  # [M, C]
         if use_gate:
