@@ -68,6 +68,17 @@ def provider_names() -> tuple[str, ...]:
     return tuple(PROVIDERS)
 
 
+def _add_session_flags(parser: argparse.ArgumentParser) -> None:
+    """``--provider`` and ``--precision``: how a command's onnxruntime sessions run."""
+    from diffssc_runtime.sessions import PRECISIONS
+
+    parser.add_argument("--provider", choices=list(provider_names()), default="cpu",
+                        help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
+    parser.add_argument("--precision", choices=list(PRECISIONS), default="fp32",
+                        help="graph files: fp32, or a variant written by `diffssc export --precision` "
+                             "(int8: the CPU one; fp16: for GPU providers)")
+
+
 def sampler_names() -> tuple[str, ...]:
     """The runtime's sampler names (imported when the parser is built)."""
     from diffssc_runtime.samplers import SAMPLER_NAMES
@@ -116,9 +127,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     """`diffssc export`."""
-    e = sub.add_parser("export", help="export the four ONNX graphs + manifest")
-    e.add_argument("--checkpoints", required=True, help="folder with segmenter/ diffusion/ refiner/ runs")
-    e.add_argument("--out", required=True, help="model folder to write")
+    from diffssc_runtime.sessions import VARIANT_PRECISIONS
+
+    e = sub.add_parser("export", help="export the four ONNX graphs + manifest (and int8 / fp16 variants)")
+    src = e.add_mutually_exclusive_group(required=True)
+    src.add_argument("--checkpoints", help="folder with segmenter/ diffusion/ refiner/ runs (writes --out)")
+    src.add_argument("--model", help="an exported model folder: only add the --precision variants to it")
+    e.add_argument("--out", default=None, help="model folder to write (with --checkpoints)")
+    e.add_argument("--precision", nargs="+", choices=list(VARIANT_PRECISIONS), default=[],
+                   help="also write these variants beside the fp32 graphs")
     e.set_defaults(target="export")
 
 
@@ -128,8 +145,7 @@ def _add_verify(sub: argparse._SubParsersAction) -> None:
     v.add_argument("model_dir")
     v.add_argument("--checkpoints", required=True)
     v.add_argument("--json", action="store_true")
-    v.add_argument("--provider", choices=list(provider_names()), default="cpu",
-                   help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
+    _add_session_flags(v)
     v.set_defaults(target="verify")
 
 
@@ -139,8 +155,7 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("scan", help="velodyne .bin / .ply / .npz file, a folder of them, or a dataset root "
                                 "(sequences/SS/velodyne/)")
     c.add_argument("--model", required=True, help="exported model folder")
-    c.add_argument("--provider", choices=list(provider_names()), default="cpu",
-                   help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
+    _add_session_flags(c)
     c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
     c.add_argument("--sampler", choices=list(sampler_names()), default=None)
     c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
@@ -216,8 +231,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true")
     b.add_argument("--repeats", type=int, default=None)
     b.add_argument("--model", default=None, help="model folder (step/pipeline)")
-    b.add_argument("--provider", choices=list(provider_names()), default="cpu",
-                   help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
+    _add_session_flags(b)
     b.add_argument("--config", default=None,
                    help="step/pipeline: a model of this config (tiny, cpu, paper or JSON) with seeded random weights; "
                         "train: the training config (default: cpu)")

@@ -179,11 +179,13 @@ def op_profile(onnx_path: Path, feed: dict[str, np.ndarray], runs: int = 3) -> d
 
 
 def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = None,
-               points: int | None = None, provider: str = "cpu", profile: bool = False) -> dict:
+               points: int | None = None, provider: str = "cpu", profile: bool = False,
+               precision: str = "fp32") -> dict:
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
     map build, next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
     model of that config with seeded random weights (``bench_models``); ``points``: the
-    denoiser's point count (the anchor of ``points x 1``; default the model's)."""
+    denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
+    ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32."""
     import onnx
     import torch
 
@@ -196,11 +198,12 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     from .bench_models import random_model
 
     torch.set_num_threads(THREADS)
-    model = random_model(config) if config else shipped_model(model_dir)
-    pipe = Pipeline.from_dir(model, THREADS, provider)
+    model = random_model(config, precision=precision) if config else shipped_model(model_dir)
+    pipe = Pipeline.from_dir(model, THREADS, provider, precision=precision)
     scan, source = reference_scan()
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
     feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
+    denoiser_file = pipe.sessions["denoiser"].path.name
     g, gc = pipe.graphs["denoiser"], pipe.graphs["condition"]
     cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"], workers=THREADS)
     numpy_ms = median_ms(lambda: denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"]), repeats)
@@ -217,13 +220,13 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
         "ort_over_gemm_bound": round(ort_ms / gemm_ms, 2), "numpy_step_ms": round(numpy_ms, 2),
         "numpy_share": round(numpy_ms / (numpy_ms + ort_ms), 3), "ort_speedup_vs_torch": round(torch_ms / ort_ms, 2),
         "points": int(feed["y_t"].shape[0]), "voxels_s1": int(feed["subm_s1_unperm"].shape[0]),
-        "nodes": len(onnx.load(str(Path(model) / "denoiser.onnx")).graph.node),
+        "nodes": len(onnx.load(str(Path(model) / denoiser_file)).graph.node),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-        "threads": THREADS, "provider": provider, "source": source, "model": str(model),
+        "threads": THREADS, "provider": provider, "precision": precision, "source": source, "model": str(model),
         "config": config or "shipped",
     }
     if profile:
-        result["profile"] = op_profile(Path(model) / "denoiser.onnx", feed)
+        result["profile"] = op_profile(Path(model) / denoiser_file, feed)
     return result
 
 
@@ -243,7 +246,7 @@ def bench_main(args: argparse.Namespace) -> int:
     if args.what == "sparse":
         result: object = bench_sparse(repeats)
     else:
-        result = bench_step(args.model, repeats, args.config, args.points, args.provider, args.profile)
+        result = bench_step(args.model, repeats, args.config, args.points, args.provider, args.profile, args.precision)
     if args.json:
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

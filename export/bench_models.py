@@ -23,26 +23,31 @@ def cache_root() -> Path:
     return Path(env) if env else Path.home() / ".cache" / "diffssc"
 
 
-def random_model(config: str, seed: int = 0, cache: Path | None = None) -> Path:
-    """The model folder of ``config`` (a name or a JSON file) with seeded random weights."""
+def random_model(config: str, seed: int = 0, cache: Path | None = None, precision: str = "fp32") -> Path:
+    """The model folder of ``config`` (a name or a JSON file) with seeded random weights; with a
+    ``precision`` other than fp32 its variant is written into the folder when missing."""
     import torch
 
     from diffssc.checkpoint import save_checkpoint
     from diffssc.config import NETS, load_config
     from diffssc.tasks import build_model
 
+    from diffssc_runtime.sessions import read_manifest
+
     from .onnx_export import export_model
+    from .precision import write_variants
 
     cfg = load_config(config)
     key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}".encode()).hexdigest()[:12]
     folder = (cache or cache_root()) / "bench-models" / f"{Path(config).stem}-{key}"
-    if (folder / "manifest.json").is_file():
-        return folder
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=folder.parent) as tmp:
-        for net in NETS:
-            torch.manual_seed(seed)
-            model = build_model(net, cfg)
-            save_checkpoint(Path(tmp) / net, net, 0, model, torch.optim.SGD(model.parameters(), lr=0.0), cfg)
-        export_model(tmp, folder, seed)
+    if not (folder / "manifest.json").is_file():
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=folder.parent) as tmp:
+            for net in NETS:
+                torch.manual_seed(seed)
+                model = build_model(net, cfg)
+                save_checkpoint(Path(tmp) / net, net, 0, model, torch.optim.SGD(model.parameters(), lr=0.0), cfg)
+            export_model(tmp, folder, seed)
+    if precision != "fp32" and precision not in read_manifest(folder).get("variants", {}):
+        write_variants(folder, [precision])
     return folder

@@ -246,6 +246,22 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
 
 
 def export_main(args) -> int:  # noqa: ANN001
-    manifest = export_model(args.checkpoints, args.out)
-    print(f"exported {len(manifest['graphs'])} graphs to {args.out} (weights {manifest['weights_sha256'][:12]})")
+    """``diffssc export --checkpoints DIR --out MODEL [--precision ...]`` or ``--model MODEL --precision ...``."""
+    from diffssc_runtime.errors import InputError
+
+    from .precision import write_variants
+
+    if args.checkpoints is not None:
+        if not args.out:
+            raise InputError("export --checkpoints needs --out (the model folder to write)")
+        model = args.out
+        manifest = export_model(args.checkpoints, model)
+        print(f"exported {len(manifest['graphs'])} graphs to {model} (weights {manifest['weights_sha256'][:12]})")
+    else:
+        if not args.precision:
+            raise InputError("export --model adds variants to a model folder: name them with --precision int8 fp16")
+        model = args.model
+    if args.precision:
+        manifest = write_variants(model, args.precision)
+        print(f"wrote the {', '.join(args.precision)} variants to {model} ({len(manifest['files'])} graph files)")
     return 0

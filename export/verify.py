@@ -13,6 +13,12 @@
      argmax classes agreeing on >= 99.9 % of points. The max and the number of diverging points
      are reported (a point crossing a voxel boundary may legitimately diverge).
 
+A reduced-precision variant (``--precision int8|fp16``, ``diffssc_export.precision``) is held
+to the float32 torch model with the bars of ``VARIANT_BARS`` instead: per graph the RMS of the
+difference relative to the RMS of the torch output; teacher-forced, the same relative RMS of
+each step's eps; free-running, the share of points within ``point_m`` of the torch loop and the
+class agreement.
+
 All failures are collected and raised together as one ``VerifyError`` naming each graph or loop
 and its max difference.
 """
@@ -45,6 +51,26 @@ POINT_TOL_M = 1e-3
 AGREE_FRACTION = 0.999
 
 
+@dataclass(frozen=True)
+class VariantBars:
+    """What a reduced-precision variant must meet against the float32 torch model."""
+
+    graph_rel_rms: float  # per graph: ||ort - torch|| / ||torch||
+    eps_rel_rms: float  # teacher-forced, every step: the same for eps
+    point_voxels: float  # free-running: a point "agrees" within this many denoiser voxels of the torch loop's
+    agree_fraction: float  # ... for at least this share of points, and as many argmax classes
+
+
+#: Bars per precision. Measured on the shipped model, real scan 00/000000 (`diffssc verify
+#: --precision P`): int8 graphs 0.05-1.3 % relative RMS, teacher-forced eps <= 0.46 %; free-running
+#: (50 steps) the chains drift apart like any two float orders would, 96 % of the points within
+#: 5 cm and 99.1 % within one voxel (0.2 m) for int8, 94 % / 98.75 % for fp16; classes agree on 100 %.
+VARIANT_BARS = {
+    "int8": VariantBars(graph_rel_rms=0.05, eps_rel_rms=0.02, point_voxels=1.0, agree_fraction=0.97),
+    "fp16": VariantBars(graph_rel_rms=0.02, eps_rel_rms=0.02, point_voxels=1.0, agree_fraction=0.97),
+}
+
+
 class VerifyError(DiffsscError):
     """Parity failures of an exported model; the message lists every failing check."""
 
@@ -65,14 +91,21 @@ def _diff(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
     return float(d.max()), float(d.max() / scale)
 
 
+def _rel_rms(a: np.ndarray, b: np.ndarray) -> float:
+    """``||a - b|| / ||b||`` in float64."""
+    b64 = np.asarray(b, np.float64)
+    return float(np.linalg.norm(np.asarray(a, np.float64) - b64) / max(float(np.linalg.norm(b64)), 1e-30))
+
+
 def _torch_graph(module, leading: int, feed: dict[str, np.ndarray], names: list[str]) -> np.ndarray:  # noqa: ANN001
     tensors = [torch.from_numpy(np.ascontiguousarray(feed[n])) for n in names]
     with torch.no_grad():
         return module(*tensors[:leading], dict(zip(names[leading:], tensors[leading:]))).numpy()
 
 
-def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Report) -> None:  # noqa: ANN001
-    """Step 1 of the module docstring."""
+def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Report,  # noqa: ANN001
+                  bars: VariantBars | None = None) -> None:
+    """Step 1 of the module docstring (``bars``: a variant's, else the fp32 ``spec.atol``)."""
     real = pipe.graph_feeds(scan)
     for name, (module, _, leading) in graphs.items():
         spec = specs[name]
@@ -80,11 +113,17 @@ def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Rep
             ort_out = pipe.sessions[name].run(feed)[spec.outputs[0]]
             ref = _torch_graph(module, leading, feed, spec.inputs)
             abs_d, rel_d = _diff(ort_out, ref)
-            ok = abs_d <= spec.atol
+            rel_rms = _rel_rms(ort_out, ref)
+            ok = abs_d <= spec.atol if bars is None else rel_rms <= bars.graph_rel_rms
             report.graphs.append({"graph": name, "inputs": source, "output": spec.outputs[0], "rows": int(ref.shape[0]),
-                                  "max_abs": abs_d, "max_rel": rel_d, "atol": spec.atol, "ok": ok})
-            if not ok:
+                                  "max_abs": abs_d, "max_rel": rel_d, "rel_rms": rel_rms, "atol": spec.atol, "ok": ok})
+            if ok:
+                continue
+            if bars is None:
                 report.failures.append(f"graph {name} ({source}): output {spec.outputs[0]} max abs diff {abs_d:.3g} > {spec.atol}")
+            else:
+                report.failures.append(f"graph {name} ({source}): output {spec.outputs[0]} relative RMS diff "
+                                       f"{rel_rms:.3g} > {bars.graph_rel_rms} ({pipe.precision})")
 
 
 @dataclass
@@ -112,8 +151,9 @@ def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInput
     return _LoopInputs(anchor.astype(np.float64), ort_feats, cond, adapter, seed)
 
 
-def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float]:  # noqa: ANN001
-    """The runtime loop, each step's ``y_t`` also given to torch: ``(y_0, max abs, outlier fraction)``."""
+def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float, float]:  # noqa: ANN001
+    """The runtime loop, each step's ``y_t`` also given to torch: ``(y_0, max abs, outlier
+    fraction, relative RMS)`` of the worst step."""
     from diffssc_runtime.samplers import residual_sample, seeded_noise
 
     seen: list[tuple[np.ndarray, int, np.ndarray]] = []
@@ -127,30 +167,37 @@ def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.n
     start, step_noise = seeded_noise(inp.seed)  # the noise of Pipeline.diffuse and seeded_reference_sample
     y_ort = residual_sample(recording, inp.anchor, start(inp.anchor.shape), pipe.sampler(name, steps), pipe.w_diag,
                             step_noise)
-    step_max, step_outliers = 0.0, 0.0  # outliers: worst step's fraction of entries beyond the allclose bar
+    step_max, step_outliers, step_rms = 0.0, 0.0, 0.0  # outliers: worst step's share beyond the allclose bar
     for y_t, t, eps in seen:
         e_t = inp.adapter(torch.from_numpy(y_t), t).numpy()
         d = np.abs(np.asarray(eps, np.float64) - e_t)
         step_max = max(step_max, float(d.max()))
         step_outliers = max(step_outliers, float((d > EPS_ATOL + EPS_RTOL * np.abs(e_t)).mean()))
-    return y_ort, step_max, step_outliers
+        step_rms = max(step_rms, _rel_rms(eps, e_t))
+    return y_ort, step_max, step_outliers, step_rms
 
 
-def _check_loop(pipe, inp: _LoopInputs, name: str, steps: int, final: bool, report: Report) -> None:  # noqa: ANN001
-    """One sampler at one step count: teacher-forced bar always, free-running bar when ``final``."""
+def _check_loop(pipe, inp: _LoopInputs, name: str, steps: int, final: bool, report: Report,  # noqa: ANN001
+                bars: VariantBars | None = None) -> None:
+    """One sampler at one step count: teacher-forced bar always, free-running bar when ``final``
+    (``bars``: a variant's, module docstring)."""
     from diffssc.diffusion import seeded_reference_sample
 
-    y_ort, step_max, step_outliers = _teacher_forced(pipe, inp, name, steps)
+    y_ort, step_max, step_outliers, step_rms = _teacher_forced(pipe, inp, name, steps)
     y_ref = seeded_reference_sample(inp.adapter, inp.anchor, pipe.sampler(name, steps), pipe.w_diag, inp.seed)
     dist = np.linalg.norm(y_ort[:, :3] - y_ref[:, :3], axis=1)
-    within = float((dist <= POINT_TOL_M).mean())
+    tol = POINT_TOL_M if bars is None else bars.point_voxels * float(pipe.graphs["denoiser"]["voxel_size"])
+    within = float((dist <= tol).mean())
     agree = float((y_ort[:, 3:].argmax(1) == y_ref[:, 3:].argmax(1)).mean())
     row = {"sampler": name, "steps": steps, "teacher_forced_eps_max_abs": step_max,
-           "teacher_forced_outlier_fraction": step_outliers,
-           "free_points_within_1mm": within, "free_max_dist_m": float(dist.max()),
-           "free_points_diverged": int((dist > POINT_TOL_M).sum()), "free_class_agreement": agree,
+           "teacher_forced_outlier_fraction": step_outliers, "teacher_forced_eps_rel_rms": step_rms,
+           "free_points_within_tol": within, "point_tol_m": tol, "free_max_dist_m": float(dist.max()),
+           "free_points_diverged": int((dist > tol).sum()), "free_class_agreement": agree,
            "points": int(inp.anchor.shape[0])}
     report.loops.append(row)
+    if bars is not None:
+        _check_variant_loop(row, bars, pipe.precision, final, report)
+        return
     if step_outliers > EPS_OUTLIER_FRACTION or step_max > EPS_MAX_ABS:
         report.failures.append(f"loop {name} S={steps} teacher-forced: {step_outliers:.3g} of the eps entries of a step "
                                f"beyond {EPS_ATOL} + {EPS_RTOL} |eps| (bar {EPS_OUTLIER_FRACTION}), max abs diff "
@@ -162,18 +209,31 @@ def _check_loop(pipe, inp: _LoopInputs, name: str, steps: int, final: bool, repo
         )
 
 
+def _check_variant_loop(row: dict[str, Any], bars: VariantBars, precision: str, final: bool, report: Report) -> None:
+    where = f"loop {row['sampler']} S={row['steps']} ({precision})"
+    if row["teacher_forced_eps_rel_rms"] > bars.eps_rel_rms:
+        report.failures.append(f"{where} teacher-forced: eps relative RMS diff {row['teacher_forced_eps_rel_rms']:.3g} "
+                               f"> {bars.eps_rel_rms}")
+    if final and min(row["free_points_within_tol"], row["free_class_agreement"]) < bars.agree_fraction:
+        report.failures.append(f"{where} free-running: {row['free_points_within_tol']:.4%} of points within "
+                               f"{row['point_tol_m']:g} m, {row['free_class_agreement']:.4%} classes agree (bar "
+                               f"{bars.agree_fraction:.0%})")
+
+
 def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
-                 samplers: tuple[str, ...] = SAMPLER_NAMES, seed: int = 0) -> None:
+                 samplers: tuple[str, ...] = SAMPLER_NAMES, seed: int = 0, bars: VariantBars | None = None) -> None:
     """Step 2 of the module docstring, for every sampler and step count."""
     inp = _loop_inputs(pipe, trained, scan, seed)
     for name in samplers:
         for s in steps:
-            _check_loop(pipe, inp, name, s, s == max(steps), report)
+            _check_loop(pipe, inp, name, s, s == max(steps), report, bars)
 
 
 def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarray | None = None,
-                 steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2, provider: str = "cpu") -> Report:
-    """Run every check; raises ``VerifyError`` listing all failures, else returns the report."""
+                 steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2, provider: str = "cpu",
+                 precision: str = "fp32") -> Report:
+    """Run every check on the ``precision`` graphs (fp32 or a variant, with its ``VARIANT_BARS``);
+    raises ``VerifyError`` listing all failures, else returns the report."""
     from diffssc_runtime.pipeline import Pipeline
 
     from diffssc_runtime.benchmarks import reference_scan
@@ -182,35 +242,37 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     from .specs import graph_specs
 
     torch.set_num_threads(threads)
-    pipe = Pipeline.from_dir(model_dir, threads, provider)
+    pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision)
+    bars = VARIANT_BARS.get(precision)
     trained = load_trained(checkpoints)
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
     if scan is None:
         scan = reference_scan()[0]
     report = Report()
-    verify_graphs(pipe, graphs, specs, scan, report)
-    verify_loops(pipe, trained, scan, report, steps)
+    verify_graphs(pipe, graphs, specs, scan, report, bars)
+    verify_loops(pipe, trained, scan, report, steps, bars=bars)
     if report.failures:
         raise VerifyError(f"{model_dir}: {len(report.failures)} parity check(s) failed:\n  " + "\n  ".join(report.failures))
     return report
 
 
 def format_report(report: Report) -> str:
-    lines = ["graph      inputs     output     rows     max_abs    max_rel    ok"]
+    lines = ["graph      inputs     output     rows     max_abs    max_rel    rel_rms    ok"]
     for r in report.graphs:
         lines.append(f"{r['graph']:<10} {r['inputs']:<10} {r['output']:<10} {r['rows']:<8} {r['max_abs']:<10.3g} "
-                     f"{r['max_rel']:<10.3g} {'yes' if r['ok'] else 'NO'}")
-    lines.append("sampler      S    eps_max(teacher)  within_1mm  max_dist_m  diverged  class_agree")
+                     f"{r['max_rel']:<10.3g} {r['rel_rms']:<10.3g} {'yes' if r['ok'] else 'NO'}")
+    lines.append("sampler      S    eps_max(teacher)  eps_rel_rms  within_tol (m)     max_dist_m  diverged  class_agree")
     for r in report.loops:
+        within = f"{r['free_points_within_tol']:.4%} ({r['point_tol_m']:g})"
         lines.append(f"{r['sampler']:<12} {r['steps']:<4} {r['teacher_forced_eps_max_abs']:<17.3g} "
-                     f"{r['free_points_within_1mm']:<11.4%} {r['free_max_dist_m']:<11.3g} {r['free_points_diverged']:<9} "
-                     f"{r['free_class_agreement']:.4%}")
+                     f"{r['teacher_forced_eps_rel_rms']:<12.3g} {within:<18} {r['free_max_dist_m']:<11.3g} "
+                     f"{r['free_points_diverged']:<9} {r['free_class_agreement']:.4%}")
     return "\n".join(lines)
 
 
 def verify_main(args: argparse.Namespace) -> int:
-    report = verify_model(args.model_dir, args.checkpoints, provider=args.provider)
+    report = verify_model(args.model_dir, args.checkpoints, provider=args.provider, precision=args.precision)
     if args.json:
         print(json.dumps(report.to_dict()))
     else:

@@ -38,6 +38,7 @@ class RunSpec:
         model_dir: exported model folder.  out: output root.  options: completion settings.
         threads: onnxruntime intra-op threads per worker (None: onnxruntime's default).
         provider: onnxruntime execution provider (``--provider``: cpu, cuda, tensorrt, openvino).
+        precision: graph files, fp32 or a variant of the model folder (``--precision``: int8, fp16).
         gate: ``"model"`` (the model folder's ``support_gate.json`` if any), ``"none"``, or the
             path of another gate JSON (``--support-gate``).
         labels: external labels / logits file (a single-scan run only).
@@ -50,6 +51,7 @@ class RunSpec:
     options: CompletionOptions = CompletionOptions()
     threads: int | None = None
     provider: str = "cpu"
+    precision: str = "fp32"
     gate: str = "model"
     labels: Path | None = None
     png: bool = True
@@ -70,7 +72,8 @@ class ScanOutcome:
 
 def load_pipeline(spec: RunSpec) -> Pipeline:
     """The run's ``Pipeline`` with the support gate ``spec.gate`` chose."""
-    pipe = Pipeline.from_dir(spec.model_dir, spec.threads, spec.provider, load_gate=spec.gate == "model")
+    pipe = Pipeline.from_dir(spec.model_dir, spec.threads, spec.provider, load_gate=spec.gate == "model",
+                             precision=spec.precision)
     if spec.gate not in ("model", "none"):
         pipe.support_gate = read_gate(spec.gate, str(pipe.manifest.get("weights_sha256", "")))
     return pipe
@@ -81,8 +84,10 @@ def run_header(pipe: Pipeline, spec: RunSpec) -> dict[str, Any]:
     gate = pipe.support_gate
     gate_sha = hashlib.sha256(json.dumps(gate.to_dict(), sort_keys=True).encode()).hexdigest() if gate else None
     labels = file_identity(spec.labels)["sha256"] if spec.labels is not None else None
-    return {"model": {"weights_sha256": pipe.manifest.get("weights_sha256"), "support_gate_sha256": gate_sha},
-            "settings": {**spec.options.to_dict(), "labels_sha256": labels}}
+    model = {"weights_sha256": pipe.manifest.get("weights_sha256"), "support_gate_sha256": gate_sha}
+    if pipe.precision != "fp32":  # fp32 runs keep the header of journals written before variants existed
+        model["precision"] = pipe.precision
+    return {"model": model, "settings": {**spec.options.to_dict(), "labels_sha256": labels}}
 
 
 def read_external_labels(path: Path) -> np.ndarray:

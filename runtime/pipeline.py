@@ -93,20 +93,25 @@ class Pipeline:
         self.w_diag = make_w_diag(self.num_classes, diff["sigma_p"], diff["sigma_s"])  # [3 + C]
         self.logit_map = diff["logit_map"]
         self.graphs = manifest["graphs"]
+        #: which graph files the sessions run (``sessions.PRECISIONS``)
+        self.precision = "fp32"
 
     @classmethod
     def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
-                 load_gate: bool = True) -> "Pipeline":
+                 load_gate: bool = True, precision: str = "fp32") -> "Pipeline":
         """Load ``model_dir`` (checks files, format version, manifest and class counts) and, with
         ``load_gate``, its support gate when the folder has one (``diffssc calibrate``; a gate
         of another export is refused). ``load_gate=False`` ignores the file (calibration, or
-        runs that bring their own gate or none). ``provider``: ``--provider`` (``sessions.PROVIDERS``)."""
-        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, provider))
+        runs that bring their own gate or none). ``provider``: ``--provider`` (``sessions.PROVIDERS``);
+        ``precision``: the graph files, fp32 or a variant (``sessions.PRECISIONS``)."""
+        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, provider, precision=precision))
         gate_path = Path(model_dir) / GATE_FILE
         gate = None
         if load_gate and gate_path.is_file():
             gate = read_gate(gate_path, str(manifest.get("weights_sha256", "")))
-        return cls(manifest, sessions, gate, threads)
+        pipe = cls(manifest, sessions, gate, threads)
+        pipe.precision = precision
+        return pipe
 
     # -- stages --------------------------------------------------------------------------
 

@@ -25,6 +25,12 @@ from .errors import InputError, ModelError
 FORMAT_VERSION = 1
 MANIFEST_KEY = "diffssc_manifest"
 GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
+#: ``--precision`` names: ``fp32`` is the export itself, the others are variants written beside it
+#: by ``diffssc export --precision`` (``diffssc_export.precision``) and listed under ``variants``.
+PRECISIONS = ("fp32", "int8", "fp16")
+VARIANT_PRECISIONS = PRECISIONS[1:]
+#: manifest.json entries the embedded manifests do not carry (written after the graphs)
+UNEMBEDDED = ("files", "variants")
 #: Top-level manifest entries the runtime reads, with their JSON types.
 REQUIRED: dict[str, type] = {
     "format_version": int, "weights_sha256": str, "num_classes": int, "diffusion": dict, "sampler": dict,
@@ -74,12 +80,13 @@ class SessionOptions:
     provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``) and the
     CPU memory arena: ``shared`` (default: one arena for every session of the process),
     ``session`` (onnxruntime's default: one arena per session) or ``off``; arenas grow in powers
-    of two. An arena keeps what it allocated for reuse and never returns it, so per-session
+    of two; ``precision`` picks the graph files (``fp32`` or a variant, ``PRECISIONS``). An arena keeps what it allocated for reuse and never returns it, so per-session
     arenas hold the sum of the four graphs' peaks (measured in docs/benchmarks.md, "Memory")."""
 
     threads: int | None = None
     provider: str = "cpu"
     cpu_arena: str = "shared"
+    precision: str = "fp32"
 
     def __post_init__(self) -> None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -87,6 +94,8 @@ class SessionOptions:
         if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= cpus):
             raise InputError(f"--threads must be an integer between 1 and {cpus} (the CPUs this process may use; "
                              f"more threads than CPUs only slow onnxruntime down), got {t!r}")
+        if self.precision not in PRECISIONS:
+            raise InputError(f"--precision {self.precision!r} is not one of {', '.join(PRECISIONS)}")
         if self.cpu_arena not in CPU_ARENAS:
             raise InputError(f"cpu_arena {self.cpu_arena!r} is not one of {', '.join(CPU_ARENAS)}")
         if self.provider not in PROVIDERS:
@@ -101,6 +110,26 @@ class SessionOptions:
     def providers(self) -> list[str]:
         """The onnxruntime provider list of :attr:`provider`."""
         return list(PROVIDERS[self.provider])
+
+
+def variant_file(fp32_file: str, precision: str) -> str:
+    """File name of the ``precision`` variant of a graph file (``denoiser.onnx`` -> ``denoiser.int8.onnx``)."""
+    return fp32_file if precision == "fp32" else f"{Path(fp32_file).stem}.{precision}.onnx"
+
+
+def graph_files(manifest: dict[str, Any], model_dir: Path, precision: str) -> dict[str, str]:
+    """The file of every graph at ``precision``; refuses a precision the folder has no variant of."""
+    if precision not in PRECISIONS:
+        raise InputError(f"--precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    if precision == "fp32":
+        return {g: manifest["graphs"][g]["file"] for g in GRAPHS}
+    variants = manifest.get("variants", {})
+    entry = variants.get(precision) if isinstance(variants, dict) else None
+    if not isinstance(entry, dict) or any(not isinstance(entry.get(g), str) for g in GRAPHS):
+        have = ", ".join(["fp32", *sorted(variants)]) if isinstance(variants, dict) else "fp32"
+        raise ModelError(f"{model_dir} has no {precision} variant (it has: {have}); write it with "
+                         f"`diffssc export --model {model_dir} --precision {precision}`")
+    return {g: entry[g] for g in GRAPHS}
 
 
 def file_sha256(path: Path) -> str:
@@ -180,7 +209,7 @@ class GraphSession:
         embedded = json.loads(embedded)
         if embedded.get("weights_sha256") != manifest.get("weights_sha256"):
             raise ModelError(f"{path} belongs to another export than {path.parent / 'manifest.json'}; re-export the folder")
-        edited = sorted(k for k in (set(embedded) | set(manifest)) - {"files"} if embedded.get(k) != manifest.get(k))
+        edited = sorted(k for k in (set(embedded) | set(manifest)) - set(UNEMBEDDED) if embedded.get(k) != manifest.get(k))
         if edited:
             raise ModelError(f"{path.parent / 'manifest.json'} differs from the manifest embedded in {path.name} "
                              f"(entries {edited}): it was edited; restore it or re-export the model "
@@ -198,10 +227,12 @@ class GraphSession:
 
 
 def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) -> tuple[dict[str, Any], dict[str, GraphSession]]:
-    """The manifest and one ``GraphSession`` per graph; checks class counts agree."""
+    """The manifest and one ``GraphSession`` per graph (the files of ``options.precision``);
+    checks class counts agree."""
     options = options or SessionOptions()
     manifest = read_manifest(model_dir)
-    sessions = {g: GraphSession(Path(model_dir) / manifest["graphs"][g]["file"], manifest, options) for g in GRAPHS}
+    files = graph_files(manifest, Path(model_dir), options.precision)
+    sessions = {g: GraphSession(Path(model_dir) / files[g], manifest, options) for g in GRAPHS}
     classes = {g: manifest["graphs"][g].get("num_classes") for g in GRAPHS}
     classes["manifest"] = manifest["num_classes"]
     if len(set(classes.values())) != 1:

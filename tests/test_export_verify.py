@@ -46,7 +46,7 @@ def test_verify_passes_per_graph_and_full_loop(tiny_model):
     }
     for r in report.loops:
         assert r["teacher_forced_eps_max_abs"] <= 1e-4 and r["teacher_forced_outlier_fraction"] == 0.0
-        assert r["free_points_within_1mm"] >= 0.999 and r["free_class_agreement"] >= 0.999
+        assert r["free_points_within_tol"] >= 0.999 and r["free_class_agreement"] >= 0.999
 
 
 def test_perturbed_weight_fails_naming_graph_and_diff(tiny_model, tmp_path):
