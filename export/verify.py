@@ -61,13 +61,15 @@ class VariantBars:
     agree_fraction: float  # ... for at least this share of points, and as many argmax classes
 
 
-#: Bars per precision. Measured on the shipped model, real scan 00/000000 (`diffssc verify
-#: --precision P`): int8 graphs 0.05-1.3 % relative RMS, teacher-forced eps <= 0.46 %; free-running
-#: (50 steps) the chains drift apart like any two float orders would, 96 % of the points within
-#: 5 cm and 99.1 % within one voxel (0.2 m) for int8, 94 % / 98.75 % for fp16; classes agree on 100 %.
+#: Bars per precision. Measured on the shipped model, random and real-scan inputs (`diffssc
+#: verify --precision P`, docs/export.md): int8 graphs 0.05-1.3 % relative RMS, teacher-forced eps
+#: <= 0.46 %, free-running 98.95-99.68 % of the points within one voxel (0.2 m); fp16 graphs
+#: 0.01-0.14 %, eps <= 0.09 %, 99.07-99.64 % within a voxel; classes agree on 100 % in every loop.
+#: Two free-running chains that round differently drift apart point by point (the sampler
+#: amplifies it; at 50 steps 96 % of the int8 points are within 5 cm), hence a voxel, not 1 mm.
 VARIANT_BARS = {
     "int8": VariantBars(graph_rel_rms=0.05, eps_rel_rms=0.02, point_voxels=1.0, agree_fraction=0.97),
-    "fp16": VariantBars(graph_rel_rms=0.02, eps_rel_rms=0.02, point_voxels=1.0, agree_fraction=0.97),
+    "fp16": VariantBars(graph_rel_rms=0.01, eps_rel_rms=0.005, point_voxels=1.0, agree_fraction=0.97),
 }
 
 

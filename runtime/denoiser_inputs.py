@@ -82,13 +82,18 @@ class ConditionIndex:
     num_rows: int
 
 
-def _point_offsets(points: np.ndarray, cond: ConditionIndex, voxel_size: float, batch: np.ndarray | None,
-                   copies: int, null_copies: tuple[bool, ...], drop: np.ndarray | None) -> np.ndarray:
-    """``[copies N, 3]`` float32 offsets of the points to their closest condition voxel centre."""
-    grid = np.asarray(points, dtype=np.float64)[:, :3] / voxel_size  # [N, 3] base-voxel units
+def _point_grid(points: np.ndarray, voxel_size: float, batch: np.ndarray | None) -> np.ndarray:
+    """``[N, 3]`` float64 point positions in (batch-shifted) base-voxel units."""
+    grid = np.asarray(points, dtype=np.float64)[:, :3] / voxel_size  # [N, 3]
     if batch is not None:
         grid[:, 0] += np.asarray(batch, dtype=np.int64) * BATCH_STRIDE
-    idx, _ = cond.index.query(2.0 * grid + TIE_BREAK)  # doubled units, like the voxel queries
+    return grid
+
+
+def _point_offsets(grid: np.ndarray, idx: np.ndarray, cond: ConditionIndex, voxel_size: float,
+                   batch: np.ndarray | None, null_copies: tuple[bool, ...], drop: np.ndarray | None) -> np.ndarray:
+    """``[copies N, 3]`` float32 offsets of the points (``grid``) to their closest condition voxel
+    centre (rows ``idx``)."""
     centres = (cond.pyramid.coords[0][idx] + 0.5).astype(np.float64)  # [N, 3] voxel units
     off = ((grid - centres) * voxel_size).astype(np.float32)  # [N, 3] metres
     if drop is not None:
@@ -155,11 +160,15 @@ def denoiser_inputs(
     pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
     out = dict(pyr.tensors)
     strides = level_strides(levels)
-    out["cond_offset"] = _point_offsets(points, cond, voxel_size, batch, copies, null_copies, drop)
-    for s in fusion_strides(levels):
-        coords = pyr.coords[strides.index(s)]  # [M_s, 3] (one copy)
-        centres = ((2 * coords + 1) * s).astype(np.float64) + TIE_BREAK  # [M_s, 3] doubled units
-        idx, _ = cond.index.query(centres)  # [M_s]
+    grid = _point_grid(points, voxel_size, batch)
+    fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
+    # every nearest-condition query of the step in one call (the same rows as one call each:
+    # queries are answered independently; one call starts the query threads once)
+    queries = [2.0 * grid + TIE_BREAK] + [((2 * c + 1) * s).astype(np.float64) + TIE_BREAK for s, c in fused]
+    found, _ = cond.index.query(np.concatenate(queries))  # doubled units
+    point_idx, *level_idx = np.split(found, np.cumsum([q.shape[0] for q in queries])[:-1])
+    out["cond_offset"] = _point_offsets(grid, point_idx, cond, voxel_size, batch, null_copies, drop)
+    for (s, coords), idx in zip(fused, level_idx):
         bid = voxel_batch_ids(coords, s)  # [M_s]
         if drop is not None:
             drop = np.asarray(drop, dtype=bool)

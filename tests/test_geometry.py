@@ -152,6 +152,32 @@ def test_nearest_index_matches_brute_force(q_points, t_points):
     np.testing.assert_allclose(dist, d_brute)
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_condition_alignment_is_the_exact_nearest_voxel(seed):
+    """``denoiser_inputs``' closest condition voxel of every point and of every fused voxel
+    (all answered by one KD-tree call) equals a brute-force argmin in doubled voxel units with
+    the tie-break offset (the nearest is unique), and the point offsets follow from it."""
+    from diffssc_runtime.denoiser_inputs import TIE_BREAK, condition_inputs, denoiser_inputs, fusion_strides
+
+    rng = np.random.default_rng(seed)
+    vs, levels = 0.2, 3
+    cond_pts = rng.uniform(-3, 3, (400, 3))
+    pts = rng.uniform(-4, 4, (900, 3))
+    cond = condition_inputs(cond_pts, vs, levels, workers=2)
+    maps = denoiser_inputs(pts, cond, vs, levels)
+    centres = (2 * cond.pyramid.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units
+
+    def brute(q: np.ndarray) -> np.ndarray:
+        return (((q[:, None, :] + TIE_BREAK) - centres[None]) ** 2).sum(-1).argmin(axis=1)
+
+    nearest = brute(2 * pts / vs)
+    expected = ((pts / vs - (cond.pyramid.coords[0][nearest] + 0.5)) * vs).astype(np.float32)
+    np.testing.assert_array_equal(maps["cond_offset"], expected)
+    pyr = build_pyramid(pts, vs, levels)
+    for i, s in enumerate(fusion_strides(levels)):
+        np.testing.assert_array_equal(maps[f"cond_idx_s{s}"], brute(((2 * pyr.coords[i] + 1) * s).astype(np.float64)))
+
+
 def test_grid_cells_floor_and_bounds():
     pts = np.array([[0.0, 0.0, 0.0], [0.19, -0.01, 0.5], [1.1, 0.0, 0.0], [-0.1, 0.3, 0.3]])
     ijk, inside = g.grid_cells(pts, np.array([-0.2, -0.2, 0.0]), 0.2, (6, 3, 3))
