@@ -61,7 +61,8 @@ def complete_main(args: argparse.Namespace) -> int:
         raise InputError("--labels works with a single scan file, not a folder")
     SessionOptions(args.threads, args.provider)  # refuse bad --threads / --provider before any work
     spec = RunSpec(model_dir=Path(args.model), out=out, options=completion_options(args), threads=args.threads,
-                   provider=args.provider, precision=args.precision, gate=_gate(args), labels=Path(args.labels) if args.labels else None,
+                   provider=args.provider, precision=args.precision, cpu_arena=args.cpu_arena, gate=_gate(args),
+                   labels=Path(args.labels) if args.labels else None,
                    progress=args.ray is None and sys.stderr.isatty())
     check_writable_dir(out, "--out")
     _stop_on_sigterm()

@@ -69,14 +69,17 @@ def provider_names() -> tuple[str, ...]:
 
 
 def _add_session_flags(parser: argparse.ArgumentParser) -> None:
-    """``--provider`` and ``--precision``: how a command's onnxruntime sessions run."""
-    from diffssc_runtime.sessions import PRECISIONS
+    """``--provider``, ``--precision`` and ``--cpu-arena``: how a command's onnxruntime sessions run."""
+    from diffssc_runtime.sessions import CPU_ARENAS, PRECISIONS
 
     parser.add_argument("--provider", choices=list(provider_names()), default="cpu",
                         help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
     parser.add_argument("--precision", choices=list(PRECISIONS), default="fp32",
                         help="graph files: fp32, or a variant written by `diffssc export --precision` "
                              "(int8: the CPU one; fp16: for GPU providers)")
+    parser.add_argument("--cpu-arena", choices=list(CPU_ARENAS), default="shared",
+                        help="onnxruntime's CPU memory arena: shared (one for all sessions, default), session "
+                             "(one per session) or off (least memory, slower; docs/benchmarks.md)")
 
 
 def sampler_names() -> tuple[str, ...]:

@@ -180,12 +180,13 @@ def op_profile(onnx_path: Path, feed: dict[str, np.ndarray], runs: int = 3) -> d
 
 def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = None,
                points: int | None = None, provider: str = "cpu", profile: bool = False,
-               precision: str = "fp32") -> dict:
+               precision: str = "fp32", cpu_arena: str = "shared") -> dict:
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
     map build, next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
     model of that config with seeded random weights (``bench_models``); ``points``: the
     denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
-    ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32."""
+    ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32;
+    ``cpu_arena``: ``SessionOptions.cpu_arena``."""
     import onnx
     import torch
 
@@ -199,7 +200,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
 
     torch.set_num_threads(THREADS)
     model = random_model(config, precision=precision) if config else shipped_model(model_dir)
-    pipe = Pipeline.from_dir(model, THREADS, provider, precision=precision)
+    pipe = Pipeline.from_dir(model, THREADS, provider, precision=precision, cpu_arena=cpu_arena)
     scan, source = reference_scan()
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
     feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
@@ -246,7 +247,8 @@ def bench_main(args: argparse.Namespace) -> int:
     if args.what == "sparse":
         result: object = bench_sparse(repeats)
     else:
-        result = bench_step(args.model, repeats, args.config, args.points, args.provider, args.profile, args.precision)
+        result = bench_step(args.model, repeats, args.config, args.points, args.provider, args.profile, args.precision,
+                            args.cpu_arena)
     if args.json:
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

@@ -233,7 +233,7 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
 
 def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarray | None = None,
                  steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2, provider: str = "cpu",
-                 precision: str = "fp32") -> Report:
+                 precision: str = "fp32", cpu_arena: str = "shared") -> Report:
     """Run every check on the ``precision`` graphs (fp32 or a variant, with its ``VARIANT_BARS``);
     raises ``VerifyError`` listing all failures, else returns the report."""
     from diffssc_runtime.pipeline import Pipeline
@@ -244,7 +244,7 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     from .specs import graph_specs
 
     torch.set_num_threads(threads)
-    pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision)
+    pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
     bars = VARIANT_BARS.get(precision)
     trained = load_trained(checkpoints)
     graphs = graph_modules(trained)
@@ -274,7 +274,8 @@ def format_report(report: Report) -> str:
 
 
 def verify_main(args: argparse.Namespace) -> int:
-    report = verify_model(args.model_dir, args.checkpoints, provider=args.provider, precision=args.precision)
+    report = verify_model(args.model_dir, args.checkpoints, provider=args.provider, precision=args.precision,
+                          cpu_arena=args.cpu_arena)
     if args.json:
         print(json.dumps(report.to_dict()))
     else:

@@ -39,6 +39,7 @@ class RunSpec:
         threads: onnxruntime intra-op threads per worker (None: onnxruntime's default).
         provider: onnxruntime execution provider (``--provider``: cpu, cuda, tensorrt, openvino).
         precision: graph files, fp32 or a variant of the model folder (``--precision``: int8, fp16).
+        cpu_arena: onnxruntime's CPU memory arena (``--cpu-arena``: shared, session, off).
         gate: ``"model"`` (the model folder's ``support_gate.json`` if any), ``"none"``, or the
             path of another gate JSON (``--support-gate``).
         labels: external labels / logits file (a single-scan run only).
@@ -52,6 +53,7 @@ class RunSpec:
     threads: int | None = None
     provider: str = "cpu"
     precision: str = "fp32"
+    cpu_arena: str = "shared"
     gate: str = "model"
     labels: Path | None = None
     png: bool = True
@@ -73,7 +75,7 @@ class ScanOutcome:
 def load_pipeline(spec: RunSpec) -> Pipeline:
     """The run's ``Pipeline`` with the support gate ``spec.gate`` chose."""
     pipe = Pipeline.from_dir(spec.model_dir, spec.threads, spec.provider, load_gate=spec.gate == "model",
-                             precision=spec.precision)
+                             precision=spec.precision, cpu_arena=spec.cpu_arena)
     if spec.gate not in ("model", "none"):
         pipe.support_gate = read_gate(spec.gate, str(pipe.manifest.get("weights_sha256", "")))
     return pipe

@@ -98,13 +98,14 @@ class Pipeline:
 
     @classmethod
     def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
-                 load_gate: bool = True, precision: str = "fp32") -> "Pipeline":
+                 load_gate: bool = True, precision: str = "fp32", cpu_arena: str = "shared") -> "Pipeline":
         """Load ``model_dir`` (checks files, format version, manifest and class counts) and, with
         ``load_gate``, its support gate when the folder has one (``diffssc calibrate``; a gate
         of another export is refused). ``load_gate=False`` ignores the file (calibration, or
         runs that bring their own gate or none). ``provider``: ``--provider`` (``sessions.PROVIDERS``);
-        ``precision``: the graph files, fp32 or a variant (``sessions.PRECISIONS``)."""
-        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, provider, precision=precision))
+        ``precision``: the graph files, fp32 or a variant (``sessions.PRECISIONS``); ``cpu_arena``:
+        ``SessionOptions.cpu_arena`` (memory against speed; no output byte changes)."""
+        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, provider, cpu_arena, precision))
         gate_path = Path(model_dir) / GATE_FILE
         gate = None
         if load_gate and gate_path.is_file():

@@ -1,4 +1,4 @@
-"""``--provider``: execution providers by name, refused when this onnxruntime lacks them."""
+"""``--provider``: execution providers by name, refused when this onnxruntime lacks them; ``--cpu-arena``."""
 
 from __future__ import annotations
 
@@ -45,3 +45,22 @@ def test_complete_refuses_a_missing_provider_before_any_work(tmp_path) -> None: 
     assert run.returncode == 2
     assert "--provider cuda: this onnxruntime has no CUDAExecutionProvider (available here: cpu" in run.stderr
     assert not out.exists()
+
+
+def test_cpu_arena_choices_give_the_same_outputs(tiny_model) -> None:  # noqa: ANN001
+    """``--cpu-arena`` trades memory for speed and changes no output value."""
+    from helpers import small_scan
+
+    from diffssc_runtime.pipeline import Pipeline
+
+    feeds = None
+    outs = {}
+    for arena in ("shared", "session", "off"):
+        pipe = Pipeline.from_dir(tiny_model["model"], threads=2, cpu_arena=arena)
+        feeds = feeds or pipe.graph_feeds(small_scan(2))
+        outs[arena] = pipe.sessions["denoiser"].run(feeds["denoiser"])
+    for arena in ("session", "off"):
+        for name, value in outs[arena].items():
+            assert (value == outs["shared"][name]).all(), (arena, name)
+    with pytest.raises(InputError, match="cpu_arena 'pooled' is not one of shared, session, off"):
+        SessionOptions(cpu_arena="pooled")
