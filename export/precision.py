@@ -39,7 +39,8 @@ from onnx import TensorProto, helper, numpy_helper
 
 from diffssc_runtime.errors import ModelError
 from diffssc_runtime.io_utils import atomic_write_bytes
-from diffssc_runtime.sessions import GRAPHS, VARIANT_PRECISIONS, file_sha256, read_manifest, variant_file
+from diffssc_runtime.sessions import (GRAPHS, VARIANT_PRECISIONS, check_recorded_sha256, file_sha256, read_manifest,
+                                     variant_file)
 
 
 #: precisions whose variant also lowers the Linear layers (Gemm). int8 keeps them in float32:
@@ -188,10 +189,7 @@ def _prune(graph: onnx.GraphProto) -> None:
     for node in reversed(list(graph.node)):
         if any(o in needed for o in node.output):
             kept.append(node)
-            needed.update(i for i in node.input if i)
-            for attr in node.attribute:  # subgraph inputs (If / Loop) count as read
-                for sub in ([attr.g] if attr.type == onnx.AttributeProto.GRAPH else []):
-                    needed.update(i for n in sub.node for i in n.input)
+            needed.update(i for i in node.input if i)  # (the exported graphs have no subgraphs)
     del graph.node[:]
     graph.node.extend(reversed(kept))
     inits = [t for t in graph.initializer if t.name in needed]
@@ -237,8 +235,7 @@ def write_variants(model_dir: str | Path, precisions: list[str]) -> dict:
         entry = {}
         for g in GRAPHS:
             src = model_dir / manifest["graphs"][g]["file"]
-            if file_sha256(src) != files.get(src.name):
-                raise ModelError(f"{src} does not match the sha256 in {model_dir / 'manifest.json'}; re-export the model")
+            check_recorded_sha256(src, manifest)
             name = variant_file(src.name, precision)
             converted, _ = variant_model(onnx.load(str(src)), precision)
             atomic_write_bytes(model_dir / name, converted.SerializeToString())

@@ -80,7 +80,8 @@ class Pipeline:
     """Scan completion with an exported model folder (``diffssc export``)."""
 
     def __init__(self, manifest: dict[str, Any], sessions: dict[str, GraphSession],
-                 support_gate: SupportGateConfig | None = None, threads: int | None = None) -> None:
+                 support_gate: SupportGateConfig | None = None, threads: int | None = None,
+                 precision: str = "fp32") -> None:
         self.manifest = manifest
         #: threads of the numpy side's parallel parts (the condition queries of every step)
         self.threads = int(threads or 1)
@@ -94,7 +95,7 @@ class Pipeline:
         self.logit_map = diff["logit_map"]
         self.graphs = manifest["graphs"]
         #: which graph files the sessions run (``sessions.PRECISIONS``)
-        self.precision = "fp32"
+        self.precision = precision
 
     @classmethod
     def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
@@ -110,9 +111,7 @@ class Pipeline:
         gate = None
         if load_gate and gate_path.is_file():
             gate = read_gate(gate_path, str(manifest.get("weights_sha256", "")))
-        pipe = cls(manifest, sessions, gate, threads)
-        pipe.precision = precision
-        return pipe
+        return cls(manifest, sessions, gate, threads, precision)
 
     # -- stages --------------------------------------------------------------------------
 

@@ -80,8 +80,9 @@ class SessionOptions:
     provider by its ``--provider`` name (``cpu``, ``cuda``, ``tensorrt``, ``openvino``) and the
     CPU memory arena: ``shared`` (default: one arena for every session of the process),
     ``session`` (onnxruntime's default: one arena per session) or ``off``; arenas grow in powers
-    of two; ``precision`` picks the graph files (``fp32`` or a variant, ``PRECISIONS``). An arena keeps what it allocated for reuse and never returns it, so per-session
-    arenas hold the sum of the four graphs' peaks (measured in docs/benchmarks.md, "Memory")."""
+    of two. An arena keeps what it allocated for reuse and never returns it, so per-session
+    arenas hold the sum of the four graphs' peaks (measured in docs/benchmarks.md, "Memory").
+    ``precision`` picks the graph files (``fp32`` or a variant, ``PRECISIONS``)."""
 
     threads: int | None = None
     provider: str = "cpu"
@@ -118,9 +119,8 @@ def variant_file(fp32_file: str, precision: str) -> str:
 
 
 def graph_files(manifest: dict[str, Any], model_dir: Path, precision: str) -> dict[str, str]:
-    """The file of every graph at ``precision``; refuses a precision the folder has no variant of."""
-    if precision not in PRECISIONS:
-        raise InputError(f"--precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+    """The file of every graph at ``precision`` (a ``PRECISIONS`` name, ``SessionOptions``
+    checks it); refuses a precision the folder has no variant of."""
     if precision == "fp32":
         return {g: manifest["graphs"][g]["file"] for g in GRAPHS}
     variants = manifest.get("variants", {})
@@ -139,6 +139,16 @@ def file_sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 22), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def check_recorded_sha256(path: Path, manifest: dict[str, Any]) -> None:
+    """Refuse a graph file whose sha256 is not the one ``manifest['files']`` records for it."""
+    expected = manifest["files"].get(path.name)
+    if expected is None:
+        raise ModelError(f"{path.parent / 'manifest.json'} records no sha256 for {path.name}; re-export the model")
+    if file_sha256(path) != expected:
+        raise ModelError(f"{path} does not match the sha256 in {path.parent / 'manifest.json'}: the file was "
+                         "changed or is corrupt; restore it or re-export the model folder")
 
 
 def _check_structure(manifest: object, path: Path) -> None:
@@ -185,12 +195,7 @@ class GraphSession:
 
         if not path.is_file():
             raise ModelError(f"ONNX file missing: {path} (re-export the model folder)")
-        expected = manifest["files"].get(path.name)
-        if expected is None:
-            raise ModelError(f"{path.parent / 'manifest.json'} records no sha256 for {path.name}; re-export the model")
-        if file_sha256(path) != expected:
-            raise ModelError(f"{path} does not match the sha256 in {path.parent / 'manifest.json'}: the file was "
-                             "changed or is corrupt; restore it or re-export the model folder")
+        check_recorded_sha256(path, manifest)
         opts = ort.SessionOptions()
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
