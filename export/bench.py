@@ -207,7 +207,11 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     denoiser_file = pipe.sessions["denoiser"].path.name
     g, gc = pipe.graphs["denoiser"], pipe.graphs["condition"]
     cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"], workers=THREADS)
-    numpy_ms = median_ms(lambda: denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"]), repeats)
+    def numpy_step() -> None:  # a step with nothing kept from a step before (a completion's first)
+        cond.memo.clear()
+        denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"])
+
+    numpy_ms = median_ms(numpy_step, repeats)
     ort_ms = median_ms(lambda: pipe.sessions["denoiser"].run(feed), repeats)
     torch.manual_seed(0)
     net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()

@@ -4,8 +4,9 @@ The variants are rewritten from the fp32 ONNX files and written beside them
 (``denoiser.int8.onnx``, ...); ``manifest.json`` lists them under ``variants`` with their
 sha256 in ``files``, and each variant embeds the same manifest as the fp32 graph it came from.
 
-* **int8** (dynamic quantization of the sparse convs): weights int8, symmetric, one scale per
-  kernel offset and output channel; activations quantized per call and per row (``activation``),
+* **int8** (dynamic quantization of the sparse convs): weights in 7 bits (``WEIGHT_QMAX``),
+  symmetric, one scale per output channel shared by the kernel offsets; activations quantized
+  per call and per row (``activation``),
   so nothing is calibrated and the noise level of a sampler step cannot fall outside a
   calibrated range. onnxruntime's ``quantize_dynamic`` only reaches a MatMul whose weight is an
   initializer, and its activations get one scale per tensor; a sparse conv's batched MatMul takes
@@ -54,13 +55,23 @@ def _initializers(graph: onnx.GraphProto) -> dict[str, onnx.TensorProto]:
     return {t.name: t for t in graph.initializer}
 
 
+#: Largest |int8 weight|: 7 bits. onnxruntime's uint8 x int8 kernel on x86 CPUs without VNNI
+#: (AVX2, e.g. AMD Zen 2/3) adds two uint8 x int8 products in int16 with saturation
+#: (``vpmaddubsw``); with the activation's zero point 128 the uint8 values reach 255, so full
+#: int8 weights (+-127) overflowed it: the segmenter's int8 graph was off by 18 % RMS on such a
+#: CPU, against 0.7-1 % with 7-bit weights (2 x 255 x 63 = 32130 fits int16). onnxruntime's own
+#: quantizer calls this ``reduce_range``.
+WEIGHT_QMAX = 63
+
+
 def _int8_weight(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric int8 conv weights ``[K, C_in, C_out]`` and one float32 scale per output channel
-    ``[C_out]`` (max |w| / 127 over offsets and inputs). One scale for all offsets lets it
-    leave the pair sum: it multiplies the ``[N_out, C_out]`` conv output, not every pair."""
-    scale = np.abs(w).max(axis=(0, 1)).astype(np.float32) / 127.0  # [C_out]
+    """Symmetric 7-bit conv weights ``[K, C_in, C_out]`` as int8 and one float32 scale per output
+    channel ``[C_out]`` (max |w| / ``WEIGHT_QMAX`` over offsets and inputs). One scale for all
+    offsets lets it leave the pair sum: it multiplies the ``[N_out, C_out]`` conv output, not
+    every pair."""
+    scale = np.abs(w).max(axis=(0, 1)).astype(np.float32) / np.float32(WEIGHT_QMAX)  # [C_out]
     scale = np.where(scale > 0, scale, np.float32(1.0)).astype(np.float32)
-    return np.clip(np.rint(w / scale), -127, 127).astype(np.int8), scale
+    return np.clip(np.rint(w / scale), -WEIGHT_QMAX, WEIGHT_QMAX).astype(np.int8), scale
 
 
 class _Rewriter:

@@ -28,12 +28,13 @@ scans (as long as each scan has condition points).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import InputError
-from .geometry import NearestIndex
+from .geometry import NearestIndex, encode_keys
 from .pyramid import BATCH_STRIDE, Pyramid, build_pyramid, level_strides
 
 #: Offset of the queries (doubled base-voxel units) that makes lattice ties unique.
@@ -75,11 +76,33 @@ class ConditionIndex:
         index: nearest-neighbour index over the (batch-shifted) stride-1 voxel centres, in
             doubled base-voxel units (``2 c + 1``).
         num_rows: M_c, the number of condition rows; ``num_rows`` itself means NULL.
+        memo: per fused stride, the voxel keys of the previous :func:`denoiser_inputs` call and
+            their nearest condition rows (sorted keys ``[M]``, rows ``[M]``). A voxel centre is
+            the same query whenever its voxel is active again, so a sampler step asks the
+            KD-tree only about the voxels that were not active at the step before (85-99 %
+            persist from one DDIM step to the next): the same rows, fewer queries.
     """
 
     pyramid: Pyramid
     index: NearestIndex
     num_rows: int
+    memo: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, compare=False, repr=False)
+
+    def voxel_rows(self, stride: int, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The memo's answers for voxels ``coords`` ``[M, 3]`` at ``stride``: rows ``[M]`` int64
+        (-1 where not known) and the keys ``[M]`` to :meth:`remember` once the rest are found."""
+        keys = encode_keys(coords)  # [M], ascending (pyramid levels are key-sorted)
+        rows = np.full(keys.shape[0], -1, dtype=np.int64)
+        if stride in self.memo:
+            old_keys, old_rows = self.memo[stride]
+            pos = np.minimum(np.searchsorted(old_keys, keys), old_keys.shape[0] - 1)  # [M]; a level is never empty
+            hit = old_keys[pos] == keys
+            rows[hit] = old_rows[pos[hit]]
+        return rows, keys
+
+    def remember(self, stride: int, keys: np.ndarray, rows: np.ndarray) -> None:
+        """Keep this call's answers at ``stride`` for the next call (replacing the older ones)."""
+        self.memo[stride] = (keys, rows)
 
 
 def _point_grid(points: np.ndarray, voxel_size: float, batch: np.ndarray | None) -> np.ndarray:
@@ -101,6 +124,23 @@ def _point_offsets(grid: np.ndarray, idx: np.ndarray, cond: ConditionIndex, voxe
         off[np.asarray(drop, dtype=bool)[scan]] = 0.0
     zeros = np.zeros_like(off)
     return np.concatenate([zeros if n else off for n in null_copies])
+
+
+def _voxel_rows(fused: list[tuple[int, np.ndarray]], cond: ConditionIndex) -> list[np.ndarray]:
+    """Closest condition row ``[M_s]`` of every fused voxel (``(stride, coords [M_s, 3])``):
+    the centre ``(2 c + 1) s`` in doubled base-voxel units, moved by ``TIE_BREAK``. Voxels the
+    memo knows are not asked again; the others of every stride go to the KD-tree in one call
+    (queries are answered independently, so the rows are those of one call each)."""
+    known = [cond.voxel_rows(s, c) for s, c in fused]  # ([M_s] rows or -1, [M_s] keys)
+    todo = [np.flatnonzero(rows < 0) for rows, _ in known]  # [n_s] voxels to ask
+    queries = [((2 * c[i] + 1) * s).astype(np.float64) + TIE_BREAK for (s, c), i in zip(fused, todo)]  # [n_s, 3]
+    found, _ = cond.index.query(np.concatenate(queries)) if queries else (np.zeros(0, np.int64), None)
+    level_idx = []
+    for (s, _), (rows, keys), i, f in zip(fused, known, todo, np.split(found, np.cumsum([len(i) for i in todo])[:-1])):
+        rows[i] = f
+        cond.remember(s, keys, rows)
+        level_idx.append(rows)
+    return level_idx
 
 
 def condition_inputs(
@@ -157,16 +197,16 @@ def denoiser_inputs(
         null_copies = tuple(c == 1 for c in range(copies)) if copies == 2 else (False,) * copies
     if len(null_copies) != copies:
         raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
-    pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
+    grid = _point_grid(points, voxel_size, batch)  # [N, 3]
+    with ThreadPoolExecutor(1) as pool:
+        # the points' nearest-condition query (the step's largest) runs while the pyramid is built
+        point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK)  # doubled units
+        pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
+        strides = level_strides(levels)
+        fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
+        level_idx = _voxel_rows(fused, cond)
+        point_idx = point_query.result()[0]  # [N]
     out = dict(pyr.tensors)
-    strides = level_strides(levels)
-    grid = _point_grid(points, voxel_size, batch)
-    fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
-    # every nearest-condition query of the step in one call (the same rows as one call each:
-    # queries are answered independently; one call starts the query threads once)
-    queries = [2.0 * grid + TIE_BREAK] + [((2 * c + 1) * s).astype(np.float64) + TIE_BREAK for s, c in fused]
-    found, _ = cond.index.query(np.concatenate(queries))  # doubled units
-    point_idx, *level_idx = np.split(found, np.cumsum([q.shape[0] for q in queries])[:-1])
     out["cond_offset"] = _point_offsets(grid, point_idx, cond, voxel_size, batch, null_copies, drop)
     for (s, coords), idx in zip(fused, level_idx):
         bid = voxel_batch_ids(coords, s)  # [M_s]

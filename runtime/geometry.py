@@ -235,35 +235,34 @@ def submanifold_map(keys: np.ndarray) -> KernelMap:
     For output voxel ``o`` and offset ``d`` the input is the voxel at ``o + d`` if active.
     Cost: one ``searchsorted`` per (dx, dy) column for the half-space of offsets with
     ``(dx, dy) > (0, 0)``; z-neighbours are found among the next sorted positions (keys of one
-    column are contiguous in z), and the opposite offsets are the same pairs swapped.
+    column are contiguous in z), and the opposite offsets are the same pairs swapped. Pairs of
+    one offset are in ascending output row.
     """
     keys = np.asarray(keys, dtype=np.int64)
     m = keys.shape[0]
     if m == 0:
         raise InputError("kernel map of an empty voxel set")
-    rows = np.arange(m, dtype=np.int64)
     ins: list[np.ndarray | None] = [None] * 27
     outs: list[np.ndarray | None] = [None] * 27
     padded = np.append(keys, np.full(3, np.iinfo(np.int64).max))  # [M + 3], guards for the +j probes
     for dx, dy in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1)):
-        col = key_delta(np.array([dx, dy, 0]))
         if dx == 0 and dy == 0:
             # Same column: o + (0,0,1) is the next key if active.
-            below = rows[padded[1 : m + 1] == keys + 1]
+            below = np.flatnonzero(padded[1 : m + 1] == keys + 1)
             pairs = {1: (below + 1, below)}
         else:
-            base = keys + col - 1  # key of (o + (dx, dy, -1))
-            pos = np.searchsorted(keys, base)  # first candidate row
+            base = keys + (key_delta(np.array([dx, dy, 0])) - 1)  # [M] key of o + (dx, dy, -1)
+            pos = np.searchsorted(keys, base)  # [M] first candidate row
+            # keys are unique and ascending, so the candidates pos + j (j = 0, 1, 2) lie at
+            # increasing key distances d_j >= j from base: z-offset dz = v - 1 hits at most one j <= v
+            dist = [padded[pos + j] - base for j in range(3)]  # 3 x [M]
             pairs = {}
-            for dz in (-1, 0, 1):
-                target = base + (dz + 1)
-                hit = np.full(m, m, dtype=np.int64)
-                for j in range(3):
-                    cand = pos + j
-                    ok = padded[cand] == target  # keys are unique: at most one j hits
-                    hit[ok] = cand[ok]
-                sel = hit < m
-                pairs[dz] = (hit[sel], rows[sel])
+            for v in range(3):
+                hit = np.full(m, -1, dtype=np.int64)
+                for j in range(v, -1, -1):
+                    hit[dist[j] == v] = j
+                rows = np.flatnonzero(hit >= 0)
+                pairs[v - 1] = (pos[rows] + hit[rows], rows)
         for dz, (inp, out) in pairs.items():
             k = 9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)
             ins[k], outs[k] = inp, out
@@ -383,50 +382,37 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> 
         offsets: kernel offset of each group of ``kmap``.
         chunk: rows per GEMM chunk (default: ``chunk_size`` of the map).
     """
-    groups_in = [kmap.in_idx[kmap.splits[g] : kmap.splits[g + 1]] for g in range(kmap.num_offsets)]
-    groups_out = [kmap.out_idx[kmap.splits[g] : kmap.splits[g + 1]] for g in range(kmap.num_offsets)]
-    offs = list(offsets)
-    if kmap.has_identity:
-        ident = np.arange(kmap.num_out, dtype=np.int64)
-        groups_in.append(ident)
-        groups_out.append(ident)
-        offs.append(CENTER_3)
-    num_k = (max(offs) + 1) if offs else 1
+    splits = [int(v) for v in kmap.splits]
+    groups = [(k, kmap.in_idx[a:b], kmap.out_idx[a:b]) for k, a, b in zip(offsets, splits[:-1], splits[1:])]
     m = kmap.num_out
+    if kmap.has_identity:
+        ident = np.arange(m, dtype=np.int64)
+        groups.append((CENTER_3, ident, ident))
+    num_k = max((k for k, _, _ in groups), default=0) + 1
+    sizes = [gin.shape[0] for _, gin, _ in groups]
     if chunk is None:
-        chunk = chunk_size(sum(len(o) for o in groups_out), len(groups_out))
-    count = np.zeros(m, dtype=np.int64)
-    for o in groups_out:
-        count[o] += 1  # unique within a group
+        chunk = chunk_size(sum(sizes), len(groups))
+    count = np.bincount(kmap.out_idx, minlength=m) + int(kmap.has_identity)  # [M] pairs per row (unique within a group)
     if m and count.min() == 0:
         raise InputError("conv plan: an output row has no input pair (every active site needs one)")
     rowperm = np.argsort(count.astype(np.uint8), kind="stable")  # rows by pair count (<= 27): radix sort
     unperm = np.empty(m, dtype=np.int64)
     unperm[rowperm] = np.arange(m, dtype=np.int64)
-    start = np.zeros(m, dtype=np.int64)
-    start[rowperm] = np.concatenate([[0], np.cumsum(count[rowperm])[:-1]]) if m else start
-    fill = np.zeros(m, dtype=np.int64)
-    total = int(count.sum())
-    pairs = np.empty(total, dtype=np.int64)
-    gathers, chunk_offset = [], []
+    fill = np.empty(m, dtype=np.int64)  # next free position of each row in ``pairs``
+    fill[rowperm] = np.cumsum(count[rowperm]) - count[rowperm]
+    nch = [-(-n // chunk) for n in sizes]  # chunks per group
+    gather = np.zeros(sum(nch) * chunk, dtype=np.int64)  # padding slots read row 0 and are never read back
+    pairs = np.empty(int(count.sum()), dtype=np.int64)
     slot0 = 0
-    for k, gin, gout in zip(offs, groups_in, groups_out):
-        n = gin.shape[0]
-        if n == 0:
-            continue
-        nch = -(-n // chunk)
-        pad = nch * chunk - n
-        gathers.append(gin)
-        if pad:
-            gathers.append(np.zeros(pad, dtype=np.int64))  # padding slots: never read back
-        chunk_offset.append(np.full(nch, k, dtype=np.int64))
-        pairs[start[gout] + fill[gout]] = slot0 + np.arange(n, dtype=np.int64)
+    for (_, gin, gout), n, c in zip(groups, sizes, nch):
+        gather[slot0 : slot0 + n] = gin
+        pairs[fill[gout]] = np.arange(slot0, slot0 + n, dtype=np.int64)  # a row's pairs in group order
         fill[gout] += 1
-        slot0 += nch * chunk
+        slot0 += c * chunk
+    chunk_offset = np.repeat(np.array([k for k, _, _ in groups], dtype=np.int64), nch)  # [num_chunks]
     blocks_c = np.bincount(count, minlength=num_k + 1)[1 : num_k + 1] * np.arange(1, num_k + 1)
     blocks = np.concatenate([[0], np.cumsum(blocks_c)]).astype(np.int64)
-    cat = lambda xs: np.concatenate(xs).astype(np.int64) if xs else np.zeros(0, np.int64)  # noqa: E731
-    return ConvPlan(cat(gathers).reshape(-1, chunk), cat(chunk_offset), pairs, blocks, unperm)
+    return ConvPlan(gather.reshape(-1, chunk), chunk_offset, pairs, blocks, unperm)
 
 
 class NearestIndex:

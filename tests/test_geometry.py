@@ -155,27 +155,55 @@ def test_nearest_index_matches_brute_force(q_points, t_points):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_condition_alignment_is_the_exact_nearest_voxel(seed):
     """``denoiser_inputs``' closest condition voxel of every point and of every fused voxel
-    (all answered by one KD-tree call) equals a brute-force argmin in doubled voxel units with
-    the tie-break offset (the nearest is unique), and the point offsets follow from it."""
+    equals a brute-force argmin in doubled voxel units with the tie-break offset (the nearest
+    is unique), and the point offsets follow from it: at every step of a sequence of moving
+    clouds, where the condition's memo answers the voxels active at the step before (some
+    stay, some move, a third of the cloud jumps) and the KD-tree the rest."""
     from diffssc_runtime.denoiser_inputs import TIE_BREAK, condition_inputs, denoiser_inputs, fusion_strides
 
     rng = np.random.default_rng(seed)
     vs, levels = 0.2, 3
     cond_pts = rng.uniform(-3, 3, (400, 3))
-    pts = rng.uniform(-4, 4, (900, 3))
     cond = condition_inputs(cond_pts, vs, levels, workers=2)
-    maps = denoiser_inputs(pts, cond, vs, levels)
     centres = (2 * cond.pyramid.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units
 
     def brute(q: np.ndarray) -> np.ndarray:
         return (((q[:, None, :] + TIE_BREAK) - centres[None]) ** 2).sum(-1).argmin(axis=1)
 
-    nearest = brute(2 * pts / vs)
-    expected = ((pts / vs - (cond.pyramid.coords[0][nearest] + 0.5)) * vs).astype(np.float32)
-    np.testing.assert_array_equal(maps["cond_offset"], expected)
-    pyr = build_pyramid(pts, vs, levels)
-    for i, s in enumerate(fusion_strides(levels)):
-        np.testing.assert_array_equal(maps[f"cond_idx_s{s}"], brute(((2 * pyr.coords[i] + 1) * s).astype(np.float64)))
+    pts = rng.uniform(-4, 4, (900, 3))
+    for step in range(4):
+        maps = denoiser_inputs(pts, cond, vs, levels)
+        nearest = brute(2 * pts / vs)
+        expected = ((pts / vs - (cond.pyramid.coords[0][nearest] + 0.5)) * vs).astype(np.float32)
+        np.testing.assert_array_equal(maps["cond_offset"], expected)
+        pyr = build_pyramid(pts, vs, levels)
+        for i, s in enumerate(fusion_strides(levels)):
+            want = brute(((2 * pyr.coords[i] + 1) * s).astype(np.float64))
+            np.testing.assert_array_equal(maps[f"cond_idx_s{s}"], want, err_msg=f"step {step}, stride {s}")
+        assert set(cond.memo) == set(fusion_strides(levels))
+        pts = pts + rng.normal(0, 0.05, pts.shape)  # most voxels stay active
+        pts[: 300] = rng.uniform(-4, 4, (300, 3))  # new voxels
+
+
+def test_condition_memo_changes_no_input():
+    """A condition index that has seen other clouds (copies, batches, another cloud) gives every
+    denoiser input exactly as a fresh one."""
+    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+
+    rng = np.random.default_rng(3)
+    vs, levels = 0.2, 4
+    batch_c = np.repeat([0, 1], 300)
+    cond_pts = rng.uniform(-3, 3, (600, 3))
+    used = condition_inputs(cond_pts, vs, levels, batch=batch_c)
+    for _ in range(3):
+        pts = rng.uniform(-4, 4, (800, 3))
+        batch = np.repeat([0, 1], 400)
+        for kwargs in ({"batch": batch}, {"batch": batch, "copies": 2}, {"batch": batch, "drop": np.array([False, True])}):
+            got = denoiser_inputs(pts, used, vs, levels, **kwargs)
+            want = denoiser_inputs(pts, condition_inputs(cond_pts, vs, levels, batch=batch_c), vs, levels, **kwargs)
+            assert got.keys() == want.keys()
+            for k in want:
+                np.testing.assert_array_equal(got[k], want[k], err_msg=k)
 
 
 def test_grid_cells_floor_and_bounds():

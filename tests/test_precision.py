@@ -19,7 +19,7 @@ from helpers import small_scan
 from diffssc.cli import main
 from diffssc.sparse import SparseConv3d
 from diffssc_export.onnx_export import export_onnx
-from diffssc_export.precision import variant_model
+from diffssc_export.precision import WEIGHT_QMAX, variant_model
 from diffssc_export.specs import GraphSpec, pyramid_axes
 from diffssc_export.verify import VARIANT_BARS, verify_model
 from diffssc_runtime.errors import ModelError
@@ -63,7 +63,9 @@ def _run(model: onnx.ModelProto, feed: dict[str, np.ndarray]) -> np.ndarray:
 
 def test_int8_conv_computes_the_documented_quantization(tmp_path):
     """The int8 graph equals a numpy evaluation of the scheme: per-row symmetric uint8
-    activations (zero point 128), int8 weights with one scale per output channel."""
+    activations (zero point 128), 7-bit weights with one scale per output channel. On a CPU
+    without VNNI this also catches int16 saturation of onnxruntime's uint8 x int8 kernel
+    (full 8-bit weights failed it there by up to 0.77 absolute)."""
     conv, feed, kmap, path = _one_conv(tmp_path)
     variant, counts = variant_model(onnx.load(str(path)), "int8")
     assert counts == {"convs": 1, "linears": 0}
@@ -72,8 +74,8 @@ def test_int8_conv_computes_the_documented_quantization(tmp_path):
     x, w = feed["x"].astype(np.float64), conv.weight.detach().numpy().astype(np.float64)  # [N, C_in], [27, C_in, C_out]
     rs = np.maximum(np.abs(x).max(1, keepdims=True).astype(np.float32) * np.float32(1 / 127), np.float32(1e-30))
     q = np.clip(np.rint(feed["x"] / rs), -128, 127).astype(np.float64)  # round half to even, as QuantizeLinear
-    ws = (np.abs(w).max(axis=(0, 1)) / 127.0).astype(np.float32)
-    wq = np.clip(np.rint(w / ws), -127, 127)
+    ws = (np.abs(w).max(axis=(0, 1)) / np.float32(WEIGHT_QMAX)).astype(np.float32)
+    wq = np.clip(np.rint(w / ws), -WEIGHT_QMAX, WEIGHT_QMAX)
     out = np.zeros((kmap.num_out, w.shape[2]))
     pairs = [(kmap.in_idx[a:b], kmap.out_idx[a:b], k) for a, b, k in zip(kmap.splits[:-1], kmap.splits[1:], SUBM_GROUP_OFFSETS)]
     ident = np.arange(kmap.num_out)
