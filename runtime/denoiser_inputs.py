@@ -54,7 +54,7 @@ def fusion_strides(levels: int) -> list[int]:
 def voxel_batch_ids(coords: np.ndarray, stride: int) -> np.ndarray:
     """Scan index ``[M]`` of voxels at ``stride`` from their (batch-shifted) coordinates."""
     x = np.asarray(coords, dtype=np.int64)[:, 0] * stride  # base-voxel x, shifted by b * BATCH_STRIDE
-    return np.floor_divide(x + BATCH_STRIDE // 2, BATCH_STRIDE).astype(np.int64)
+    return np.floor_divide(x + BATCH_STRIDE // 2, BATCH_STRIDE).astype(np.int64, copy=False)
 
 
 def _check_extent(points: np.ndarray, voxel_size: float) -> None:
@@ -199,8 +199,11 @@ def denoiser_inputs(
         raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
     grid = _point_grid(points, voxel_size, batch)  # [N, 3]
     with ThreadPoolExecutor(1) as pool:
-        # the points' nearest-condition query (the step's largest) runs while the pyramid is built
-        point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK)  # doubled units
+        # the points' nearest-condition query (the step's largest) runs while this thread builds
+        # the pyramid, on the index's threads but one (faster than all of them: 2.29 s against
+        # 2.48 s of numpy in a shipped completion on 2 threads, three runs each)
+        workers = max(1, cond.index.workers - 1)
+        point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK, workers)  # doubled units
         pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
         strides = level_strides(levels)
         fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
@@ -216,6 +219,6 @@ def denoiser_inputs(
                 raise InputError(f"drop has {drop.shape[0]} entries but the batch has scan id {bid.max()}")
             idx = np.where(drop[bid], cond.num_rows, idx)
         null = np.full_like(idx, cond.num_rows)
-        out[f"cond_idx_s{s}"] = np.concatenate([null if n else idx for n in null_copies]).astype(np.int64)
-        out[f"batch_s{s}"] = np.tile(bid, copies).astype(np.int64)
+        out[f"cond_idx_s{s}"] = np.concatenate([null if n else idx for n in null_copies]).astype(np.int64, copy=False)
+        out[f"batch_s{s}"] = np.tile(bid, copies).astype(np.int64, copy=False)
     return out

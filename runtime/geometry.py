@@ -161,7 +161,7 @@ def voxelize_coords(coords: np.ndarray) -> Voxelization:
     point_to_voxel = np.empty_like(voxel_of_sorted)
     point_to_voxel[order] = voxel_of_sorted
     offsets = np.append(starts, sorted_keys.shape[0]).astype(np.int64)  # [M + 1]
-    return Voxelization(decode_keys(uniq), uniq, point_to_voxel, order.astype(np.int64), offsets)
+    return Voxelization(decode_keys(uniq), uniq, point_to_voxel, order.astype(np.int64, copy=False), offsets)
 
 
 def voxelize(points: np.ndarray, voxel_size: float) -> Voxelization:
@@ -225,7 +225,7 @@ class KernelMap:
 def _from_groups(ins: list[np.ndarray], outs: list[np.ndarray], num_in: int, num_out: int, identity: bool) -> KernelMap:
     sizes = np.array([len(g) for g in ins], dtype=np.int64)
     splits = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
-    cat = lambda gs: np.concatenate(gs).astype(np.int64) if gs else np.zeros(0, np.int64)  # noqa: E731
+    cat = lambda gs: np.concatenate(gs).astype(np.int64, copy=False) if gs else np.zeros(0, np.int64)  # noqa: E731
     return KernelMap(cat(ins), cat(outs), splits, num_in, num_out, identity)
 
 
@@ -435,10 +435,11 @@ class NearestIndex:
         self.workers = int(workers)
         self._tree = cKDTree(targets, balanced_tree=False, compact_nodes=False)
 
-    def query(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query."""
+    def query(self, queries: np.ndarray, workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query, on
+        ``workers`` threads (default the index's)."""
         queries = np.asarray(queries, dtype=np.float64)
         if queries.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        dist, idx = self._tree.query(queries, k=1, workers=self.workers)
-        return idx.astype(np.int64), dist
+        dist, idx = self._tree.query(queries, k=1, workers=self.workers if workers is None else workers)
+        return idx.astype(np.int64, copy=False), dist
