@@ -79,8 +79,9 @@ class ConditionIndex:
         memo: per fused stride, the voxel keys of the previous :func:`denoiser_inputs` call and
             their nearest condition rows (sorted keys ``[M]``, rows ``[M]``). A voxel centre is
             the same query whenever its voxel is active again, so a sampler step asks the
-            KD-tree only about the voxels that were not active at the step before (85-99 %
-            persist from one DDIM step to the next): the same rows, fewer queries.
+            KD-tree only about the voxels that were not active at the step before (69-100 %
+            stay active from one DDIM step to the next, more at coarser strides): the same
+            rows, fewer queries.
     """
 
     pyramid: Pyramid
@@ -143,6 +144,23 @@ def _voxel_rows(fused: list[tuple[int, np.ndarray]], cond: ConditionIndex) -> li
     return level_idx
 
 
+def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
+                         batch: np.ndarray | None, copies: int
+                         ) -> tuple[Pyramid, list[tuple[int, np.ndarray]], np.ndarray, list[np.ndarray]]:
+    """The pyramid, its fused levels ``(stride, coords)``, and the closest condition row of every
+    point ``[N]`` and fused voxel ``[M_s]``. The points' query (the step's largest) runs while
+    this thread builds the pyramid, on the index's threads but one (faster than on all of them:
+    2.29 s against 2.48 s of numpy in a shipped completion on 2 threads, three runs each)."""
+    with ThreadPoolExecutor(1) as pool:
+        workers = max(1, cond.index.workers - 1)
+        point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK, workers)  # doubled units
+        pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
+        strides = level_strides(levels)
+        fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
+        level_idx = _voxel_rows(fused, cond)
+        return pyr, fused, point_query.result()[0], level_idx
+
+
 def condition_inputs(
     cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None, workers: int = 1
 ) -> ConditionIndex:
@@ -198,17 +216,7 @@ def denoiser_inputs(
     if len(null_copies) != copies:
         raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
     grid = _point_grid(points, voxel_size, batch)  # [N, 3]
-    with ThreadPoolExecutor(1) as pool:
-        # the points' nearest-condition query (the step's largest) runs while this thread builds
-        # the pyramid, on the index's threads but one (faster than all of them: 2.29 s against
-        # 2.48 s of numpy in a shipped completion on 2 threads, three runs each)
-        workers = max(1, cond.index.workers - 1)
-        point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK, workers)  # doubled units
-        pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
-        strides = level_strides(levels)
-        fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
-        level_idx = _voxel_rows(fused, cond)
-        point_idx = point_query.result()[0]  # [N]
+    pyr, fused, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, voxel_size, levels, batch, copies)
     out = dict(pyr.tensors)
     out["cond_offset"] = _point_offsets(grid, point_idx, cond, voxel_size, batch, null_copies, drop)
     for (s, coords), idx in zip(fused, level_idx):
