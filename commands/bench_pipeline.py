@@ -35,7 +35,8 @@ def measure(model: str, threads: int, steps: int, provider: str = "cpu", precisi
     seconds = time.perf_counter() - t0
     numpy_s, ort_s = res.timings.get("numpy_s", 0.0), res.timings.get("ort_s", 0.0)
     return {"pipeline_s": round(seconds, 2),
-            "numpy_share": round(numpy_s / (numpy_s + ort_s), 3) if numpy_s + ort_s else None, "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            "numpy_share": round(numpy_s / (numpy_s + ort_s), 3) if numpy_s + ort_s else None,
+            "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "steps": steps, "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
             "sampler": res.settings["sampler"], "timings": {k: round(v, 3) for k, v in res.timings.items()},
             "source": source, "threads": threads, "provider": provider, "precision": precision,

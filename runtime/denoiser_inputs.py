@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .geometry import NearestIndex, encode_keys
+from .geometry import NearestIndex
 from .pyramid import BATCH_STRIDE, Pyramid, build_pyramid, level_strides
 
 #: Offset of the queries (doubled base-voxel units) that makes lattice ties unique.
@@ -89,17 +89,16 @@ class ConditionIndex:
     num_rows: int
     memo: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, compare=False, repr=False)
 
-    def voxel_rows(self, stride: int, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The memo's answers for voxels ``coords`` ``[M, 3]`` at ``stride``: rows ``[M]`` int64
-        (-1 where not known) and the keys ``[M]`` to :meth:`remember` once the rest are found."""
-        keys = encode_keys(coords)  # [M], ascending (pyramid levels are key-sorted)
+    def voxel_rows(self, stride: int, keys: np.ndarray) -> np.ndarray:
+        """The memo's answers ``[M]`` int64 (-1 where not known) for the voxels of ascending
+        ``keys`` ``[M]`` (``Pyramid.keys``) at ``stride``."""
         rows = np.full(keys.shape[0], -1, dtype=np.int64)
         if stride in self.memo:
             old_keys, old_rows = self.memo[stride]
             pos = np.minimum(np.searchsorted(old_keys, keys), old_keys.shape[0] - 1)  # [M]; a level is never empty
             hit = old_keys[pos] == keys
             rows[hit] = old_rows[pos[hit]]
-        return rows, keys
+        return rows
 
     def remember(self, stride: int, keys: np.ndarray, rows: np.ndarray) -> None:
         """Keep this call's answers at ``stride`` for the next call (replacing the older ones)."""
@@ -127,21 +126,21 @@ def _point_offsets(grid: np.ndarray, idx: np.ndarray, cond: ConditionIndex, voxe
     return np.concatenate([zeros if n else off for n in null_copies])
 
 
-def _voxel_rows(fused: list[tuple[int, np.ndarray]], cond: ConditionIndex) -> list[np.ndarray]:
-    """Closest condition row ``[M_s]`` of every fused voxel (``(stride, coords [M_s, 3])``):
+def _voxel_rows(pyr: Pyramid, fused: list[int], cond: ConditionIndex) -> list[np.ndarray]:
+    """Closest condition row ``[M_s]`` of every voxel of the levels at the ``fused`` strides:
     the centre ``(2 c + 1) s`` in doubled base-voxel units, moved by ``TIE_BREAK``. Voxels the
     memo knows are not asked again; the others of every stride go to the KD-tree in one call
     (queries are answered independently, so the rows are those of one call each)."""
-    known = [cond.voxel_rows(s, c) for s, c in fused]  # ([M_s] rows or -1, [M_s] keys)
-    todo = [np.flatnonzero(rows < 0) for rows, _ in known]  # [n_s] voxels to ask
-    queries = [((2 * c[i] + 1) * s).astype(np.float64) + TIE_BREAK for (s, c), i in zip(fused, todo)]  # [n_s, 3]
+    levels = [level_strides(len(pyr.coords)).index(s) for s in fused]  # pyramid level of each stride
+    known = [cond.voxel_rows(s, pyr.keys[lv]) for s, lv in zip(fused, levels)]  # [M_s] rows or -1
+    todo = [np.flatnonzero(rows < 0) for rows in known]  # [n_s] voxels to ask
+    queries = [((2 * pyr.coords[lv][i] + 1) * s).astype(np.float64) + TIE_BREAK
+               for s, lv, i in zip(fused, levels, todo)]  # [n_s, 3]
     found, _ = cond.index.query(np.concatenate(queries)) if queries else (np.zeros(0, np.int64), None)
-    level_idx = []
-    for (s, _), (rows, keys), i, f in zip(fused, known, todo, np.split(found, np.cumsum([len(i) for i in todo])[:-1])):
+    for s, lv, rows, i, f in zip(fused, levels, known, todo, np.split(found, np.cumsum([len(i) for i in todo])[:-1])):
         rows[i] = f
-        cond.remember(s, keys, rows)
-        level_idx.append(rows)
-    return level_idx
+        cond.remember(s, pyr.keys[lv], rows)
+    return known
 
 
 def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
@@ -157,7 +156,7 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
         pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
         strides = level_strides(levels)
         fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
-        level_idx = _voxel_rows(fused, cond)
+        level_idx = _voxel_rows(pyr, fusion_strides(levels), cond)
         return pyr, fused, point_query.result()[0], level_idx
 
 

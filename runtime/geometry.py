@@ -298,7 +298,7 @@ def downsample(coords: np.ndarray) -> Downsample:
     child = coords & 1  # [M_f, 3] offset inside the parent
     k_of = child[:, 0] * 4 + child[:, 1] * 2 + child[:, 2]  # [M_f]
     fine_rows = np.arange(m_f, dtype=np.int64)
-    order = np.argsort(k_of, kind="stable")
+    order = np.argsort(k_of.astype(np.uint8), kind="stable")  # offsets 0..7: radix sort
     counts = np.bincount(k_of, minlength=8)
     splits = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     kmap = KernelMap(fine_rows[order], coarse.point_to_voxel[order], splits, m_f, coarse.num_voxels, False)

@@ -59,11 +59,13 @@ class Pyramid:
         tensors: graph inputs by name (``pyramid_names``), int64.
         coords: voxel coordinates ``[M_s, 3]`` per level (of one copy), stride 1 first.
         voxel_size: base voxel edge in metres.
+        keys: ``encode_keys`` of ``coords`` per level (ascending).
     """
 
     tensors: dict[str, np.ndarray]
     coords: list[np.ndarray]
     voxel_size: float
+    keys: list[np.ndarray]
 
     @property
     def num_voxels(self) -> list[int]:
@@ -112,9 +114,10 @@ def build_pyramid(
     }
     strides = level_strides(levels)
     level_coords, level_keys = vox.coords, vox.keys
-    all_coords = []
+    all_coords, all_keys = [], []
     for i, s in enumerate(strides):
         all_coords.append(level_coords)
+        all_keys.append(level_keys)
         subm: KernelMap = submanifold_map(level_keys).tiled(copies)
         _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS))
         if i + 1 < len(strides):
@@ -123,4 +126,4 @@ def build_pyramid(
             _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS))
             _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS))
             level_coords, level_keys = down.coords, down.keys
-    return Pyramid({k: out[k] for k in pyramid_names(levels)}, all_coords, float(voxel_size))
+    return Pyramid({k: out[k] for k in pyramid_names(levels)}, all_coords, float(voxel_size), all_keys)
