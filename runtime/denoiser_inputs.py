@@ -144,20 +144,17 @@ def _voxel_rows(pyr: Pyramid, fused: list[int], cond: ConditionIndex) -> list[np
 
 
 def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
-                         batch: np.ndarray | None, copies: int
-                         ) -> tuple[Pyramid, list[tuple[int, np.ndarray]], np.ndarray, list[np.ndarray]]:
-    """The pyramid, its fused levels ``(stride, coords)``, and the closest condition row of every
-    point ``[N]`` and fused voxel ``[M_s]``. The points' query (the step's largest) runs while
+                         batch: np.ndarray | None, copies: int) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
+    """The pyramid and the closest condition row of every point ``[N]`` and of every voxel
+    ``[M_s]`` of the fused strides. The points' query (the step's largest) runs while
     this thread builds the pyramid, on the index's threads but one (faster than on all of them:
     2.29 s against 2.48 s of numpy in a shipped completion on 2 threads, three runs each)."""
     with ThreadPoolExecutor(1) as pool:
         workers = max(1, cond.index.workers - 1)
         point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK, workers)  # doubled units
         pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
-        strides = level_strides(levels)
-        fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
         level_idx = _voxel_rows(pyr, fusion_strides(levels), cond)
-        return pyr, fused, point_query.result()[0], level_idx
+        return pyr, point_query.result()[0], level_idx
 
 
 def condition_inputs(
@@ -215,7 +212,9 @@ def denoiser_inputs(
     if len(null_copies) != copies:
         raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
     grid = _point_grid(points, voxel_size, batch)  # [N, 3]
-    pyr, fused, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, voxel_size, levels, batch, copies)
+    pyr, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, voxel_size, levels, batch, copies)
+    strides = level_strides(levels)
+    fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
     out = dict(pyr.tensors)
     out["cond_offset"] = _point_offsets(grid, point_idx, cond, voxel_size, batch, null_copies, drop)
     for (s, coords), idx in zip(fused, level_idx):
