@@ -26,6 +26,7 @@ from typing import Any, Callable
 from diffssc_runtime.config_base import ConfigSection, to_plain
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.formats import V_SPHERE_RADIUS
+from diffssc_runtime.geometry import MAX_PARTS
 from diffssc_runtime.samplers import SamplerConfig
 
 from .diffusion import DiffusionConfig
@@ -66,13 +67,24 @@ def _check_widths(name: str, enc: list[int], dec: list[int]) -> None:
 
 @dataclass
 class UNetConfig(_Section):
-    """Widths of a :class:`diffssc.sparse.SparseUNet`: ``levels = len(enc)``."""
+    """Widths of a :class:`diffssc.sparse.SparseUNet`: ``levels = len(enc)``.
+
+    ``plan_parts``: the parts of every conv plan in the exported graph
+    (``diffssc_runtime.geometry.conv_plan``): a conv multiplies and reduces one part of its
+    output rows at a time, so its intermediate buffers stay near ``PART_PAIRS`` pairs up to
+    ``plan_parts x PART_PAIRS`` pairs. Only the graph's structure depends on it (the weights and
+    the outputs do not): 1 for small clouds, 8 at the paper's 180k points.
+    """
 
     enc: list[int] = field(default_factory=lambda: [8, 8, 16, 16])
     dec: list[int] = field(default_factory=lambda: [16, 8, 8])
+    plan_parts: int = 1
 
     def __post_init__(self) -> None:
         _check_widths("UNetConfig", self.enc, self.dec)
+        if isinstance(self.plan_parts, bool) or not isinstance(self.plan_parts, int) \
+                or not 1 <= self.plan_parts <= MAX_PARTS:
+            raise InputError(f"UNetConfig: plan_parts must be an integer in [1, {MAX_PARTS}], got {self.plan_parts!r}")
 
     @property
     def levels(self) -> int:

@@ -34,56 +34,66 @@ def _bounds(blocks: Tensor) -> list[int]:
 def sparse_conv_eager(
     x: Tensor,  # [N_in, C_in]
     weight: Tensor,  # [K, C_in, C_out]
-    gather: Tensor,  # [S / chunk, chunk] padded pair slots -> input row
+    gather: Tensor,  # [S / chunk, chunk] padded pair slots -> input row, part after part
     chunks: Tensor,  # [S / chunk] kernel offset per chunk
-    pairs: Tensor,  # [P] pair slots grouped by output row, in block order
-    blocks: Tensor,  # [K + 1] block boundaries in `pairs`
+    pairs: Tensor,  # [P] pair slots (from the part's first) grouped by output row, in block order
+    blocks: Tensor,  # [B, K + 1] block boundaries in `pairs` of each part
+    spans: Tensor,  # [B + 1] part boundaries in the chunks
     unperm: Tensor,  # [N_out] block position of each output row
 ) -> Tensor:
     """Sparse convolution ``out[o] = sum_(i, k) W_k x[i]`` over the pairs of a ``ConvPlan``.
 
-    gather -> one batched GEMM (a chunk of pairs per kernel offset) -> per pair-count
-    block, gather the contributions and ReduceSum -> restore row order. No scatter at all, so
-    the result is deterministic on any thread count (``diffssc_runtime.geometry.ConvPlan``).
+    Part by part: gather -> one batched GEMM (a chunk of pairs per kernel offset) -> per
+    pair-count block, gather the contributions and ReduceSum; then restore row order. No
+    scatter at all, so the result is deterministic on any thread count; one part's products
+    are alive at a time (``diffssc_runtime.geometry.ConvPlan``).
     """
     cin, cout = weight.shape[1], weight.shape[2]
-    xg = x.index_select(0, gather.reshape(-1)).reshape(gather.shape[0], gather.shape[1], cin)  # [S/ch, ch, C_in]
-    contrib = torch.bmm(xg, weight.index_select(0, chunks)).reshape(-1, cout)  # [S, C_out]
-    bounds = _bounds(blocks)
+    spans_at = _bounds(spans)
     parts = []
-    for c in range(1, len(bounds)):
-        a, b = bounds[c - 1], bounds[c]
-        torch._check(b >= a)
-        torch._check(b <= pairs.shape[0])
-        torch._check((b - a) % c == 0)
-        rows = contrib.index_select(0, pairs[a:b]).reshape(-1, c, cout)  # [n_c, c, C_out]
-        parts.append(rows.sum(dim=1))  # [n_c, C_out]
+    for b in range(blocks.shape[0]):
+        s0, s1 = spans_at[b], spans_at[b + 1]
+        torch._check(s1 >= s0)
+        torch._check(s1 <= gather.shape[0])
+        g = gather[s0:s1]  # [S_b / chunk, chunk]
+        xg = x.index_select(0, g.reshape(-1)).reshape(g.shape[0], g.shape[1], cin)  # [S_b/ch, ch, C_in]
+        contrib = torch.bmm(xg, weight.index_select(0, chunks[s0:s1])).reshape(-1, cout)  # [S_b, C_out]
+        bounds = _bounds(blocks[b])
+        for c in range(1, len(bounds)):
+            lo, hi = bounds[c - 1], bounds[c]
+            torch._check(hi >= lo)
+            torch._check(hi <= pairs.shape[0])
+            torch._check((hi - lo) % c == 0)
+            rows = contrib.index_select(0, pairs[lo:hi]).reshape(-1, c, cout)  # [n_bc, c, C_out]
+            parts.append(rows.sum(dim=1))  # [n_bc, C_out]
     return torch.cat(parts, dim=0).index_select(0, unperm)  # [N_out, C_out]
 
 
 @torch.library.custom_op("diffssc::sparse_conv", mutates_args=())
 def _sparse_conv_op(
-    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, unperm: Tensor
+    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, spans: Tensor,
+    unperm: Tensor,
 ) -> Tensor:
     """One opaque node per conv for ``torch.export``; ``diffssc_export.onnx_ops`` translates it
     into standard ONNX ops (Gather, MatMul, Slice, ReduceSum, Concat)."""
-    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, unperm)
+    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, spans, unperm)
 
 
 @_sparse_conv_op.register_fake
-def _sparse_conv_fake(x, weight, gather, chunks, pairs, blocks, unperm):  # noqa: ANN001, ANN202
+def _sparse_conv_fake(x, weight, gather, chunks, pairs, blocks, spans, unperm):  # noqa: ANN001, ANN202
     return x.new_empty((unperm.shape[0], weight.shape[2]))
 
 
 def sparse_conv(
-    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, unperm: Tensor
+    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, spans: Tensor,
+    unperm: Tensor,
 ) -> Tensor:
     """``sparse_conv_eager`` (differentiable) in eager mode; under ``torch.export`` the opaque op
     ``diffssc::sparse_conv``, which keeps the data-dependent block slicing out of the tracer and
     exports in seconds instead of minutes."""
     if torch.compiler.is_exporting():
-        return _sparse_conv_op(x, weight, gather, chunks, pairs, blocks, unperm)
-    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, unperm)
+        return _sparse_conv_op(x, weight, gather, chunks, pairs, blocks, spans, unperm)
+    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, spans, unperm)
 
 
 def sparse_conv_train(
@@ -133,8 +143,7 @@ def training_maps(maps: dict, levels: int) -> dict:
 
     out = dict(maps)
     for prefix in conv_names(levels):
-        g = maps[f"{prefix}_gather"]
-        out[f"{prefix}_slots"] = slot_rows(maps[f"{prefix}_pairs"], maps[f"{prefix}_blocks"], maps[f"{prefix}_unperm"], g.size)
+        out[f"{prefix}_slots"] = slot_rows(ConvPlan.from_arrays(maps, f"{prefix}_"))
     return out
 
 

@@ -79,13 +79,13 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     from diffssc.sparse import SparseConv3d
     from diffssc_export.onnx_export import export_onnx
     from diffssc_export.specs import GraphSpec, pyramid_axes
-    from diffssc_runtime.geometry import conv_plan, submanifold_map, voxelize
+    from diffssc_runtime.geometry import ConvPlan, conv_plan, submanifold_map, voxelize
     from diffssc_runtime.pyramid import SUBM_GROUP_OFFSETS
 
     torch.set_num_threads(THREADS)
     scan, source = reference_scan()
     rows = []
-    plan_names = [f"subm_s1_{p}" for p in ("gather", "chunks", "pairs", "blocks", "unperm")]
+    plan_names = [f"subm_s1_{p}" for p in ConvPlan.PARTS]
     axes = {"x": {0: "num_voxels"}, **{n: pyramid_axes(1)[n] for n in plan_names}}
     spec = GraphSpec("subm_conv", ["x", *plan_names], ["y"], axes)
     with tempfile.TemporaryDirectory() as tmp:

@@ -3,7 +3,7 @@
 ``diffssc bench step|pipeline --config paper`` measures the paper's network sizes without a
 trained paper model: speed and memory do not depend on the weights. The three nets are built
 with ``torch.manual_seed(seed)``, saved as step-0 checkpoints and exported like a trained
-model, into a cache folder keyed by the resolved config and the seed (``$DIFFSSC_CACHE``, else
+model, into a cache folder keyed by the resolved config, the seed and the model format version (``$DIFFSSC_CACHE``, else
 ``~/.cache/diffssc``); a second run reuses it.
 """
 
@@ -32,13 +32,13 @@ def random_model(config: str, seed: int = 0, cache: Path | None = None, precisio
     from diffssc.config import NETS, load_config
     from diffssc.tasks import build_model
 
-    from diffssc_runtime.sessions import read_manifest
+    from diffssc_runtime.sessions import FORMAT_VERSION, read_manifest
 
     from .onnx_export import export_model
     from .precision import write_variants
 
     cfg = load_config(config)
-    key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}".encode()).hexdigest()[:12]
+    key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}\nformat={FORMAT_VERSION}".encode()).hexdigest()[:12]
     folder = (cache or cache_root()) / "bench-models" / f"{Path(config).stem}-{key}"
     if not (folder / "manifest.json").is_file():
         folder.parent.mkdir(parents=True, exist_ok=True)

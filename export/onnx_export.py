@@ -149,6 +149,10 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
         "segmenter": seg_cfg.segmenter.unet.levels, "condition": diff_cfg.condition.unet.levels,
         "denoiser": diff_cfg.denoiser.unet.levels, "refiner": ref_cfg.refiner.unet.levels,
     }
+    parts = {
+        "segmenter": seg_cfg.segmenter.unet.plan_parts, "condition": diff_cfg.condition.unet.plan_parts,
+        "denoiser": diff_cfg.denoiser.unet.plan_parts, "refiner": ref_cfg.refiner.unet.plan_parts,
+    }
     out_channels = {
         "segmenter": seg_cfg.num_classes, "condition": diff_cfg.denoiser.cond_width,
         "denoiser": 3 + diff_cfg.num_classes, "refiner": 3,
@@ -175,6 +179,7 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
                 "outputs": specs[name].outputs,
                 "voxel_size": voxel[name],
                 "levels": levels[name],
+                "plan_parts": parts[name],
                 "voxel_size_per_level": [voxel[name] * s for s in level_strides(levels[name])],
                 "num_classes": diff_cfg.num_classes,
                 "output_channels": out_channels[name],

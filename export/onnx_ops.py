@@ -1,10 +1,13 @@
 """ONNX translations of the opaque torch ops of ``diffssc.sparse`` (standard ONNX ops only).
 
-``diffssc::sparse_conv`` -> Gather, Reshape, MatMul (batched, one chunk per kernel offset),
-then per pair-count block ``c``: Slice of the pair list with bounds read from the ``blocks``
-tensor (native data-dependent Slice), Gather, Reshape ``[n_c, c, C_out]``, ReduceSum; Concat and
-a final Gather restoring row order. Mirrors ``diffssc.sparse.sparse_conv_eager`` step by step;
-the parity tests hold the two equal.
+``diffssc::sparse_conv`` -> per part ``b`` of the plan: Slice of the part's chunks (bounds read
+from the ``spans`` tensor), Gather, Reshape, MatMul (batched, one chunk per kernel offset), then
+per pair-count block ``c``: Slice of the pair list with bounds read from the ``blocks`` tensor
+(native data-dependent Slice), Gather, Reshape ``[n_bc, c, C_out]``, ReduceSum; Concat and a
+final Gather restoring row order. The parts are chained only through that Concat, so
+onnxruntime (which orders the nodes depth-first from the outputs) runs one part after the other
+and frees its products before the next part's. Mirrors ``diffssc.sparse.sparse_conv_eager``
+step by step; the parity tests hold the two equal.
 """
 
 from __future__ import annotations
@@ -13,19 +16,31 @@ import torch
 from onnxscript import opset18 as op
 
 
-def sparse_conv_onnx(x, weight, gather, chunks, pairs, blocks, unperm):  # noqa: ANN001, ANN201
-    """Translation of ``diffssc::sparse_conv`` (onnxscript traced function)."""
+def _at(flat, i: int):  # noqa: ANN001, ANN202
+    """Element ``i`` of a 1-D int64 tensor as a 1-element tensor (a Slice bound)."""
+    return op.Slice(flat, op.Constant(value_ints=[i]), op.Constant(value_ints=[i + 1]))
+
+
+def sparse_conv_onnx(x, weight, gather, chunks, pairs, blocks, spans, unperm):  # noqa: ANN001, ANN201
+    """Translation of ``diffssc::sparse_conv`` (onnxscript traced function); the part count
+    ``B`` is the static first axis of ``blocks`` (one part: the slices of ``gather`` are left out)."""
     num_k, cin, cout = (int(d) for d in weight.shape)
-    xg = op.Gather(x, gather, axis=0)  # [S / chunk, chunk, C_in] (gather is 2-D)
-    contrib = op.MatMul(xg, op.Gather(weight, chunks, axis=0))  # [S / chunk, chunk, C_out]
-    contrib = op.Reshape(contrib, op.Constant(value_ints=[-1, cout]))  # [S, C_out]
+    num_parts = int(blocks.shape[0])
+    flat_blocks = op.Reshape(blocks, op.Constant(value_ints=[-1]))  # [B (K + 1)]
+    rows_shape = op.Constant(value_ints=[-1, cout])
     parts = []
-    for c in range(1, num_k + 1):
-        start = op.Slice(blocks, op.Constant(value_ints=[c - 1]), op.Constant(value_ints=[c]))
-        end = op.Slice(blocks, op.Constant(value_ints=[c]), op.Constant(value_ints=[c + 1]))
-        rows = op.Gather(contrib, op.Slice(pairs, start, end), axis=0)  # [n_c * c, C_out]
-        rows = op.Reshape(rows, op.Constant(value_ints=[-1, c, cout]))  # [n_c, c, C_out]
-        parts.append(op.ReduceSum(rows, op.Constant(value_ints=[1]), keepdims=0))  # [n_c, C_out]
+    for b in range(num_parts):
+        g, ch = gather, chunks
+        if num_parts > 1:
+            g = op.Slice(gather, _at(spans, b), _at(spans, b + 1))  # [S_b / chunk, chunk]
+            ch = op.Slice(chunks, _at(spans, b), _at(spans, b + 1))
+        xg = op.Gather(x, g, axis=0)  # [S_b / chunk, chunk, C_in] (gather is 2-D)
+        contrib = op.Reshape(op.MatMul(xg, op.Gather(weight, ch, axis=0)), rows_shape)  # [S_b, C_out]
+        base = b * (num_k + 1)
+        for c in range(1, num_k + 1):
+            idx = op.Slice(pairs, _at(flat_blocks, base + c - 1), _at(flat_blocks, base + c))
+            rows = op.Reshape(op.Gather(contrib, idx, axis=0), op.Constant(value_ints=[-1, c, cout]))  # [n_bc, c, C_out]
+            parts.append(op.ReduceSum(rows, op.Constant(value_ints=[1]), keepdims=0))  # [n_bc, C_out]
     return op.Gather(op.Concat(*parts, axis=0), unperm, axis=0)  # [N_out, C_out]
 
 

@@ -132,14 +132,24 @@ class _Rewriter:
                 seen.update(n.output)
         raise ModelError(f"int8 variant: no Gather({plan}_unperm) after {mm.name}; was the graph exported by diffssc?")
 
+    def _plan_gather(self, name: str) -> str | None:
+        """The plan input ``{conv}_gather`` that ``name`` is (one part) or slices (a part of a
+        plan in parts), else None."""
+        node = self.producer.get(name)
+        if node is not None and node.op_type == "Slice":
+            name = node.input[0]
+        return name if name.endswith("_gather") else None
+
     def conv(self, mm: onnx.NodeProto, out: list[onnx.NodeProto]) -> bool:
-        """Rewrite a sparse conv's ``MatMul(Gather(x, gather), Gather(W, chunks))``; the activation
-        is converted before its rows are gathered (the gather then moves int8 / fp16 rows)."""
+        """Rewrite a sparse conv's ``MatMul(Gather(x, gather), Gather(W, chunks))`` (per part of
+        its plan); the activation is converted before its rows are gathered (the gather then
+        moves int8 / fp16 rows)."""
         a, b = self.producer.get(mm.input[0]), self.producer.get(mm.input[1])
         if a is None or b is None or a.op_type != "Gather" or b.op_type != "Gather" or b.input[0] not in self.inits:
             return False
         w = numpy_helper.to_array(self.inits[b.input[0]])  # [K, C_in, C_out]
-        if w.ndim != 3 or not a.input[1].endswith("_gather"):
+        plan_gather = self._plan_gather(a.input[1])
+        if w.ndim != 3 or plan_gather is None:
             return False
         x, p, gather, chunks = self.activation(a.input[0], out), mm.name or mm.output[0], a.input[1], b.input[1]
         out.append(helper.make_node("Gather", [x[0], gather], [f"{p}__x"], axis=0))  # [S/ch, ch, C_in]
@@ -159,7 +169,7 @@ class _Rewriter:
                 helper.make_node("Reshape", [gather, flat], [f"{p}__slots"]),
                 helper.make_node("Gather", [x[1], f"{p}__slots"], [f"{p}__xs"], axis=0),  # [S] row scale per pair
                 helper.make_node("DequantizeLinear", [f"{p}__acc2", f"{p}__xs"], [mm.output[0]], axis=0)]
-        last = self._output_gather(mm, gather[: -len("_gather")])
+        last = self._output_gather(mm, plan_gather[: -len("_gather")])
         self.rescale[last.output[0]] = self.constant(f"{b.input[0]}__scale", scale)
         return True
 

@@ -19,7 +19,8 @@ _PLAN_AXES = {
     "gather": "{p}_chunks",
     "chunks": "{p}_chunks",
     "pairs": "{p}_pairs",
-    "blocks": None,  # static length K + 1
+    "blocks": None,  # static [B, K + 1]
+    "spans": None,  # static length B + 1
     "unperm": "{p}_rows",
 }
 
@@ -99,7 +100,7 @@ def segmenter_spec(config) -> GraphSpec:  # noqa: ANN001 - diffssc.config.Config
         pts = random_cloud(seed, n)
         rem = np.random.default_rng(seed).uniform(0, 1, size=(n, 1))
         scan = np.concatenate([pts, rem], axis=1).astype(np.float32)
-        return {"scan": scan, **build_pyramid(scan, seg.voxel_size, levels).tensors}
+        return {"scan": scan, **build_pyramid(scan, seg.voxel_size, levels, parts=seg.unet.plan_parts).tensors}
 
     return GraphSpec("segmenter", list(axes), ["logits"], axes, dummy=dummy)
 
@@ -114,7 +115,7 @@ def condition_spec(config) -> GraphSpec:  # noqa: ANN001
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         x = _cloud_with_semantics(seed, n, config.num_classes)
-        return {"cond_x": x, **condition_inputs(x, voxel, levels).pyramid.tensors}
+        return {"cond_x": x, **condition_inputs(x, voxel, levels, parts=config.condition.unet.plan_parts).pyramid.tensors}
 
     return GraphSpec("condition", list(axes), ["cond_feats"], axes, dummy=dummy)
 
@@ -138,7 +139,8 @@ def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
         rng = np.random.default_rng(seed)
         feats = rng.normal(size=(cond.num_rows, den.cond_width)).astype(np.float32)
         t = rng.integers(0, config.diffusion.schedule.num_timesteps, size=2).astype(np.int64)
-        return {"y_t": y, "t": t, "cond_feats": feats, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch)}
+        return {"y_t": y, "t": t, "cond_feats": feats, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch,
+                                                                            parts=den.unet.plan_parts)}
 
     return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy)
 
@@ -152,7 +154,7 @@ def refiner_spec(config) -> GraphSpec:  # noqa: ANN001
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         x = _cloud_with_semantics(seed, n, config.num_classes)
         x[:, 3:] = softmax(x[:, 3:])  # [N, C]
-        return {"x": x, **build_pyramid(x, ref.voxel_size, levels).tensors}
+        return {"x": x, **build_pyramid(x, ref.voxel_size, levels, parts=ref.unet.plan_parts).tensors}
 
     return GraphSpec("refiner", list(axes), ["offsets"], axes, dummy=dummy)
 

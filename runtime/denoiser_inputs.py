@@ -144,7 +144,7 @@ def _voxel_rows(pyr: Pyramid, fused: list[int], cond: ConditionIndex) -> list[np
 
 
 def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
-                         batch: np.ndarray | None, copies: int) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
+                         batch: np.ndarray | None, copies: int, parts: int) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
     """The pyramid and the closest condition row of every point ``[N]`` and of every voxel
     ``[M_s]`` of the fused strides. The points' query (the step's largest) runs while
     this thread builds the pyramid, on the index's threads but one (faster than on all of them:
@@ -152,13 +152,14 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
     with ThreadPoolExecutor(1) as pool:
         workers = max(1, cond.index.workers - 1)
         point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK, workers)  # doubled units
-        pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies)
+        pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies, parts=parts)
         level_idx = _voxel_rows(pyr, fusion_strides(levels), cond)
         return pyr, point_query.result()[0], level_idx
 
 
 def condition_inputs(
-    cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None, workers: int = 1
+    cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None, workers: int = 1,
+    parts: int = 1,
 ) -> ConditionIndex:
     """Index inputs of the condition encoder over the partial semantic scan ``[N_c, >=3]``.
 
@@ -168,7 +169,7 @@ def condition_inputs(
     """
     cond_points = np.asarray(cond_points)
     _check_extent(cond_points, voxel_size)
-    pyr = build_pyramid(cond_points, voxel_size, levels, batch=batch)
+    pyr = build_pyramid(cond_points, voxel_size, levels, batch=batch, parts=parts)
     centres = (2 * pyr.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units, exact integers
     return ConditionIndex(pyr, NearestIndex(centres, workers), int(pyr.coords[0].shape[0]))
 
@@ -182,6 +183,7 @@ def denoiser_inputs(
     copies: int = 1,
     null_copies: tuple[bool, ...] | None = None,
     drop: np.ndarray | None = None,
+    parts: int = 1,
 ) -> dict[str, np.ndarray]:
     """All index inputs of one denoiser call over the current points ``[N, >=3]``.
 
@@ -195,6 +197,7 @@ def denoiser_inputs(
         null_copies: per copy, True = every voxel of that copy uses the NULL condition row;
             default: no copy for ``copies == 1``, the second for ``copies == 2``.
         drop: ``[B]`` bool, scans whose condition is dropped (CFG training).
+        parts: the parts of every conv plan (the denoiser graph's ``plan_parts``).
 
     Returns:
         ``pyramid_names(levels)`` tensors plus ``cond_idx_s{s}`` and ``batch_s{s}`` ``[M_s]``
@@ -212,7 +215,7 @@ def denoiser_inputs(
     if len(null_copies) != copies:
         raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
     grid = _point_grid(points, voxel_size, batch)  # [N, 3]
-    pyr, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, voxel_size, levels, batch, copies)
+    pyr, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, voxel_size, levels, batch, copies, parts)
     strides = level_strides(levels)
     fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
     out = dict(pyr.tensors)

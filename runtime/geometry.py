@@ -310,26 +310,37 @@ CHUNK = 1024
 MIN_CHUNK = 16
 
 
+#: Pairs per part of a ``ConvPlan`` (``conv_plan(parts=...)``): a graph holds one part's gathered
+#: rows and products at a time, about ``PART_PAIRS x (C_in + 2 C_out)`` floats per conv.
+PART_PAIRS = 1 << 17
+MAX_PARTS = 64
+
+
 @dataclass(frozen=True)
 class ConvPlan:
     """How a graph evaluates one sparse conv with no scatter: gather -> GEMM -> gather-reduce.
 
-    1. ``X = x[gather]`` ``[num_chunks, chunk, C_in]``: the input rows of every (input, output)
-       pair, grouped by kernel offset and padded per offset to whole chunks. The chunk size is
-       the second axis of ``gather`` (a power of two in ``[MIN_CHUNK, CHUNK]`` sized to the
-       cloud), so small clouds do not pay for large chunks.
-    2. ``Y = X @ W[chunk_offset]`` (one batched MatMul) -> ``[num_chunks * chunk, C_out]``:
+    Output rows are ordered by their number of pairs ``c`` and cut into ``B`` parts, contiguous
+    in that order and about equal in pairs (parts past the cloud's need are empty). Part ``b``
+    runs steps 1-3 on its own slots, so a graph holds one part's intermediate buffers at a time:
+    1. ``X = x[gather[spans[b]:spans[b+1]]]`` ``[num_chunks_b, chunk, C_in]``: the input rows of
+       the part's (input, output) pairs, grouped by kernel offset and padded per offset to whole
+       chunks. The chunk size is the second axis of ``gather`` (a power of two in
+       ``[MIN_CHUNK, CHUNK]`` sized to the cloud), so small clouds do not pay for large chunks.
+    2. ``Y = X @ W[chunk_offset[...]]`` (one batched MatMul) -> ``[num_chunks_b * chunk, C_out]``:
        one contribution per pair.
-    3. Output rows are ordered by their number of pairs ``c``; block ``c`` gathers its pairs'
-       contributions ``Y[pairs[blocks[c-1]:blocks[c]]]`` as ``[n_c, c, C_out]`` and sums over
-       the middle axis (ReduceSum).
-    4. The concatenated blocks are put back into row order by ``unperm``.
+    3. Block ``c`` of the part gathers its pairs' contributions
+       ``Y[pairs[blocks[b, c-1]:blocks[b, c]]]`` as ``[n_bc, c, C_out]`` and sums over the
+       middle axis (ReduceSum).
+    4. The concatenated blocks of all parts are put back into row order by ``unperm``.
 
     Attributes (all int64):
-        gather: ``[num_chunks, chunk]`` input row of each padded pair slot.
+        gather: ``[num_chunks, chunk]`` input row of each padded pair slot, part after part.
         chunk_offset: ``[num_chunks]`` kernel offset of each chunk.
-        pairs: ``[P]`` slot of each real pair, grouped by output row in block order.
-        blocks: ``[K + 1]`` boundaries in ``pairs`` of the blocks ``c = 1..K``.
+        pairs: ``[P]`` slot of each real pair, counted from its part's first slot, grouped by
+            output row in block order.
+        blocks: ``[B, K + 1]`` boundaries in ``pairs`` of the blocks ``c = 1..K`` of each part.
+        spans: ``[B + 1]`` boundaries of the parts in ``gather``'s chunks.
         unperm: ``[num_out]`` position of each output row in the concatenated blocks.
     """
 
@@ -337,33 +348,40 @@ class ConvPlan:
     chunk_offset: np.ndarray
     pairs: np.ndarray
     blocks: np.ndarray
+    spans: np.ndarray
     unperm: np.ndarray
 
-    PARTS = ("gather", "chunks", "pairs", "blocks", "unperm")
+    PARTS = ("gather", "chunks", "pairs", "blocks", "spans", "unperm")
 
     def as_arrays(self) -> dict[str, np.ndarray]:
-        return dict(zip(self.PARTS, (self.gather, self.chunk_offset, self.pairs, self.blocks, self.unperm)))
+        return dict(zip(self.PARTS, (self.gather, self.chunk_offset, self.pairs, self.blocks, self.spans, self.unperm)))
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "") -> "ConvPlan":
+        """The plan of ``as_arrays`` (keys ``{prefix}{part}``)."""
+        return cls(*(np.asarray(arrays[f"{prefix}{part}"]) for part in cls.PARTS))
 
 
-def slot_rows(pairs: np.ndarray, blocks: np.ndarray, unperm: np.ndarray, num_slots: int) -> np.ndarray:
-    """Output row of every padded pair slot of a :class:`ConvPlan` (``num_out`` = padding).
+def slot_rows(plan: ConvPlan) -> np.ndarray:
+    """Output row of every padded pair slot of ``plan`` (``num_out`` = padding).
 
     The plan's step 3 (gather per pair-count block, ReduceSum, ``unperm``) is the segment sum
-    ``out[slot_rows[s]] += Y[s]`` over the slots; training evaluates it that way with one
-    ``index_add_`` (``diffssc.sparse.sparse_conv_train``), inference keeps the scatter-free plan.
+    ``out[slot_rows[s]] += Y[s]`` over the slots of all parts; training evaluates it that way
+    with one ``index_add_`` (``diffssc.sparse.sparse_conv_train``), inference keeps the
+    scatter-free plan.
 
-    Args:
-        pairs, blocks, unperm: the plan's tensors.  num_slots: ``gather.size`` (padded slots).
     Returns:
-        ``[num_slots]`` int64.
+        ``[gather.size]`` int64.
     """
-    m = int(unperm.shape[0])
-    per_block = np.diff(blocks) // np.arange(1, blocks.shape[0], dtype=np.int64)  # [K] rows with c pairs
-    count = np.repeat(np.arange(1, blocks.shape[0], dtype=np.int64), per_block)  # [M] pairs of each block row
+    m = int(plan.unperm.shape[0])
+    blocks, num_k = plan.blocks, plan.blocks.shape[1] - 1
+    per_block = np.diff(blocks, axis=1) // np.arange(1, num_k + 1, dtype=np.int64)  # [B, K] rows with c pairs
+    count = np.repeat(np.tile(np.arange(1, num_k + 1, dtype=np.int64), blocks.shape[0]), per_block.ravel())  # [M]
     rowperm = np.empty(m, dtype=np.int64)
-    rowperm[unperm] = np.arange(m, dtype=np.int64)  # block position -> output row
-    out = np.full(num_slots, m, dtype=np.int64)
-    out[pairs] = np.repeat(rowperm, count)  # pairs are grouped by row in block order
+    rowperm[plan.unperm] = np.arange(m, dtype=np.int64)  # block position -> output row
+    part = np.repeat(np.arange(blocks.shape[0], dtype=np.int64), blocks[:, -1] - blocks[:, 0])  # [P]
+    out = np.full(plan.gather.size, m, dtype=np.int64)
+    out[plan.pairs + plan.spans[part] * plan.gather.shape[1]] = np.repeat(rowperm, count)  # rows in block order
     return out
 
 
@@ -373,15 +391,19 @@ def chunk_size(num_pairs: int, num_groups: int) -> int:
     return int(min(CHUNK, max(MIN_CHUNK, 1 << int(np.ceil(np.log2(mean))))))
 
 
-def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> ConvPlan:
+def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None, parts: int = 1) -> ConvPlan:
     """Plan of ``kmap`` for a conv whose weight has ``max(offsets) + 1`` kernel offsets.
 
     Args:
         kmap: the pairs; group ``g`` uses kernel offset ``offsets[g]``. A submanifold map's
             implicit identity is added as the centre offset (``CENTER_3``).
         offsets: kernel offset of each group of ``kmap``.
-        chunk: rows per GEMM chunk (default: ``chunk_size`` of the map).
+        chunk: rows per GEMM chunk (default: ``chunk_size`` of a part).
+        parts: ``B``, the parts of the plan (the graph's, fixed at export); the pairs fill
+            ``ceil(P / PART_PAIRS)`` of them, at most ``B``, and the rest stay empty.
     """
+    if not 1 <= parts <= MAX_PARTS:
+        raise InputError(f"conv plan: parts must be in [1, {MAX_PARTS}], got {parts}")
     splits = [int(v) for v in kmap.splits]
     groups = [(k, kmap.in_idx[a:b], kmap.out_idx[a:b]) for k, a, b in zip(offsets, splits[:-1], splits[1:])]
     m = kmap.num_out
@@ -389,30 +411,57 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None) -> 
         ident = np.arange(m, dtype=np.int64)
         groups.append((CENTER_3, ident, ident))
     num_k = max((k for k, _, _ in groups), default=0) + 1
-    sizes = [gin.shape[0] for _, gin, _ in groups]
-    if chunk is None:
-        chunk = chunk_size(sum(sizes), len(groups))
     count = np.bincount(kmap.out_idx, minlength=m) + int(kmap.has_identity)  # [M] pairs per row (unique within a group)
     if m and count.min() == 0:
         raise InputError("conv plan: an output row has no input pair (every active site needs one)")
     rowperm = np.argsort(count.astype(np.uint8), kind="stable")  # rows by pair count (<= 27): radix sort
     unperm = np.empty(m, dtype=np.int64)
     unperm[rowperm] = np.arange(m, dtype=np.int64)
+    sorted_count = count[rowperm]
+    total = int(sorted_count.sum())
+    used = max(1, min(parts, -(-total // PART_PAIRS)))
+    before = np.cumsum(sorted_count) - sorted_count  # [M] pairs of the rows before, in block order
+    part_of = np.zeros(m, dtype=np.int64)  # [M] part of each output row (contiguous in block order)
+    if used > 1:
+        part_of[rowperm] = before * used // total
+    if chunk is None:
+        chunk = chunk_size(total // used, len(groups))
     fill = np.empty(m, dtype=np.int64)  # next free position of each row in ``pairs``
-    fill[rowperm] = np.cumsum(count[rowperm]) - count[rowperm]
-    nch = [-(-n // chunk) for n in sizes]  # chunks per group
-    gather = np.zeros(sum(nch) * chunk, dtype=np.int64)  # padding slots read row 0 and are never read back
-    pairs = np.empty(int(count.sum()), dtype=np.int64)
-    slot0 = 0
-    for (_, gin, gout), n, c in zip(groups, sizes, nch):
-        gather[slot0 : slot0 + n] = gin
-        pairs[fill[gout]] = np.arange(slot0, slot0 + n, dtype=np.int64)  # a row's pairs in group order
+    fill[rowperm] = before
+    in_part = np.zeros((parts, len(groups)), dtype=np.int64)  # [B, G] pairs of each (part, group)
+    if used == 1:
+        in_part[0] = [gin.shape[0] for _, gin, _ in groups]
+    else:
+        in_part[:] = np.stack([np.bincount(part_of[gout], minlength=parts) for _, _, gout in groups], axis=1)
+    nch = -(-in_part // chunk)  # [B, G] chunks of each (part, group), part-major
+    first = (np.cumsum(nch.ravel()) - nch.ravel()).reshape(nch.shape)  # [B, G] first chunk
+    spans = np.concatenate([[0], np.cumsum(nch.sum(axis=1))]).astype(np.int64)  # [B + 1]
+    gather = np.zeros(int(spans[-1]) * chunk, dtype=np.int64)  # padding slots read row 0 and are never read back
+    pairs = np.empty(total, dtype=np.int64)
+    for g, (_, gin, gout) in enumerate(groups):
+        if used == 1:  # one part: the group's slots are one range
+            s0 = int(first[0, g]) * chunk
+            gather[s0 : s0 + gin.shape[0]] = gin
+            slot = local = np.arange(s0, s0 + gin.shape[0], dtype=np.int64)  # [n_g]
+        else:  # the group's pairs part by part (stable: within a part, in group order)
+            part = part_of[gout]
+            order = np.argsort(part.astype(np.uint8), kind="stable")  # parts <= MAX_PARTS: radix sort
+            gin, gout, part = gin[order], gout[order], part[order]
+            rank = np.arange(gin.shape[0], dtype=np.int64) - (np.cumsum(in_part[:, g]) - in_part[:, g])[part]
+            slot = first[part, g] * chunk + rank  # [n_g] global slot of each pair
+            local = slot - spans[part] * chunk
+            gather[slot] = gin
+        pairs[fill[gout]] = local  # a row's pairs in group order, slots counted from its part's first
         fill[gout] += 1
-        slot0 += c * chunk
-    chunk_offset = np.repeat(np.array([k for k, _, _ in groups], dtype=np.int64), nch)  # [num_chunks]
-    blocks_c = np.bincount(count, minlength=num_k + 1)[1 : num_k + 1] * np.arange(1, num_k + 1)
-    blocks = np.concatenate([[0], np.cumsum(blocks_c)]).astype(np.int64)
-    return ConvPlan(gather.reshape(-1, chunk), chunk_offset, pairs, blocks, unperm)
+    chunk_offset = np.repeat(np.tile(np.array([k for k, _, _ in groups], dtype=np.int64), parts), nch.ravel())
+    rows = np.zeros((parts, num_k), dtype=np.int64)  # [B, K] rows of each part with c pairs
+    if used == 1:
+        rows[0] = np.bincount(count, minlength=num_k + 1)[1:]
+    else:
+        rows[:] = np.bincount(part_of * (num_k + 1) + count, minlength=parts * (num_k + 1)).reshape(parts, -1)[:, 1:]
+    flat = np.concatenate([[0], np.cumsum((rows * np.arange(1, num_k + 1)).ravel())]).astype(np.int64)  # [B K + 1]
+    blocks = flat[np.arange(parts)[:, None] * num_k + np.arange(num_k + 1)]  # [B, K + 1]
+    return ConvPlan(gather.reshape(-1, chunk), chunk_offset, pairs, blocks, spans, unperm)
 
 
 class NearestIndex:

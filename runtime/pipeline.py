@@ -146,11 +146,15 @@ class Pipeline:
         out[:, : min(scan.shape[1], 4)] = scan[rows, :4]
         return out, rows
 
+    def pyramid(self, graph: str, points: np.ndarray) -> dict[str, np.ndarray]:
+        """The pyramid tensors of ``graph`` (``segmenter`` or ``refiner``) over ``points``: its
+        voxel size, levels and conv plan parts, as exported."""
+        g = self.graphs[graph]
+        return build_pyramid(points, g["voxel_size"], g["levels"], parts=g["plan_parts"]).tensors
+
     def segment(self, scan: np.ndarray) -> np.ndarray:
         """Segmenter graph: ``[N, 4]`` -> logits ``[N, C]``."""
-        g = self.graphs["segmenter"]
-        maps = build_pyramid(scan, g["voxel_size"], g["levels"]).tensors
-        return self.sessions["segmenter"].run({"scan": scan, **maps})["logits"]
+        return self.sessions["segmenter"].run({"scan": scan, **self.pyramid("segmenter", scan)})["logits"]
 
     def external_logits(self, labels_or_logits: np.ndarray, n: int) -> np.ndarray:
         """Logits ``[N, C]`` from external per-point labels ``[N]`` or logits ``[N, C]``."""
@@ -199,7 +203,7 @@ class Pipeline:
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
         g = self.graphs["condition"]
-        cond = condition_inputs(cond_x, g["voxel_size"], g["levels"], workers=self.threads)
+        cond = condition_inputs(cond_x, g["voxel_size"], g["levels"], workers=self.threads, parts=g["plan_parts"])
         feats = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_feats"]
         return feats, cond
 
@@ -211,7 +215,7 @@ class Pipeline:
         what ``diffssc verify`` compares and ``bench step`` times."""
         scan, _ = self.prepare_scan(scan, seed)
         g = self.graphs
-        seg = {"scan": scan, **build_pyramid(scan, g["segmenter"]["voxel_size"], g["segmenter"]["levels"]).tensors}
+        seg = {"scan": scan, **self.pyramid("segmenter", scan)}
         logits = self.sessions["segmenter"].run(seg)["logits"]
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
         cond_feats, cond = self.encode_condition(cond_x)  # [M_c, D]
@@ -220,9 +224,10 @@ class Pipeline:
         noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]
         y_t = self.schedule.add_noise(anchor, t, noise, self.w_diag).astype(np.float32)  # [N*, 3 + C]
         den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": cond_feats,
-               **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"])}
+               **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"],
+                                  parts=g["denoiser"]["plan_parts"])}
         x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)  # [N*, 3 + C]
-        ref = {"x": x, **build_pyramid(x, g["refiner"]["voxel_size"], g["refiner"]["levels"]).tensors}
+        ref = {"x": x, **self.pyramid("refiner", x)}
         return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
 
     def raw_denoiser(self, cond_feats: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
@@ -235,7 +240,7 @@ class Pipeline:
 
         def batched_eps(y_t: np.ndarray, t: int, copies: int) -> np.ndarray:
             t0 = time.perf_counter()
-            maps = denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"], copies=copies)
+            maps = denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"], copies=copies, parts=g["plan_parts"])
             t1 = time.perf_counter()
             y32 = y_t.astype(np.float32)  # [N, 3 + C], a C-contiguous copy
             y_in = y32 if copies == 1 else np.tile(y32, (copies, 1))  # [copies N, 3 + C]
@@ -276,10 +281,8 @@ class Pipeline:
 
     def refine(self, xyz: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Refiner graph: k offsets per point; points ``[N k, 3]`` and propagated probs."""
-        g = self.graphs["refiner"]
         x = np.concatenate([xyz, probs], axis=1).astype(np.float32)  # [N, 3 + C]
-        maps = build_pyramid(x, g["voxel_size"], g["levels"]).tensors
-        offsets = self.sessions["refiner"].run({"x": x, **maps})["offsets"]  # [N, k, 3]
+        offsets = self.sessions["refiner"].run({"x": x, **self.pyramid("refiner", x)})["offsets"]  # [N, k, 3]
         pts, new_probs = propagate(xyz, probs, offsets)  # [N k, 3], [N k, C]
         return pts.astype(np.float32), new_probs
 

@@ -83,6 +83,7 @@ def build_pyramid(
     levels: int,
     batch: np.ndarray | None = None,
     copies: int = 1,
+    parts: int = 1,
 ) -> Pyramid:
     """All index tensors of a ``levels``-level sparse UNet over ``points``.
 
@@ -93,6 +94,7 @@ def build_pyramid(
         batch: optional ``[N]`` int scan index for batched clouds.
         copies: tile the result for ``copies`` identical stacked copies of the cloud (point
             ``i`` of copy ``b`` is row ``b N + i``), reusing one neighbour search.
+        parts: the parts of every conv plan (``conv_plan``; the graph's ``plan_parts``).
     """
     if levels < 1:
         raise InputError(f"levels must be >= 1, got {levels}")
@@ -119,11 +121,11 @@ def build_pyramid(
         all_coords.append(level_coords)
         all_keys.append(level_keys)
         subm: KernelMap = submanifold_map(level_keys).tiled(copies)
-        _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS))
+        _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS, parts=parts))
         if i + 1 < len(strides):
             down = downsample(level_coords)
             dmap = down.kmap.tiled(copies)
-            _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS))
-            _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS))
+            _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS, parts=parts))
+            _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS, parts=parts))
             level_coords, level_keys = down.coords, down.keys
     return Pyramid({k: out[k] for k in pyramid_names(levels)}, all_coords, float(voxel_size), all_keys)

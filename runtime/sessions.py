@@ -22,7 +22,8 @@ import numpy as np
 
 from .errors import InputError, ModelError
 
-FORMAT_VERSION = 1
+#: 2: conv plans in parts (``{conv}_spans``, ``blocks`` ``[B, K + 1]``, ``graphs.*.plan_parts``)
+FORMAT_VERSION = 2
 MANIFEST_KEY = "diffssc_manifest"
 GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
 #: ``--precision`` names: ``fp32`` is the export itself, the others are variants written beside it

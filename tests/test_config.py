@@ -35,9 +35,11 @@ def test_old_style_dict_loads_without_retired_keys() -> None:
 
 
 def test_shipped_model_configs_load() -> None:
-    """The shipped model's manifest, config_*.json and checkpoints still hold the retired keys."""
+    """The shipped model's checkpoints still hold the retired keys (its manifest and config_*.json
+    were re-exported without them) and all three load as the same configs."""
     manifest = json.loads((MODEL / "manifest.json").read_text())
-    assert manifest["configs"]["diffusion"]["guidance"]["cond_source"] == "gt_noisy"
+    saved = json.loads((MODEL / "checkpoints" / "diffusion" / "config.json").read_text())
+    assert saved["guidance"]["cond_source"] == "gt_noisy" and "plan_parts" not in saved["denoiser"]["unet"]
     for net, d in manifest["configs"].items():
         assert Config.from_dict(d).to_dict() == load_config(MODEL / f"config_{net}.json").to_dict()
         assert load_checkpoint(MODEL / "checkpoints" / net, with_state=False).config.to_dict() == Config.from_dict(d).to_dict()
@@ -87,7 +89,7 @@ def test_base_file_with_overrides(tmp_path: Path) -> None:
     })
     expected = load_config("tiny").to_dict()
     expected["name"] = "leaf"
-    expected["denoiser"].update({"voxel_size": 0.3, "unet": {"enc": [4, 4], "dec": [4]}})
+    expected["denoiser"].update({"voxel_size": 0.3, "unet": {"enc": [4, 4], "dec": [4], "plan_parts": 1}})
     expected["data"]["train_sequences"] = ["05"]
     config = load_config(leaf)
     assert config.to_dict() == expected and "base" not in config.to_json()  # the resolved config

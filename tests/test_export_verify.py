@@ -13,7 +13,7 @@ from helpers import small_scan as _scan
 
 from diffssc.cli import main
 from diffssc_export.verify import VerifyError, verify_model
-from diffssc_runtime.sessions import GRAPHS, MANIFEST_KEY
+from diffssc_runtime.sessions import FORMAT_VERSION, GRAPHS, MANIFEST_KEY
 
 
 #: The one ONNX opset the project specifies (DESIGN.md: torch.onnx.export with opset 20).
@@ -23,7 +23,7 @@ SPECIFIED_OPSET = 20
 def test_export_writes_four_checked_graphs_with_manifest(tiny_model):
     model = tiny_model["model"]
     manifest = json.loads((model / "manifest.json").read_text())
-    assert manifest["format_version"] == 1 and set(manifest["graphs"]) == set(GRAPHS)
+    assert manifest["format_version"] == FORMAT_VERSION and set(manifest["graphs"]) == set(GRAPHS)
     for g in GRAPHS:
         proto = onnx.load(str(model / f"{g}.onnx"))
         onnx.checker.check_model(proto, full_check=True)
@@ -68,4 +68,4 @@ def test_perturbed_weight_fails_naming_graph_and_diff(tiny_model, tmp_path):
 
 def test_info_prints_manifest(tiny_model, capsys):
     assert main(["info", str(tiny_model["model"])]) == 0
-    assert json.loads(capsys.readouterr().out)["format_version"] == 1
+    assert json.loads(capsys.readouterr().out)["format_version"] == FORMAT_VERSION

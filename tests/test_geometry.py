@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -74,13 +75,26 @@ def test_downsample_and_transposed_maps_match_brute_force(points):
         assert tuple(down.coords[up[f, k]]) == tuple(parents[f])
 
 
+def _run_plan(plan: g.ConvPlan, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """A plan's steps 1-4 in numpy, part by part, exactly as the graphs run them."""
+    chunk, cout, out = plan.gather.shape[1], w.shape[2], []
+    for b in range(plan.blocks.shape[0]):
+        s0, s1 = plan.spans[b], plan.spans[b + 1]
+        contrib = np.einsum("scd,sde->sce", x[plan.gather[s0:s1]], w[plan.chunk_offset[s0:s1]]).reshape(-1, cout)
+        for c in range(1, plan.blocks.shape[1]):
+            lo, hi = plan.blocks[b, c - 1], plan.blocks[b, c]
+            out.append(contrib[plan.pairs[lo:hi]].reshape(-1, c, cout).sum(1))
+    return np.concatenate(out)[plan.unperm]
+
+
 @settings(max_examples=40, deadline=None)
-@given(coord_lists, st.integers(1, 7))
-def test_conv_plan_reproduces_pair_sums(points, chunk):
+@given(coord_lists, st.integers(1, 7), st.integers(1, 5), st.integers(1, 40))
+def test_conv_plan_reproduces_pair_sums(points, chunk, parts, part_pairs):
     vox = _unique_sorted(points)
     kmap = g.submanifold_map(vox.keys)
     others = [k for k in range(27) if k != g.CENTER_3]
-    plan = g.conv_plan(kmap, others, chunk=chunk)
+    with mock.patch.object(g, "PART_PAIRS", part_pairs):
+        plan = g.conv_plan(kmap, others, chunk=chunk, parts=parts)
     rng = np.random.default_rng(0)
     x = rng.normal(size=(vox.num_voxels, 2))
     w = rng.normal(size=(27, 2, 2))
@@ -89,13 +103,36 @@ def test_conv_plan_reproduces_pair_sums(points, chunk):
     for k in others:
         ok = nbr[:, k] < vox.num_voxels
         expect[ok] += x[nbr[ok, k]] @ w[k]
-    contrib = np.einsum("scd,scde->sce", x[plan.gather].reshape(-1, chunk, 2), w[plan.chunk_offset][:, None])
-    contrib = contrib.reshape(-1, 2)
-    parts = [
-        contrib[plan.pairs[plan.blocks[c - 1] : plan.blocks[c]]].reshape(-1, c, 2).sum(1)
-        for c in range(1, len(plan.blocks))
-    ]
-    np.testing.assert_allclose(np.concatenate(parts)[plan.unperm], expect, atol=1e-12)
+    np.testing.assert_allclose(_run_plan(plan, x, w), expect, atol=1e-12)
+    # the parts: B of them, the first ceil(P / PART_PAIRS) (at most B) filled, in block order
+    pairs_in = plan.blocks[:, -1] - plan.blocks[:, 0]
+    used = min(parts, -(-plan.pairs.size // part_pairs))
+    assert plan.blocks.shape == (parts, 28) and plan.spans.shape == (parts + 1,)
+    assert (pairs_in[:used] > 0).all() and (pairs_in[used:] == 0).all() and (np.diff(plan.spans)[used:] == 0).all()
+    assert plan.blocks[0, 0] == 0 and (plan.blocks[1:, 0] == plan.blocks[:-1, -1]).all()
+    # training's segment sum over all parts' slots is the same conv
+    contrib = np.einsum("scd,sde->sce", x[plan.gather], w[plan.chunk_offset]).reshape(-1, 2)
+    seg = np.zeros((vox.num_voxels + 1, 2))
+    np.add.at(seg, g.slot_rows(plan), contrib)
+    np.testing.assert_allclose(seg[:-1], expect, atol=1e-12)
+
+
+def test_conv_plan_in_parts_sums_in_the_same_order():
+    """Parts change which GEMM a pair's product comes from, not the order a row sums its
+    products in: the output of a plan in parts equals the one-part plan's bit for bit."""
+    rng = np.random.default_rng(3)
+    keys = g.voxelize_coords(np.floor(rng.normal(size=(3000, 3)) * 4).astype(np.int64)).keys
+    kmap = g.submanifold_map(keys)
+    others = [k for k in range(27) if k != g.CENTER_3]
+    x = rng.normal(size=(kmap.num_in, 5)).astype(np.float32)
+    w = rng.normal(size=(27, 5, 3)).astype(np.float32)
+    one = _run_plan(g.conv_plan(kmap, others), x, w)
+    with mock.patch.object(g, "PART_PAIRS", 1000):
+        plan = g.conv_plan(kmap, others, parts=8)
+    assert (np.diff(plan.spans) > 0).sum() > 1
+    assert np.array_equal(_run_plan(plan, x, w), one)
+    with pytest.raises(InputError, match="parts"):
+        g.conv_plan(kmap, others, parts=0)
 
 
 def test_adversarial_clouds():

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from diffssc.sparse import (
     ResBlock, SparseConv3d, SparseUNet, sparse_conv_eager, training_maps, voxel_mean, voxel_to_points,
 )
-from diffssc_runtime.geometry import OFFSETS_2, OFFSETS_3
+from diffssc_runtime.geometry import OFFSETS_2, OFFSETS_3, ConvPlan
 from diffssc_runtime.pyramid import build_pyramid
 
 
@@ -91,7 +91,7 @@ def test_gradients_match_finite_differences():
         module = module.double()
         w = module.weight.detach().clone().requires_grad_(True)
         prefix = module.key
-        parts = [maps[f"{prefix}_{p}"] for p in ("gather", "chunks", "pairs", "blocks", "unperm")]
+        parts = [maps[f"{prefix}_{p}"] for p in ConvPlan.PARTS]
         assert torch.autograd.gradcheck(lambda a, b: sparse_conv_eager(a, b, *parts), (x, w))
     up = SparseConv3d(2, 3, "up_s2s1").double()
     xc = torch.randn(coords[1].shape[0], 2, dtype=torch.float64, requires_grad=True)

@@ -1,10 +1,11 @@
 """A sparse net (the segmenter of the tiny config: point MLP -> sparse UNet -> point head) exports
 to one self-contained ONNX file and onnxruntime (2 threads) equals torch on clouds of different
-sizes, deterministically."""
+sizes, deterministically; with its conv plans in parts too (``plan_parts``)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import onnx
@@ -12,12 +13,19 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from diffssc.config import load_config
+from diffssc.config import Config, load_config
 from diffssc.models import Segmenter
 from diffssc_export.onnx_export import export_onnx
 from diffssc_export.specs import segmenter_spec
+from diffssc_runtime import geometry
 
 CONFIG = load_config("tiny")
+
+
+def _with_parts(parts: int) -> Config:
+    d = CONFIG.to_dict()
+    d["segmenter"]["unet"]["plan_parts"] = parts
+    return Config.from_dict(d)
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +36,28 @@ def exported(tmp_path_factory) -> tuple[Segmenter, Path]:
     path = tmp_path_factory.mktemp("onnx") / "segmenter.onnx"
     export_onnx(net, spec, spec.dummy(0), path, metadata={"test": "1"})
     return net, path
+
+
+def test_plan_in_parts_equals_one_part(exported, tmp_path):
+    """The same weights exported with plans in 4 parts; with few pairs per part, the convs of a
+    6000-point cloud fill 1-4 parts, and onnxruntime equals torch and the one-part graph."""
+    net, one_path = exported
+    config = _with_parts(4)
+    spec = segmenter_spec(config)
+    path = tmp_path / "segmenter.onnx"
+    export_onnx(net, spec, spec.dummy(0), path)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 2
+    sess, one = (ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"]) for p in (path, one_path))
+    with mock.patch.object(geometry, "PART_PAIRS", 2000):
+        feed = spec.dummy(2, 6000)
+    assert feed["subm_s1_blocks"].shape[0] == 4 and (np.diff(feed["subm_s1_spans"]) > 0).sum() == 4
+    got = sess.run(None, feed)[0]
+    with torch.no_grad():
+        ref = net(torch.from_numpy(feed["scan"]), {k: torch.from_numpy(v) for k, v in feed.items() if k != "scan"})
+    assert np.abs(got - ref.numpy()).max() <= 1e-4
+    one_feed = segmenter_spec(CONFIG).dummy(2, 6000)
+    assert np.abs(got - one.run(None, one_feed)[0]).max() <= 1e-5
 
 
 def test_single_file_valid_model_without_scatter(exported):
