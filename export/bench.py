@@ -209,7 +209,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"], workers=THREADS)
     def numpy_step() -> None:  # a step with nothing kept from a step before (a completion's first)
         cond.memo.clear()
-        denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"])
+        denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"], parts=g["plan_parts"])
 
     numpy_ms = median_ms(numpy_step, repeats)
     ort_ms = median_ms(lambda: pipe.sessions["denoiser"].run(feed), repeats)

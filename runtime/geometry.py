@@ -419,21 +419,13 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None, par
     unperm[rowperm] = np.arange(m, dtype=np.int64)
     sorted_count = count[rowperm]
     total = int(sorted_count.sum())
-    used = max(1, min(parts, -(-total // PART_PAIRS)))
     before = np.cumsum(sorted_count) - sorted_count  # [M] pairs of the rows before, in block order
-    part_of = np.zeros(m, dtype=np.int64)  # [M] part of each output row (contiguous in block order)
-    if used > 1:
-        part_of[rowperm] = before * used // total
+    part_of, used = _row_parts(before, rowperm, total, parts)
     if chunk is None:
         chunk = chunk_size(total // used, len(groups))
     fill = np.empty(m, dtype=np.int64)  # next free position of each row in ``pairs``
     fill[rowperm] = before
-    in_part = np.zeros((parts, len(groups)), dtype=np.int64)  # [B, G] pairs of each (part, group)
-    if used == 1:
-        in_part[0] = [gin.shape[0] for _, gin, _ in groups]
-    else:
-        in_part[:] = np.stack([np.bincount(part_of[gout], minlength=parts) for _, _, gout in groups], axis=1)
-    nch = -(-in_part // chunk)  # [B, G] chunks of each (part, group), part-major
+    in_part, nch = _chunk_counts(groups, part_of, parts, used, chunk)
     first = (np.cumsum(nch.ravel()) - nch.ravel()).reshape(nch.shape)  # [B, G] first chunk
     spans = np.concatenate([[0], np.cumsum(nch.sum(axis=1))]).astype(np.int64)  # [B + 1]
     gather = np.zeros(int(spans[-1]) * chunk, dtype=np.int64)  # padding slots read row 0 and are never read back
@@ -442,7 +434,7 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None, par
         if used == 1:  # one part: the group's slots are one range
             s0 = int(first[0, g]) * chunk
             gather[s0 : s0 + gin.shape[0]] = gin
-            slot = local = np.arange(s0, s0 + gin.shape[0], dtype=np.int64)  # [n_g]
+            local = np.arange(s0, s0 + gin.shape[0], dtype=np.int64)  # [n_g]
         else:  # the group's pairs part by part (stable: within a part, in group order)
             part = part_of[gout]
             order = np.argsort(part.astype(np.uint8), kind="stable")  # parts <= MAX_PARTS: radix sort
@@ -454,14 +446,38 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None, par
         pairs[fill[gout]] = local  # a row's pairs in group order, slots counted from its part's first
         fill[gout] += 1
     chunk_offset = np.repeat(np.tile(np.array([k for k, _, _ in groups], dtype=np.int64), parts), nch.ravel())
-    rows = np.zeros((parts, num_k), dtype=np.int64)  # [B, K] rows of each part with c pairs
-    if used == 1:
-        rows[0] = np.bincount(count, minlength=num_k + 1)[1:]
-    else:
-        rows[:] = np.bincount(part_of * (num_k + 1) + count, minlength=parts * (num_k + 1)).reshape(parts, -1)[:, 1:]
-    flat = np.concatenate([[0], np.cumsum((rows * np.arange(1, num_k + 1)).ravel())]).astype(np.int64)  # [B K + 1]
-    blocks = flat[np.arange(parts)[:, None] * num_k + np.arange(num_k + 1)]  # [B, K + 1]
+    blocks = _block_bounds(count, part_of, parts, num_k)
     return ConvPlan(gather.reshape(-1, chunk), chunk_offset, pairs, blocks, spans, unperm)
+
+
+def _chunk_counts(groups: list, part_of: np.ndarray, parts: int, used: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs and chunks of every (part, offset group), ``[B, G]`` each (slots are laid out part
+    after part, offset group after offset group, each padded to whole chunks)."""
+    in_part = np.zeros((parts, len(groups)), dtype=np.int64)
+    if used == 1:
+        in_part[0] = [gin.shape[0] for _, gin, _ in groups]
+    else:
+        in_part[:] = np.stack([np.bincount(part_of[gout], minlength=parts) for _, _, gout in groups], axis=1)
+    return in_part, -(-in_part // chunk)
+
+
+def _row_parts(before: np.ndarray, rowperm: np.ndarray, total: int, parts: int) -> tuple[np.ndarray, int]:
+    """The part of every output row ``[M]`` (contiguous ranges of the block order, about
+    ``total / used`` pairs each) and ``used``, the parts filled: ``ceil(total / PART_PAIRS)``,
+    between 1 and ``parts``. ``before``: pairs of the rows before each, in block order."""
+    used = max(1, min(parts, -(-total // PART_PAIRS)))
+    part_of = np.zeros(rowperm.shape[0], dtype=np.int64)
+    if used > 1:
+        part_of[rowperm] = before * used // total
+    return part_of, used
+
+
+def _block_bounds(count: np.ndarray, part_of: np.ndarray, parts: int, num_k: int) -> np.ndarray:
+    """``blocks`` ``[B, K + 1]``: the boundaries in ``pairs`` of each part's blocks ``c = 1..K``
+    (rows with ``c`` pairs), part after part. ``count``, ``part_of``: pairs and part per row."""
+    rows = np.bincount(part_of * (num_k + 1) + count, minlength=parts * (num_k + 1)).reshape(parts, -1)[:, 1:]  # [B, K]
+    flat = np.concatenate([[0], np.cumsum((rows * np.arange(1, num_k + 1)).ravel())]).astype(np.int64)  # [B K + 1]
+    return flat[np.arange(parts)[:, None] * num_k + np.arange(num_k + 1)]
 
 
 class NearestIndex:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
-import tempfile
+import secrets
 from pathlib import Path
 from typing import Iterator
 
@@ -23,14 +23,15 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success it is renamed onto `path`.
 
     On an exception the temporary file is removed and `path` is left untouched, so a
-    reader never sees a partial file.
+    reader never sees a partial file. The temporary is named before it is created, inside the
+    ``try``: a KeyboardInterrupt (Ctrl-C, or SIGTERM in ``diffssc complete``) at any point,
+    even right after the file appears, leaves nothing behind.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    tmp_path = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
     try:
+        os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         yield tmp_path
         os.chmod(tmp_path, _DEFAULT_MODE)  # mkstemp creates 0600; published files are 0644 & ~umask
         os.replace(tmp_path, path)

@@ -77,7 +77,7 @@ def test_downsample_and_transposed_maps_match_brute_force(points):
 
 def _run_plan(plan: g.ConvPlan, x: np.ndarray, w: np.ndarray) -> np.ndarray:
     """A plan's steps 1-4 in numpy, part by part, exactly as the graphs run them."""
-    chunk, cout, out = plan.gather.shape[1], w.shape[2], []
+    cout, out = w.shape[2], []
     for b in range(plan.blocks.shape[0]):
         s0, s1 = plan.spans[b], plan.spans[b + 1]
         contrib = np.einsum("scd,sde->sce", x[plan.gather[s0:s1]], w[plan.chunk_offset[s0:s1]]).reshape(-1, cout)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import onnx
@@ -22,6 +23,7 @@ from diffssc_export.onnx_export import export_onnx
 from diffssc_export.precision import WEIGHT_QMAX, variant_model
 from diffssc_export.specs import GraphSpec, pyramid_axes
 from diffssc_export.verify import VARIANT_BARS, verify_model
+from diffssc_runtime import geometry
 from diffssc_runtime.errors import ModelError
 from diffssc_runtime.geometry import CENTER_3, conv_plan, submanifold_map, voxelize_coords
 from diffssc_runtime.pipeline import Pipeline
@@ -38,13 +40,16 @@ def variant_model_dir(tiny_model, tmp_path_factory) -> Path:
     return model
 
 
-def _one_conv(tmp_path: Path, cin: int = 12, cout: int = 10, seed: int = 0):  # noqa: ANN202
-    """One exported submanifold conv on random voxels: (torch module, feed, kernel map, onnx path)."""
+def _one_conv(tmp_path: Path, cin: int = 12, cout: int = 10, seed: int = 0, parts: int = 1):  # noqa: ANN202
+    """One exported submanifold conv on random voxels: (torch module, feed, kernel map, onnx path);
+    with ``parts`` > 1 its plan fills that many parts."""
     rng = np.random.default_rng(seed)
     coords = np.unique(rng.integers(0, 12, size=(700, 3)), axis=0)
     vox = voxelize_coords(coords)
     kmap = submanifold_map(vox.keys)
-    plan = {f"subm_s1_{k}": v for k, v in conv_plan(kmap, SUBM_GROUP_OFFSETS).as_arrays().items()}
+    with mock.patch.object(geometry, "PART_PAIRS", 1000):
+        plan = {f"subm_s1_{k}": v for k, v in conv_plan(kmap, SUBM_GROUP_OFFSETS, parts=parts).as_arrays().items()}
+    assert (np.diff(plan["subm_s1_spans"]) > 0).sum() == parts
     x = (rng.standard_normal((vox.num_voxels, cin)) * rng.uniform(0.01, 3.0, size=(vox.num_voxels, 1))).astype(np.float32)
     torch.manual_seed(seed)
     conv = SparseConv3d(cin, cout, "subm_s1").eval()
@@ -61,14 +66,16 @@ def _run(model: onnx.ModelProto, feed: dict[str, np.ndarray]) -> np.ndarray:
     return sess.run(None, {i.name: feed[i.name] for i in sess.get_inputs()})[0]
 
 
-def test_int8_conv_computes_the_documented_quantization(tmp_path):
+@pytest.mark.parametrize("parts", [1, 3])
+def test_int8_conv_computes_the_documented_quantization(tmp_path, parts):
     """The int8 graph equals a numpy evaluation of the scheme: per-row symmetric uint8
-    activations (zero point 128), 7-bit weights with one scale per output channel. On a CPU
-    without VNNI this also catches int16 saturation of onnxruntime's uint8 x int8 kernel
-    (full 8-bit weights failed it there by up to 0.77 absolute)."""
-    conv, feed, kmap, path = _one_conv(tmp_path)
+    activations (zero point 128), 7-bit weights with one scale per output channel; with the
+    plan in parts, every part's product is rewritten. On a CPU without VNNI this also catches
+    int16 saturation of onnxruntime's uint8 x int8 kernel (full 8-bit weights failed it there
+    by up to 0.77 absolute)."""
+    conv, feed, kmap, path = _one_conv(tmp_path, parts=parts)
     variant, counts = variant_model(onnx.load(str(path)), "int8")
-    assert counts == {"convs": 1, "linears": 0}
+    assert counts == {"convs": parts, "linears": 0}
     ops = {n.op_type for n in variant.graph.node}
     assert "MatMulInteger" in ops and "MatMul" not in ops
     x, w = feed["x"].astype(np.float64), conv.weight.detach().numpy().astype(np.float64)  # [N, C_in], [27, C_in, C_out]
