@@ -3,8 +3,8 @@
 ``diffssc bench step|pipeline --config paper`` measures the paper's network sizes without a
 trained paper model: speed and memory do not depend on the weights. The three nets are built
 with ``torch.manual_seed(seed)``, saved as step-0 checkpoints and exported like a trained
-model, into a cache folder keyed by the resolved config, the seed and the model format version (``$DIFFSSC_CACHE``, else
-``~/.cache/diffssc``); a second run reuses it.
+model, into a cache folder keyed by the resolved config, the seed and the model format version
+(``$DIFFSSC_CACHE``, else ``~/.cache/diffssc``); a second run reuses it.
 """
 
 from __future__ import annotations

@@ -39,7 +39,8 @@ def sparse_conv_onnx(x, weight, gather, chunks, pairs, blocks, spans, unperm):  
         base = b * (num_k + 1)
         for c in range(1, num_k + 1):
             idx = op.Slice(pairs, _at(flat_blocks, base + c - 1), _at(flat_blocks, base + c))
-            rows = op.Reshape(op.Gather(contrib, idx, axis=0), op.Constant(value_ints=[-1, c, cout]))  # [n_bc, c, C_out]
+            rows = op.Gather(contrib, idx, axis=0)  # [n_bc * c, C_out]
+            rows = op.Reshape(rows, op.Constant(value_ints=[-1, c, cout]))  # [n_bc, c, C_out]
             parts.append(op.ReduceSum(rows, op.Constant(value_ints=[1]), keepdims=0))  # [n_bc, C_out]
     return op.Gather(op.Concat(*parts, axis=0), unperm, axis=0)  # [N_out, C_out]
 

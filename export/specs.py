@@ -115,7 +115,8 @@ def condition_spec(config) -> GraphSpec:  # noqa: ANN001
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         x = _cloud_with_semantics(seed, n, config.num_classes)
-        return {"cond_x": x, **condition_inputs(x, voxel, levels, parts=config.condition.unet.plan_parts).pyramid.tensors}
+        cond = condition_inputs(x, voxel, levels, parts=config.condition.unet.plan_parts)
+        return {"cond_x": x, **cond.pyramid.tensors}
 
     return GraphSpec("condition", list(axes), ["cond_feats"], axes, dummy=dummy)
 

@@ -144,7 +144,8 @@ def _voxel_rows(pyr: Pyramid, fused: list[int], cond: ConditionIndex) -> list[np
 
 
 def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
-                         batch: np.ndarray | None, copies: int, parts: int) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
+                         batch: np.ndarray | None, copies: int, parts: int
+                         ) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
     """The pyramid and the closest condition row of every point ``[N]`` and of every voxel
     ``[M_s]`` of the fused strides. The points' query (the step's largest) runs while
     this thread builds the pyramid, on the index's threads but one (faster than on all of them:

@@ -450,7 +450,8 @@ def conv_plan(kmap: KernelMap, offsets: list[int], chunk: int | None = None, par
     return ConvPlan(gather.reshape(-1, chunk), chunk_offset, pairs, blocks, spans, unperm)
 
 
-def _chunk_counts(groups: list, part_of: np.ndarray, parts: int, used: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+def _chunk_counts(groups: list, part_of: np.ndarray, parts: int, used: int,
+                  chunk: int) -> tuple[np.ndarray, np.ndarray]:
     """Pairs and chunks of every (part, offset group), ``[B, G]`` each (slots are laid out part
     after part, offset group after offset group, each padded to whole chunks)."""
     in_part = np.zeros((parts, len(groups)), dtype=np.int64)
