@@ -2,9 +2,11 @@
 ``--config NAME`` first exports a model of that config with random weights, which needs torch).
 
 The completion runs in a fresh Python process (``python -m diffssc_commands.bench_pipeline
-MODEL THREADS STEPS PROVIDER PRECISION CPU_ARENA``), so ``peak_rss_mb`` is the pipeline's own peak and not the parent's.
-Reports wall seconds, peak RSS, the stage split (``timings``: segmentation, condition, the loop's
-ORT and numpy seconds, refinement, filtering) and the point counts.
+JSON``, the keyword arguments of :func:`measure`), so ``peak_rss_mb`` is the pipeline's own peak
+and not the parent's. Reports wall seconds, peak RSS, the stage split (``timings``: segmentation,
+condition, the loop's ORT and numpy seconds, refinement, filtering), the point counts and the
+settings (sampler, steps, guidance weight: the model's defaults unless ``--sampler`` /
+``--guidance`` name others; a guidance weight other than 1 runs the denoiser on two copies).
 """
 
 from __future__ import annotations
@@ -18,37 +20,36 @@ import time
 
 from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
 from diffssc_runtime.errors import DiffsscError, InputError
+from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.sessions import SessionOptions
 from diffssc_runtime.shipped import shipped_model
 
 
 def measure(model: str, threads: int, steps: int, provider: str = "cpu", precision: str = "fp32",
-            cpu_arena: str = "shared") -> dict:
+            cpu_arena: str = "shared", sampler: str | None = None, guidance: float | None = None) -> dict:
     """One completion of the benchmark scan in this process (the child's job)."""
-    from diffssc_runtime.options import CompletionOptions
     from diffssc_runtime.pipeline import Pipeline
 
     scan, source = reference_scan()
     pipe = Pipeline.from_dir(model, threads, provider, precision=precision, cpu_arena=cpu_arena)
     t0 = time.perf_counter()
-    res = pipe.complete(scan, CompletionOptions(steps=steps, seed=0))
+    res = pipe.complete(scan, CompletionOptions(steps=steps, seed=0, sampler=sampler, guidance=guidance))
     seconds = time.perf_counter() - t0
     numpy_s, ort_s = res.timings.get("numpy_s", 0.0), res.timings.get("ort_s", 0.0)
     return {"pipeline_s": round(seconds, 2),
             "numpy_share": round(numpy_s / (numpy_s + ort_s), 3) if numpy_s + ort_s else None,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "steps": steps, "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
-            "sampler": res.settings["sampler"], "timings": {k: round(v, 3) for k, v in res.timings.items()},
+            "sampler": res.settings["sampler"], "guidance": res.settings["guidance"], "timings": {k: round(v, 3) for k, v in res.timings.items()},
             "source": source, "threads": threads, "provider": provider, "precision": precision,
             "cpu_arena": cpu_arena, "model": model}
 
 
-def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_THREADS, provider: str = "cpu",
-                   precision: str = "fp32", cpu_arena: str = "shared") -> dict:
-    """:func:`measure` in a fresh process; its JSON line."""
-    model = str(shipped_model(model_dir))
-    out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", model, str(threads), str(steps), provider,
-                          precision, cpu_arena], capture_output=True, text=True)
+def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_THREADS, **settings: object) -> dict:
+    """:func:`measure` in a fresh process (``settings``: its keyword arguments); its JSON line."""
+    kwargs = {"model": str(shipped_model(model_dir)), "threads": threads, "steps": steps, **settings}
+    out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", json.dumps(kwargs)],
+                         capture_output=True, text=True)
     if out.returncode < 0:
         raise DiffsscError(f"bench pipeline: the completion process was killed by signal {-out.returncode} "
                            "(SIGKILL: most likely out of memory; try fewer --steps or a smaller model)")
@@ -71,10 +72,12 @@ def _bench_model(args: argparse.Namespace) -> str | None:
 
 
 def bench_pipeline_main(args: argparse.Namespace) -> int:
-    """``diffssc bench pipeline [--model M | --config NAME] [--steps S] [--precision P] [--cpu-arena A] [--json]``."""
+    """``diffssc bench pipeline [--model M | --config NAME] [--steps S] [--sampler NAME] [--guidance W]
+    [--precision P] [--cpu-arena A] [--json]``."""
     SessionOptions(BENCH_THREADS, args.provider)  # refuse an unavailable --provider before the export
+    CompletionOptions(steps=args.steps, sampler=args.sampler, guidance=args.guidance)  # and bad settings
     result = bench_pipeline(_bench_model(args), args.steps or 20, provider=args.provider, precision=args.precision,
-                            cpu_arena=args.cpu_arena)
+                            cpu_arena=args.cpu_arena, sampler=args.sampler, guidance=args.guidance)
     result["config"] = args.config or "shipped"
     if args.json:
         print(json.dumps(result))
@@ -85,4 +88,4 @@ def bench_pipeline_main(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    print(json.dumps(measure(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), *sys.argv[4:7])))
+    print(json.dumps(measure(**json.loads(sys.argv[1]))))

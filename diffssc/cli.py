@@ -246,6 +246,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--curve", type=_nonneg_int, default=None, help="train: also N training steps along both paths")
     b.add_argument("--scans", type=int, default=4, help="batch: synthetic scans per run (default 4)")
     b.add_argument("--steps", type=int, default=None, help="pipeline: sampler steps (default 20); batch: (default: the model's)")
+    b.add_argument("--sampler", choices=list(sampler_names()), default=None, help="pipeline: sampler (default: the model's)")
+    b.add_argument("--guidance", type=float, default=None,
+                   help="pipeline: classifier-free guidance weight (default: the model's; 1 = off, one denoiser copy)")
     b.set_defaults(target="bench")
 
 

@@ -73,7 +73,8 @@ class UNetConfig(_Section):
     (``diffssc_runtime.geometry.conv_plan``): a conv multiplies and reduces one part of its
     output rows at a time, so its intermediate buffers stay near ``PART_PAIRS`` pairs up to
     ``plan_parts x PART_PAIRS`` pairs. Only the graph's structure depends on it (the weights and
-    the outputs do not): 1 for small clouds, 8 at the paper's 180k points.
+    the outputs do not): 1 for small clouds, 8 at the paper's 180k points, 16 there with
+    classifier-free guidance (two copies per step; docs/benchmarks.md).
     """
 
     enc: list[int] = field(default_factory=lambda: [8, 8, 16, 16])

@@ -3,8 +3,9 @@
 ``diffssc bench step|pipeline --config paper`` measures the paper's network sizes without a
 trained paper model: speed and memory do not depend on the weights. The three nets are built
 with ``torch.manual_seed(seed)``, saved as step-0 checkpoints and exported like a trained
-model, into a cache folder keyed by the resolved config, the seed and the model format version
-(``$DIFFSSC_CACHE``, else ``~/.cache/diffssc``); a second run reuses it.
+model, into a cache folder keyed by the resolved config, the seed, the model format version
+and the source of the nets and the exporter (``$DIFFSSC_CACHE``, else ``~/.cache/diffssc``); a
+second run reuses it, and a change to the code that builds the graphs exports anew.
 """
 
 from __future__ import annotations
@@ -15,6 +16,26 @@ import tempfile
 from pathlib import Path
 
 __all__ = ["cache_root", "random_model"]
+
+
+#: The modules whose source decides the exported graphs' structure (the nets, the sparse ops and
+#: the exporter; a package stands for all its files). A change to one exports the models anew.
+_GRAPH_SOURCES = ("diffssc.models", "diffssc.sparse", "diffssc.config", "diffssc_export.onnx_export",
+                  "diffssc_export.onnx_ops", "diffssc_export.specs", "diffssc_export.precision")
+
+
+def _source_digest() -> str:
+    """SHA-256 of the syntax trees of :data:`_GRAPH_SOURCES` (comments and layout do not count)."""
+    import ast
+    import importlib
+
+    h = hashlib.sha256()
+    for name in _GRAPH_SOURCES:
+        path = Path(importlib.import_module(name).__file__)
+        for file in sorted(path.parent.glob("*.py")) if path.name == "__init__.py" else [path]:
+            h.update(f"{name}/{file.name}\n".encode())
+            h.update(ast.dump(ast.parse(file.read_text())).encode())
+    return h.hexdigest()
 
 
 def cache_root() -> Path:
@@ -38,7 +59,8 @@ def random_model(config: str, seed: int = 0, cache: Path | None = None, precisio
     from .precision import write_variants
 
     cfg = load_config(config)
-    key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}\nformat={FORMAT_VERSION}".encode()).hexdigest()[:12]
+    key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}\nformat={FORMAT_VERSION}\nsource={_source_digest()}".encode())
+    key = key.hexdigest()[:12]
     folder = (cache or cache_root()) / "bench-models" / f"{Path(config).stem}-{key}"
     if not (folder / "manifest.json").is_file():
         folder.parent.mkdir(parents=True, exist_ok=True)

@@ -101,6 +101,21 @@ def test_batch_of_two_equals_separate(cfg: Config) -> None:
     torch.testing.assert_close(both[len(ya):], sep_b, rtol=1e-5, atol=1e-5)
 
 
+def test_fusion_layer_is_the_paper_formula() -> None:
+    """The fusion layer runs its row-local condition MLP on the condition rows and then gathers;
+    that equals Fig. 3's ``F * MLP([MLP_c(C[idx]), MLP_t(tau)[batch]])``, in training mode too."""
+    from diffssc.models.fusion import FusionLayer
+
+    torch.manual_seed(0)
+    layer = FusionLayer(cond_width=8, time_dim=6, hidden=5, width=4)
+    feats, rows, tau = torch.randn(50, 4), torch.randn(13, 8), torch.randn(2, 6)  # [M_s, w], [M_c + 1, D], [B, t]
+    idx, batch = torch.randint(0, 13, (50,)), torch.randint(0, 2, (50,))  # [M_s]
+    for train in (True, False):
+        layer.train(train)
+        expected = feats * layer.out_mlp(torch.cat([layer.cond_mlp(rows[idx]), layer.time_mlp(tau)[batch]], dim=1))
+        torch.testing.assert_close(layer(feats, rows, idx, tau, batch), expected, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("net", ["diffusion", "refiner", "segmenter"])
 def test_checkpoint_config_roundtrip(cfg: Config, net: str, tmp_path) -> None:
     torch.manual_seed(1)

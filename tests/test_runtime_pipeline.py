@@ -253,3 +253,15 @@ def test_nearest_observed_semantics(pipe):
     assert b.settings["semantics"] == "nearest-observed"
     with pytest.raises(InputError, match="unknown --semantics"):
         pipe.complete(scan, CompletionOptions(semantics="knn"))
+
+
+def test_bench_pipeline_runs_the_named_sampler_and_guidance(tiny_model, capsys):
+    """`bench pipeline` completes the benchmark scan in a fresh process with the settings it is
+    given (guidance 2: the denoiser on two copies) and reports them; bad settings are refused first."""
+    from diffssc_commands.bench_pipeline import bench_pipeline
+
+    res = bench_pipeline(str(tiny_model["model"]), steps=2, sampler="ddim", guidance=2.0)
+    assert (res["sampler"], res["guidance"], res["steps"]) == ("ddim", 2.0, 2)
+    assert res["peak_rss_mb"] > 0 and res["timings"]["ort_s"] > 0 and res["points"] > 0
+    assert main(["bench", "pipeline", "--model", str(tiny_model["model"]), "--guidance", "-1"]) == 2
+    assert "--guidance must be a finite number" in capsys.readouterr().err

@@ -31,7 +31,8 @@ def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tens
 
 
 class FusionLayer(nn.Module):
-    """``F' = F * MLP([MLP_c(C[cond_idx]), MLP_t(tau)[batch]])`` for one stage.
+    """``F' = F * MLP([MLP_c(C)[cond_idx], MLP_t(tau)[batch]])`` for one stage (``MLP_c`` is
+    row-local, so ``MLP_c(C)[cond_idx] = MLP_c(C[cond_idx])``).
 
     Args:
         cond_width: D (condition feature width).  time_dim: width of ``tau``.
@@ -52,7 +53,11 @@ class FusionLayer(nn.Module):
         tau: Tensor,  # [B, time_dim]
         batch: Tensor,  # [M_s] int64 scan of each voxel
     ) -> Tensor:
-        c = self.cond_mlp(cond_rows.index_select(0, cond_idx))  # [M_s, hidden]
+        # the MLP is row-local, so it runs on the condition rows before they are spread to the
+        # stage's voxels: fewer rows (M_c + 1 < M_s). A gather of the raw condition rows depends on
+        # graph inputs only, and onnxruntime's node order ran the decoder stages' gathers during
+        # the encoder and held them until their stage (docs/benchmarks.md, "Fusion layers")
+        c = self.cond_mlp(cond_rows).index_select(0, cond_idx)  # [M_s, hidden]
         e = self.time_mlp(tau).index_select(0, batch)  # [M_s, hidden]
         w = self.out_mlp(torch.cat([c, e], dim=1))  # [M_s, width]
         return feats * w  # [M_s, width]
