@@ -40,7 +40,8 @@ def measure(model: str, threads: int, steps: int, provider: str = "cpu", precisi
             "numpy_share": round(numpy_s / (numpy_s + ort_s), 3) if numpy_s + ort_s else None,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
             "steps": steps, "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
-            "sampler": res.settings["sampler"], "guidance": res.settings["guidance"], "timings": {k: round(v, 3) for k, v in res.timings.items()},
+            "sampler": res.settings["sampler"], "guidance": res.settings["guidance"],
+            "timings": {k: round(v, 3) for k, v in res.timings.items()},
             "source": source, "threads": threads, "provider": provider, "precision": precision,
             "cpu_arena": cpu_arena, "model": model}
 

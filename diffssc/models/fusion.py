@@ -56,7 +56,8 @@ class FusionLayer(nn.Module):
         # the MLP is row-local, so it runs on the condition rows before they are spread to the
         # stage's voxels: fewer rows (M_c + 1 < M_s). A gather of the raw condition rows depends on
         # graph inputs only, and onnxruntime's node order ran the decoder stages' gathers during
-        # the encoder and held them until their stage (docs/benchmarks.md, "Fusion layers")
+        # the encoder and held them until their stage (docs/benchmarks.md, "Guidance, and the
+        # fusion layers' condition rows")
         c = self.cond_mlp(cond_rows).index_select(0, cond_idx)  # [M_s, hidden]
         e = self.time_mlp(tau).index_select(0, batch)  # [M_s, hidden]
         w = self.out_mlp(torch.cat([c, e], dim=1))  # [M_s, width]
