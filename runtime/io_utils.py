@@ -33,7 +33,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         yield tmp_path
-        os.chmod(tmp_path, _DEFAULT_MODE)  # mkstemp creates 0600; published files are 0644 & ~umask
+        os.chmod(tmp_path, _DEFAULT_MODE)  # created 0600 above; published files are 0644 & ~umask
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
