@@ -88,7 +88,7 @@ def _run_plan(plan: g.ConvPlan, x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 @settings(max_examples=40, deadline=None)
-@given(coord_lists, st.integers(1, 7), st.integers(1, 5), st.integers(1, 40))
+@given(coord_lists, st.integers(1, 7), st.integers(1, 5), st.integers(1, 80))
 def test_conv_plan_reproduces_pair_sums(points, chunk, parts, part_pairs):
     vox = _unique_sorted(points)
     kmap = g.submanifold_map(vox.keys)
@@ -104,17 +104,29 @@ def test_conv_plan_reproduces_pair_sums(points, chunk, parts, part_pairs):
         ok = nbr[:, k] < vox.num_voxels
         expect[ok] += x[nbr[ok, k]] @ w[k]
     np.testing.assert_allclose(_run_plan(plan, x, w), expect, atol=1e-12)
-    # the parts: B of them, the first ceil(P / PART_PAIRS) (at most B) filled, in block order
+    # the parts: B of them, pairs only in the first ceil(P / PART_PAIRS) (at most B), in block
+    # order (a part between filled ones is empty when a row has more pairs than PART_PAIRS)
     pairs_in = plan.blocks[:, -1] - plan.blocks[:, 0]
     used = min(parts, -(-plan.pairs.size // part_pairs))
     assert plan.blocks.shape == (parts, 28) and plan.spans.shape == (parts + 1,)
-    assert (pairs_in[:used] > 0).all() and (pairs_in[used:] == 0).all() and (np.diff(plan.spans)[used:] == 0).all()
+    assert pairs_in[0] > 0 and (pairs_in[used:] == 0).all() and (np.diff(plan.spans)[used:] == 0).all()
+    if part_pairs >= 2 * 27:  # each part spans >= 27 pairs of the block order: all get a row
+        assert (pairs_in[:used] > 0).all()
     assert plan.blocks[0, 0] == 0 and (plan.blocks[1:, 0] == plan.blocks[:-1, -1]).all()
     # training's segment sum over all parts' slots is the same conv
+    rows = g.slot_rows(plan)  # [S]
     contrib = np.einsum("scd,sde->sce", x[plan.gather], w[plan.chunk_offset]).reshape(-1, 2)
     seg = np.zeros((vox.num_voxels + 1, 2))
-    np.add.at(seg, g.slot_rows(plan), contrib)
+    np.add.at(seg, rows, contrib)
     np.testing.assert_allclose(seg[:-1], expect, atol=1e-12)
+    # within the chunks of one (part, offset), the real slots come block after block
+    count = np.bincount(rows, minlength=vox.num_voxels + 1)[: vox.num_voxels]  # [M] pairs per row
+    part = np.searchsorted(plan.spans, np.arange(plan.chunk_offset.size), side="right") - 1  # [num_chunks]
+    run = np.repeat(part * 27 + plan.chunk_offset, plan.gather.shape[1])  # [S]
+    real = rows < vox.num_voxels
+    block_of = count[rows[real]]  # [P] the block c of each real slot's row
+    same_run = run[real][1:] == run[real][:-1]
+    assert (np.diff(block_of)[same_run] >= 0).all()
 
 
 def test_conv_plan_in_parts_sums_in_the_same_order():
