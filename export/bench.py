@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from diffssc_runtime.benchmarks import BENCH_THREADS as THREADS
-from diffssc_runtime.benchmarks import median_ms, reference_scan
+from diffssc_runtime.benchmarks import median_ms, paired_ratio, reference_scan, round_robin_ms
 from diffssc_runtime.shipped import shipped_model
 
 def _session(path: Path | bytes):
@@ -182,7 +182,8 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
                points: int | None = None, provider: str = "cpu", profile: bool = False,
                precision: str = "fp32", cpu_arena: str = "shared") -> dict:
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
-    map build, next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
+    map build, timed in rounds that run the three one after another (the ratios are medians over
+    the rounds), next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
     model of that config with seeded random weights (``bench_models``); ``points``: the
     denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
     ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32;
@@ -211,19 +212,20 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
         cond.memo.clear()
         denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"], parts=g["plan_parts"])
 
-    numpy_ms = median_ms(numpy_step, repeats)
-    ort_ms = median_ms(lambda: pipe.sessions["denoiser"].run(feed), repeats)
     torch.manual_seed(0)
     net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()
     tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_feats")})
     args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_feats"]), tmaps)
     with torch.no_grad():
-        torch_ms = median_ms(lambda: net(*args), repeats)
+        ms = round_robin_ms({"numpy": numpy_step, "ort": lambda: pipe.sessions["denoiser"].run(feed),
+                             "torch": lambda: net(*args)}, repeats)
         gemm_ms = _useful_gemm_ms(net, feed, repeats)
-    result = {
+    numpy_ms, ort_ms, torch_ms = (float(np.median(ms[k])) for k in ("numpy", "ort", "torch"))
+    result = {  # the ratios: medians over rounds that run numpy, ORT and torch one after another
         "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2), "gemm_bound_ms": round(gemm_ms, 2),
         "ort_over_gemm_bound": round(ort_ms / gemm_ms, 2), "numpy_step_ms": round(numpy_ms, 2),
-        "numpy_share": round(numpy_ms / (numpy_ms + ort_ms), 3), "ort_speedup_vs_torch": round(torch_ms / ort_ms, 2),
+        "numpy_share": round(paired_ratio(ms["numpy"], ms["numpy"] + ms["ort"]), 3),
+        "ort_speedup_vs_torch": round(paired_ratio(ms["torch"], ms["ort"]), 2),
         "points": int(feed["y_t"].shape[0]), "voxels_s1": int(feed["subm_s1_unperm"].shape[0]),
         "nodes": len(onnx.load(str(Path(model) / denoiser_file)).graph.node),
         "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),

@@ -265,3 +265,16 @@ def test_bench_pipeline_runs_the_named_sampler_and_guidance(tiny_model, capsys):
     assert res["peak_rss_mb"] > 0 and res["timings"]["ort_s"] > 0 and res["points"] > 0
     assert main(["bench", "pipeline", "--model", str(tiny_model["model"]), "--guidance", "-1"]) == 2
     assert "--guidance must be a finite number" in capsys.readouterr().err
+
+
+def test_round_robin_timer_runs_the_functions_in_rounds():
+    """`bench step` times numpy, ORT and torch in rounds (one call of each, in order), and its
+    ratios are medians of the rounds' ratios."""
+    from diffssc_runtime.benchmarks import median_ms, paired_ratio, round_robin_ms
+
+    calls: list[str] = []
+    ms = round_robin_ms({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, repeats=3, warmup=1)
+    assert calls == ["a", "b"] * 4
+    assert sorted(ms) == ["a", "b"] and all(v.shape == (3,) and (v >= 0).all() for v in ms.values())
+    assert paired_ratio(np.array([2.0, 9.0, 3.0]), np.array([1.0, 3.0, 2.0])) == 2.0  # ratios 2, 3, 1.5
+    assert median_ms(lambda: None, repeats=2) >= 0
