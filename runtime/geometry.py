@@ -326,8 +326,9 @@ class ConvPlan:
     1. ``X = x[gather[spans[b]:spans[b+1]]]`` ``[num_chunks_b, chunk, C_in]``: the input rows of
        the part's (input, output) pairs, grouped by kernel offset and padded per offset to whole
        chunks; within an offset, the pairs of block ``c = 1, 2, ...`` follow each other, so the
-       gather of step 3 reads each block's slots as dense ranges. The chunk size is the second axis of ``gather`` (a power of two in
-       ``[MIN_CHUNK, CHUNK]`` sized to the cloud), so small clouds do not pay for large chunks.
+       gather of step 3 reads each block's slots as dense ranges. The chunk size is the second
+       axis of ``gather`` (a power of two in ``[MIN_CHUNK, CHUNK]`` sized to the cloud), so
+       small clouds do not pay for large chunks.
     2. ``Y = X @ W[chunk_offset[...]]`` (one batched MatMul) -> ``[num_chunks_b * chunk, C_out]``:
        one contribution per pair.
     3. Block ``c`` of the part gathers its pairs' contributions

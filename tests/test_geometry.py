@@ -105,7 +105,7 @@ def test_conv_plan_reproduces_pair_sums(points, chunk, parts, part_pairs):
         expect[ok] += x[nbr[ok, k]] @ w[k]
     np.testing.assert_allclose(_run_plan(plan, x, w), expect, atol=1e-12)
     # the parts: B of them, pairs only in the first ceil(P / PART_PAIRS) (at most B), in block
-    # order (a part between filled ones is empty when a row has more pairs than PART_PAIRS)
+    # order (one of those stays empty when a row has more pairs than a part's share of P)
     pairs_in = plan.blocks[:, -1] - plan.blocks[:, 0]
     used = min(parts, -(-plan.pairs.size // part_pairs))
     assert plan.blocks.shape == (parts, 28) and plan.spans.shape == (parts + 1,)
