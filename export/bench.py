@@ -182,8 +182,9 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
                points: int | None = None, provider: str = "cpu", profile: bool = False,
                precision: str = "fp32", cpu_arena: str = "shared") -> dict:
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
-    map build, timed in rounds that run the three one after another (the ratios are medians over
-    the rounds), next to the dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
+    map build, timed in rounds that run the three one after another (the numpy build after the
+    ORT step, as in a completion; the ratios are medians over the rounds), next to the
+    dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
     model of that config with seeded random weights (``bench_models``); ``points``: the
     denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
     ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32;
@@ -217,11 +218,11 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_feats")})
     args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_feats"]), tmaps)
     with torch.no_grad():
-        ms = round_robin_ms({"numpy": numpy_step, "ort": lambda: pipe.sessions["denoiser"].run(feed),
-                             "torch": lambda: net(*args)}, repeats)
+        ms = round_robin_ms({"ort": lambda: pipe.sessions["denoiser"].run(feed), "numpy": numpy_step,
+                             "torch": lambda: net(*args)}, repeats)  # numpy after ORT, as in a completion
         gemm_ms = _useful_gemm_ms(net, feed, repeats)
     numpy_ms, ort_ms, torch_ms = (float(np.median(ms[k])) for k in ("numpy", "ort", "torch"))
-    result = {  # the ratios: medians over rounds that run numpy, ORT and torch one after another
+    result = {  # the ratios: medians over rounds that run ORT, numpy and torch one after another
         "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2), "gemm_bound_ms": round(gemm_ms, 2),
         "ort_over_gemm_bound": round(ort_ms / gemm_ms, 2), "numpy_step_ms": round(numpy_ms, 2),
         "numpy_share": round(paired_ratio(ms["numpy"], ms["numpy"] + ms["ort"]), 3),

@@ -49,6 +49,13 @@ PROVIDERS: dict[str, tuple[str, ...]] = {
 }
 
 
+#: onnxruntime's ``session.intra_op.allow_spinning``: "0" parks the intra-op threads when a run
+#: ends instead of letting them spin. Spinning, they burned 40 ms of CPU during the 63-88 ms numpy
+#: build that follows each denoiser step, on the cores that build runs on: a shipped completion's
+#: numpy took 1.75 s with spinning and 1.44 s without, its ORT time 6.08 / 5.88 s (medians of 4
+#: paired runs; docs/benchmarks.md, "Slot order of the conv plans").
+INTRA_OP_SPINNING = "0"
+
 CPU_ARENAS = ("shared", "session", "off")
 _SHARED_ARENA: list[bool] = []  # registered once per process
 
@@ -201,6 +208,7 @@ class GraphSession:
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
         opts.inter_op_num_threads = 1
+        opts.add_session_config_entry("session.intra_op.allow_spinning", INTRA_OP_SPINNING)
         opts.enable_cpu_mem_arena = options.cpu_arena != "off"
         if options.cpu_arena == "shared":
             _use_shared_cpu_arena(opts)

@@ -64,3 +64,14 @@ def test_cpu_arena_choices_give_the_same_outputs(tiny_model) -> None:  # noqa: A
             assert (value == outs["shared"][name]).all(), (arena, name)
     with pytest.raises(InputError, match="cpu_arena 'pooled' is not one of shared, session, off"):
         SessionOptions(cpu_arena="pooled")
+
+
+def test_intra_op_threads_do_not_spin_between_runs(tiny_model) -> None:  # noqa: ANN001
+    """Every graph's session parks its intra-op threads when a run ends, so they leave the cores
+    to the numpy build of the next sampler step (``sessions.INTRA_OP_SPINNING``)."""
+    from diffssc_runtime.pipeline import Pipeline
+
+    pipe = Pipeline.from_dir(tiny_model["model"], threads=2)
+    for name, graph in pipe.sessions.items():
+        opts = graph.session.get_session_options()
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0", name

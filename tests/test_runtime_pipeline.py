@@ -268,7 +268,7 @@ def test_bench_pipeline_runs_the_named_sampler_and_guidance(tiny_model, capsys):
 
 
 def test_round_robin_timer_runs_the_functions_in_rounds():
-    """`bench step` times numpy, ORT and torch in rounds (one call of each, in order), and its
+    """`bench step` times ORT, numpy and torch in rounds (one call of each, in order), and its
     ratios are medians of the rounds' ratios."""
     from diffssc_runtime.benchmarks import median_ms, paired_ratio, round_robin_ms
 
