@@ -49,12 +49,13 @@ PROVIDERS: dict[str, tuple[str, ...]] = {
 }
 
 
-#: onnxruntime's ``session.intra_op.allow_spinning``: "0" parks the intra-op threads when a run
-#: ends instead of letting them spin. Spinning, they burned 40 ms of CPU during the 63-88 ms numpy
-#: build that follows each denoiser step, on the cores that build runs on: a shipped completion's
-#: numpy took 1.75 s with spinning and 1.44 s without, its ORT time 6.08 / 5.88 s (medians of 4
-#: paired runs; docs/benchmarks.md, "Slot order of the conv plans").
-INTRA_OP_SPINNING = "0"
+#: onnxruntime's ``session.force_spinning_stop``: "1" stops the intra-op threads' spinning as
+#: soon as a run returns (they still spin between the nodes of a run). Left spinning, they burned
+#: 40 ms of CPU during the 63-88 ms numpy build that follows each denoiser step, on the cores that
+#: build runs on: a shipped completion's numpy took 1.70 s with spinning and 1.35 s with this
+#: setting, its ORT time 5.38 / 5.44 s (medians of 4 alternated runs; docs/benchmarks.md, "Slot
+#: order of the conv plans").
+FORCE_SPINNING_STOP = "1"
 
 CPU_ARENAS = ("shared", "session", "off")
 _SHARED_ARENA: list[bool] = []  # registered once per process
@@ -208,7 +209,7 @@ class GraphSession:
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
         opts.inter_op_num_threads = 1
-        opts.add_session_config_entry("session.intra_op.allow_spinning", INTRA_OP_SPINNING)
+        opts.add_session_config_entry("session.force_spinning_stop", FORCE_SPINNING_STOP)
         opts.enable_cpu_mem_arena = options.cpu_arena != "off"
         if options.cpu_arena == "shared":
             _use_shared_cpu_arena(opts)

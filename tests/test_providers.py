@@ -66,12 +66,12 @@ def test_cpu_arena_choices_give_the_same_outputs(tiny_model) -> None:  # noqa: A
         SessionOptions(cpu_arena="pooled")
 
 
-def test_intra_op_threads_do_not_spin_between_runs(tiny_model) -> None:  # noqa: ANN001
-    """Every graph's session parks its intra-op threads when a run ends, so they leave the cores
-    to the numpy build of the next sampler step (``sessions.INTRA_OP_SPINNING``)."""
+def test_intra_op_threads_stop_spinning_when_a_run_returns(tiny_model) -> None:  # noqa: ANN001
+    """Every graph's session stops its intra-op threads' spinning when a run returns, so they
+    leave the cores to the numpy build of the next sampler step (``sessions.FORCE_SPINNING_STOP``)."""
     from diffssc_runtime.pipeline import Pipeline
 
     pipe = Pipeline.from_dir(tiny_model["model"], threads=2)
     for name, graph in pipe.sessions.items():
         opts = graph.session.get_session_options()
-        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "0", name
+        assert opts.get_session_config_entry("session.force_spinning_stop") == "1", name
