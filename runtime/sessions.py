@@ -51,7 +51,7 @@ PROVIDERS: dict[str, tuple[str, ...]] = {
 
 #: onnxruntime's ``session.force_spinning_stop``: "1" stops the intra-op threads' spinning as
 #: soon as a run returns (they still spin between the nodes of a run). Left spinning, they burned
-#: 40 ms of CPU during the 63-88 ms numpy build that follows each denoiser step, on the cores that
+#: 40 ms of CPU during the 82-88 ms numpy build that follows each denoiser step, on the cores that
 #: build runs on: a shipped completion's numpy took 1.70 s with spinning and 1.35 s with this
 #: setting, its ORT time 5.38 / 5.44 s (medians of 4 alternated runs; docs/benchmarks.md, "Slot
 #: order of the conv plans").
