@@ -64,8 +64,8 @@ def sparse_conv_eager(
             torch._check(hi >= lo)
             torch._check(hi <= pairs.shape[0])
             torch._check((hi - lo) % c == 0)
-            rows = contrib.index_select(0, pairs[lo:hi]).reshape(-1, c, cout)  # [n_bc, c, C_out]
-            parts.append(rows.sum(dim=1))  # [n_bc, C_out]
+            rows = contrib.index_select(0, pairs[lo:hi])  # [n_bc * c, C_out]
+            parts.append(rows.reshape(-1, c, cout).sum(dim=1) if c > 1 else rows)  # [n_bc, C_out]
     return torch.cat(parts, dim=0).index_select(0, unperm)  # [N_out, C_out]
 
 

@@ -3,8 +3,8 @@
 ``diffssc::sparse_conv`` -> per part ``b`` of the plan: Slice of the part's chunks (bounds read
 from the ``spans`` tensor), Gather, Reshape, MatMul (batched, one chunk per kernel offset), then
 per pair-count block ``c``: Slice of the pair list with bounds read from the ``blocks`` tensor
-(native data-dependent Slice), Gather, Reshape ``[n_bc, c, C_out]``, ReduceSum; Concat and a
-final Gather restoring row order. The parts are chained only through that Concat, so
+(native data-dependent Slice), Gather, and for ``c > 1`` Reshape ``[n_bc, c, C_out]`` and
+ReduceSum; Concat and a final Gather restoring row order. The parts are chained only through that Concat, so
 onnxruntime (which orders the nodes depth-first from the outputs) runs one part after the other
 and frees its products before the next part's. Mirrors ``diffssc.sparse.sparse_conv_eager``
 step by step; the parity tests hold the two equal.
@@ -40,8 +40,10 @@ def sparse_conv_onnx(x, weight, gather, chunks, pairs, blocks, spans, unperm):  
         for c in range(1, num_k + 1):
             idx = op.Slice(pairs, _at(flat_blocks, base + c - 1), _at(flat_blocks, base + c))
             rows = op.Gather(contrib, idx, axis=0)  # [n_bc * c, C_out]
-            rows = op.Reshape(rows, op.Constant(value_ints=[-1, c, cout]))  # [n_bc, c, C_out]
-            parts.append(op.ReduceSum(rows, op.Constant(value_ints=[1]), keepdims=0))  # [n_bc, C_out]
+            if c > 1:  # a one-pair row's sum is its product
+                rows = op.Reshape(rows, op.Constant(value_ints=[-1, c, cout]))  # [n_bc, c, C_out]
+                rows = op.ReduceSum(rows, op.Constant(value_ints=[1]), keepdims=0)  # [n_bc, C_out]
+            parts.append(rows)
     return op.Gather(op.Concat(*parts, axis=0), unperm, axis=0)  # [N_out, C_out]
 
 
