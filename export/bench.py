@@ -215,8 +215,8 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
 
     torch.manual_seed(0)
     net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()
-    tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_feats")})
-    args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_feats"]), tmaps)
+    tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_rows")})
+    args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_rows"]), tmaps)
     with torch.no_grad():
         ms = round_robin_ms({"ort": lambda: pipe.sessions["denoiser"].run(feed), "numpy": numpy_step,
                              "torch": lambda: net(*args)}, repeats)  # numpy after ORT, as in a completion

@@ -107,12 +107,14 @@ def load_trained(checkpoints: str | Path) -> dict[str, tuple[nn.Module, object]]
 
 def graph_modules(trained: dict[str, tuple[nn.Module, object]]) -> dict[str, tuple[nn.Module, object, int]]:
     """``{graph: (module, config, leading positional inputs)}`` for the four graphs."""
+    from diffssc.models.denoiser import ConditionGraph
+
     seg, seg_cfg = trained["segmenter"]
     diff, diff_cfg = trained["diffusion"]
     ref, ref_cfg = trained["refiner"]
     return {
         "segmenter": (seg, seg_cfg, 1),
-        "condition": (diff.condition, diff_cfg, 1),
+        "condition": (ConditionGraph(diff), diff_cfg, 1),
         "denoiser": (diff.denoiser, diff_cfg, 3),
         "refiner": (ref, ref_cfg, 1),
     }
@@ -154,7 +156,7 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
         "denoiser": diff_cfg.denoiser.unet.plan_parts, "refiner": ref_cfg.refiner.unet.plan_parts,
     }
     out_channels = {
-        "segmenter": seg_cfg.num_classes, "condition": diff_cfg.denoiser.cond_width,
+        "segmenter": seg_cfg.num_classes, "condition": diff_cfg.denoiser.fusion_hidden,
         "denoiser": 3 + diff_cfg.num_classes, "refiner": 3,
     }
     return {

@@ -106,7 +106,8 @@ def segmenter_spec(config) -> GraphSpec:  # noqa: ANN001 - diffssc.config.Config
 
 
 def condition_spec(config) -> GraphSpec:  # noqa: ANN001
-    """``cond_x [N_c, 3 + C]`` + condition pyramid -> ``cond_feats [M_c, D]``."""
+    """``cond_x [N_c, 3 + C]`` + condition pyramid -> ``cond_rows [S, M_c + 1, H]`` (every fusion
+    stage's condition MLP over the encoder's rows and the NULL row: ``DiffusionModel.encode``)."""
     from diffssc_runtime.denoiser_inputs import condition_inputs
 
     levels = config.condition.unet.levels
@@ -118,17 +119,18 @@ def condition_spec(config) -> GraphSpec:  # noqa: ANN001
         cond = condition_inputs(x, voxel, levels, parts=config.condition.unet.plan_parts)
         return {"cond_x": x, **cond.pyramid.tensors}
 
-    return GraphSpec("condition", list(axes), ["cond_feats"], axes, dummy=dummy)
+    return GraphSpec("condition", list(axes), ["cond_rows"], axes, dummy=dummy)
 
 
 def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
-    """``y_t [N, 3 + C]``, ``t [B]``, ``cond_feats [M_c, D]`` + denoiser inputs -> ``eps``."""
+    """``y_t [N, 3 + C]``, ``t [B]``, ``cond_rows [S, M_c + 1, H]`` + denoiser inputs -> ``eps``."""
+    from diffssc.models.denoiser import stage_fusion_strides
     from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
 
     den = config.denoiser
     levels = den.unet.levels
     axes = {
-        "y_t": {0: "num_points"}, "t": {0: "num_scans"}, "cond_feats": {0: "num_cond_voxels"},
+        "y_t": {0: "num_points"}, "t": {0: "num_scans"}, "cond_rows": {1: "num_cond_rows"},
         **pyramid_axes(levels), **_fusion_axes(levels), "cond_offset": {0: "num_points"},
     }
 
@@ -138,9 +140,10 @@ def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
         batch = (np.arange(n) >= n // 2).astype(np.int64)
         cond = condition_inputs(y, den.voxel_size, config.condition.unet.levels, batch=batch)
         rng = np.random.default_rng(seed)
-        feats = rng.normal(size=(cond.num_rows, den.cond_width)).astype(np.float32)
+        stages = len(stage_fusion_strides(levels))
+        rows = rng.normal(size=(stages, cond.num_rows + 1, den.fusion_hidden)).astype(np.float32)
         t = rng.integers(0, config.diffusion.schedule.num_timesteps, size=2).astype(np.int64)
-        return {"y_t": y, "t": t, "cond_feats": feats, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch,
+        return {"y_t": y, "t": t, "cond_rows": rows, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch,
                                                                             parts=den.unet.plan_parts)}
 
     return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy)

@@ -133,7 +133,7 @@ class _LoopInputs:
     """What every loop on one scan shares: anchor, condition (ORT and torch), noise seed."""
 
     anchor: np.ndarray  # [N*, 3 + C] float64
-    ort_feats: np.ndarray  # [M_c, D]
+    ort_rows: np.ndarray  # [S, M_c + 1, H]
     cond: Any  # ConditionIndex
     adapter: Any  # DenoiserAdapter of the torch model
     seed: int
@@ -145,12 +145,12 @@ def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInput
     diff_model, _ = trained["diffusion"]
     scan, _ = pipe.prepare_scan(scan, seed)
     anchor, cond_x = pipe.diffusion_inputs(scan, pipe.segment(scan), seed)
-    ort_feats, cond = pipe.encode_condition(cond_x)
+    ort_rows, cond = pipe.encode_condition(cond_x)
     with torch.no_grad():
-        t_feats = diff_model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
+        t_rows = diff_model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
     g = pipe.graphs["denoiser"]
-    adapter = DenoiserAdapter(diff_model.denoiser, t_feats, cond, g["voxel_size"], g["levels"], 1.0)
-    return _LoopInputs(anchor.astype(np.float64), ort_feats, cond, adapter, seed)
+    adapter = DenoiserAdapter(diff_model.denoiser, t_rows, cond, g["voxel_size"], g["levels"], 1.0)
+    return _LoopInputs(anchor.astype(np.float64), ort_rows, cond, adapter, seed)
 
 
 def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float, float]:  # noqa: ANN001
@@ -159,7 +159,7 @@ def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.n
     from diffssc_runtime.samplers import residual_sample, seeded_noise
 
     seen: list[tuple[np.ndarray, int, np.ndarray]] = []
-    raw = pipe.raw_denoiser(inp.ort_feats, inp.cond)
+    raw = pipe.raw_denoiser(inp.ort_rows, inp.cond)
 
     def recording(y_t: np.ndarray, t: int) -> np.ndarray:
         eps = raw(y_t, t)

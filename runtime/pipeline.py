@@ -201,11 +201,12 @@ class Pipeline:
                 int(up["repeats"] if repeats is None else repeats))
 
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
-        """Condition encoder graph (once per scan): ``[N_c, 3 + C]`` -> ``[M_c, D]`` + index."""
+        """Condition graph (once per scan): ``[N_c, 3 + C]`` -> the denoiser's condition rows
+        ``[S, M_c + 1, H]`` (every fusion stage's condition MLP, NULL row last) + index."""
         g = self.graphs["condition"]
         cond = condition_inputs(cond_x, g["voxel_size"], g["levels"], workers=self.threads, parts=g["plan_parts"])
-        feats = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_feats"]
-        return feats, cond
+        rows = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_rows"]
+        return rows, cond
 
     def graph_feeds(self, scan: np.ndarray, seed: int = 0, num_points: int | None = None,
                     repeats: int | None = None) -> dict[str, dict[str, np.ndarray]]:
@@ -218,19 +219,19 @@ class Pipeline:
         seg = {"scan": scan, **self.pyramid("segmenter", scan)}
         logits = self.sessions["segmenter"].run(seg)["logits"]
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
-        cond_feats, cond = self.encode_condition(cond_x)  # [M_c, D]
+        cond_rows, cond = self.encode_condition(cond_x)  # [S, M_c + 1, H]
         cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
         t = self.schedule.num_train_timesteps // 2
         noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]
         y_t = self.schedule.add_noise(anchor, t, noise, self.w_diag).astype(np.float32)  # [N*, 3 + C]
-        den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_feats": cond_feats,
+        den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_rows": cond_rows,
                **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"],
                                   parts=g["denoiser"]["plan_parts"])}
         x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)  # [N*, 3 + C]
         ref = {"x": x, **self.pyramid("refiner", x)}
         return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
 
-    def raw_denoiser(self, cond_feats: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
+    def raw_denoiser(self, cond_rows: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
                      timer: dict[str, float] | None = None) -> Callable[[np.ndarray, int], np.ndarray]:
         """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph, with
         classifier-free guidance ``w`` (:func:`classifier_free_guidance`: with ``w != 1`` one
@@ -244,7 +245,7 @@ class Pipeline:
             t1 = time.perf_counter()
             y32 = y_t.astype(np.float32)  # [N, 3 + C], a C-contiguous copy
             y_in = y32 if copies == 1 else np.tile(y32, (copies, 1))  # [copies N, 3 + C]
-            feed = {"y_t": y_in, "t": np.array([t], np.int64), "cond_feats": cond_feats, **maps}
+            feed = {"y_t": y_in, "t": np.array([t], np.int64), "cond_rows": cond_rows, **maps}
             eps = self.sessions["denoiser"].run(feed)["eps"].astype(np.float64)  # [copies N, 3 + C]
             timer["numpy_s"] = timer.get("numpy_s", 0.0) + (t1 - t0)
             timer["ort_s"] = timer.get("ort_s", 0.0) + (time.perf_counter() - t1)
@@ -261,12 +262,12 @@ class Pipeline:
             cfg["steps"] = int(steps)
         return make_sampler(self.schedule, SamplerConfig.from_dict(cfg))
 
-    def diffuse(self, anchor: np.ndarray, cond_feats: np.ndarray, cond: ConditionIndex, sampler,  # noqa: ANN001
+    def diffuse(self, anchor: np.ndarray, cond_rows: np.ndarray, cond: ConditionIndex, sampler,  # noqa: ANN001
                 guidance: float, seed: int, timer: dict[str, float] | None = None,
                 progress: Callable[[int, int], None] | None = None) -> np.ndarray:
         """The reverse process around ``anchor`` ``[N*, 3 + C]`` -> ``y_0`` (float64)."""
         start, step_noise = seeded_noise(seed)
-        raw = self.raw_denoiser(cond_feats, cond, guidance, timer)
+        raw = self.raw_denoiser(cond_rows, cond, guidance, timer)
         if progress is not None:
             total, calls = len(sampler.timesteps), [0]
             inner = raw
@@ -357,9 +358,9 @@ class Pipeline:
         w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
         settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
         with _timed(timings, "condition_s"):
-            cond_feats, cond = self.encode_condition(cond_x)
+            cond_rows, cond = self.encode_condition(cond_x)
         with _timed(timings, "diffusion_s"):
-            y0 = self.diffuse(anchor, cond_feats, cond, smp, w, opts.seed, timings, progress)  # [N*, 3 + C]
+            y0 = self.diffuse(anchor, cond_rows, cond, smp, w, opts.seed, timings, progress)  # [N*, 3 + C]
         y0_xyz = y0[:, :3].astype(np.float32)
         return y0_xyz, y0[:, 3:], y0_xyz
 

@@ -22,8 +22,10 @@ import numpy as np
 
 from .errors import InputError, ModelError
 
-#: 2: conv plans in parts (``{conv}_spans``, ``blocks`` ``[B, K + 1]``, ``graphs.*.plan_parts``)
-FORMAT_VERSION = 2
+#: 2: conv plans in parts (``{conv}_spans``, ``blocks`` ``[B, K + 1]``, ``graphs.*.plan_parts``);
+#: 3: the condition graph outputs every fusion stage's condition rows, ``cond_rows``
+#: ``[S, M_c + 1, H]``, the denoiser's input (it took ``cond_feats`` ``[M_c, D]``)
+FORMAT_VERSION = 3
 MANIFEST_KEY = "diffssc_manifest"
 GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
 #: ``--precision`` names: ``fp32`` is the export itself, the others are variants written beside it

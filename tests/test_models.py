@@ -42,8 +42,8 @@ def _denoiser_call(model: DiffusionModel, cfg: Config, y: np.ndarray, cond_x: np
     maps = denoiser_inputs(y, cond, vs, cfg.denoiser.unet.levels, batch=batch_y, **kw)
     copies = kw.get("copies", 1)
     with torch.no_grad():
-        feats = model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
-        return model.denoiser(torch.from_numpy(np.tile(y, (copies, 1))), torch.tensor(t), feats, maps_to_torch(maps))
+        rows = model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
+        return model.denoiser(torch.from_numpy(np.tile(y, (copies, 1))), torch.tensor(t), rows, maps_to_torch(maps))
 
 
 def test_shapes_and_bounds(cfg: Config) -> None:
@@ -82,8 +82,8 @@ def test_cfg_null_condition_and_copies(cfg: Config) -> None:
     vs = cfg.denoiser.voxel_size
     cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels)
     with torch.no_grad():
-        feats = model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
-    ad = DenoiserAdapter(model.denoiser, feats, cond, vs, cfg.denoiser.unet.levels, guidance=3.0)
+        rows = model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
+    ad = DenoiserAdapter(model.denoiser, rows, cond, vs, cfg.denoiser.unet.levels, guidance=3.0)
     got = ad(torch.from_numpy(y).double(), 300)
     torch.testing.assert_close(got.float(), null_only + 3.0 * (cond_only - null_only), rtol=1e-4, atol=1e-4)
 
@@ -102,18 +102,24 @@ def test_batch_of_two_equals_separate(cfg: Config) -> None:
 
 
 def test_fusion_layer_is_the_paper_formula() -> None:
-    """The fusion layer runs its row-local condition MLP on the condition rows and then gathers;
-    that equals Fig. 3's ``F * MLP([MLP_c(C[idx]), MLP_t(tau)[batch]])``, in training mode too."""
-    from diffssc.models.fusion import FusionLayer
+    """The condition MLP runs once on the condition rows (``stage_condition_rows``, the condition
+    graph's last step) and the fusion layer gathers its rows; that equals Fig. 3's
+    ``F * MLP([MLP_c(C[idx]), MLP_t(tau)[batch]])``, in training mode too."""
+    from diffssc.models.fusion import FusionLayer, stage_condition_rows
 
     torch.manual_seed(0)
-    layer = FusionLayer(cond_width=8, time_dim=6, hidden=5, width=4)
-    feats, rows, tau = torch.randn(50, 4), torch.randn(13, 8), torch.randn(2, 6)  # [M_s, w], [M_c + 1, D], [B, t]
-    idx, batch = torch.randint(0, 13, (50,)), torch.randint(0, 2, (50,))  # [M_s]
+    layers = [FusionLayer(cond_width=8, time_dim=6, hidden=5, width=4) for _ in range(2)]
+    feats, cond, null, tau = torch.randn(50, 4), torch.randn(12, 8), torch.randn(1, 8), torch.randn(2, 6)
+    idx, batch = torch.randint(0, 13, (50,)), torch.randint(0, 2, (50,))  # [M_s]; 12 = NULL
+    rows = torch.cat([cond, null])  # [M_c + 1, D]
     for train in (True, False):
-        layer.train(train)
-        expected = feats * layer.out_mlp(torch.cat([layer.cond_mlp(rows[idx]), layer.time_mlp(tau)[batch]], dim=1))
-        torch.testing.assert_close(layer(feats, rows, idx, tau, batch), expected, rtol=1e-5, atol=1e-6)
+        for layer in layers:
+            layer.train(train)
+        hidden = stage_condition_rows(cond, null, [layer.cond_mlp for layer in layers])  # [S, M_c + 1, H]
+        assert hidden.shape == (2, 13, 5)
+        for s, layer in enumerate(layers):
+            expected = feats * layer.out_mlp(torch.cat([layer.cond_mlp(rows[idx]), layer.time_mlp(tau)[batch]], dim=1))
+            torch.testing.assert_close(layer(feats, hidden[s], idx, tau, batch), expected, rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("net", ["diffusion", "refiner", "segmenter"])
@@ -209,8 +215,8 @@ def test_export_has_no_scatter(cfg: Config) -> None:
     cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels)
     maps = maps_to_torch(denoiser_inputs(y, cond, vs, cfg.denoiser.unet.levels))
     with torch.no_grad():
-        feats = model.condition(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
-    ep = torch.export.export(model.denoiser, (torch.from_numpy(y), torch.tensor([7]), feats, maps), strict=False)
+        rows = model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
+    ep = torch.export.export(model.denoiser, (torch.from_numpy(y), torch.tensor([7]), rows, maps), strict=False)
     bad = []
     for node in ep.graph.nodes:
         name = str(node.target)
@@ -219,6 +225,27 @@ def test_export_has_no_scatter(cfg: Config) -> None:
         if "index_put" in name and (len(node.args) > 3 and node.args[3] or node.kwargs.get("accumulate")):
             bad.append(name)
     assert not bad, bad
-    out = ep.module()(torch.from_numpy(y), torch.tensor([7]), feats, maps)
-    ref = model.denoiser(torch.from_numpy(y), torch.tensor([7]), feats, maps)
+    out = ep.module()(torch.from_numpy(y), torch.tensor([7]), rows, maps)
+    ref = model.denoiser(torch.from_numpy(y), torch.tensor([7]), rows, maps)
     torch.testing.assert_close(out, ref)
+
+
+def test_condition_graph_is_encode_and_holds_only_its_weights(cfg: Config) -> None:
+    """The exported condition graph's module computes ``DiffusionModel.encode`` and carries the
+    condition encoder, the NULL row and the fusion layers' condition MLPs, no other weights."""
+    from diffssc.models.denoiser import ConditionGraph
+
+    torch.manual_seed(0)
+    model = DiffusionModel(cfg).eval()
+    cond_x = _scene(13, 300)
+    cond = condition_inputs(cond_x, cfg.denoiser.voxel_size, cfg.condition.unet.levels)
+    maps = maps_to_torch(cond.pyramid.tensors)
+    graph = ConditionGraph(model)
+    with torch.no_grad():
+        rows = model.encode(torch.from_numpy(cond_x), maps)
+        torch.testing.assert_close(graph(torch.from_numpy(cond_x), maps), rows, rtol=0, atol=0)
+    stages = len(model.denoiser.stage_names)
+    assert rows.shape == (stages, cond.num_rows + 1, cfg.denoiser.fusion_hidden)
+    expected = sum(p.numel() for p in model.condition.parameters()) + model.denoiser.null_cond.numel() + sum(
+        p.numel() for name in model.denoiser.stage_names for p in model.denoiser.fusion[name].cond_mlp.parameters())
+    assert sum(p.numel() for p in graph.parameters()) == expected

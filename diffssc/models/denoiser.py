@@ -27,9 +27,9 @@ from diffssc_runtime.samplers import classifier_free_guidance
 
 from .blocks import PointVoxelNet
 from .condition import ConditionEncoder
-from .fusion import FusionLayer, timestep_embedding
+from .fusion import FusionLayer, stage_condition_rows, timestep_embedding
 
-__all__ = ["Denoiser", "DiffusionModel", "DenoiserAdapter", "maps_to_torch", "stage_fusion_strides"]
+__all__ = ["ConditionGraph", "Denoiser", "DiffusionModel", "DenoiserAdapter", "maps_to_torch", "stage_fusion_strides"]
 
 
 def maps_to_torch(arrays: dict[str, np.ndarray], device: torch.device | str | None = None) -> Maps:
@@ -90,14 +90,25 @@ class Denoiser(nn.Module):
         )
         self.null_cond = nn.Parameter(torch.randn(1, config.cond_width) * 0.02)  # [1, D] CFG NULL row
 
-    def forward(self, y_t: Tensor, t: Tensor, cond_feats: Tensor, maps: Maps) -> Tensor:
+    def condition_rows(self, cond_feats: Tensor) -> Tensor:
+        """Every fusion stage's ``MLP_c`` of the condition rows and the NULL row,
+        ``[S, M_c + 1, H]`` (stages in execution order): what :meth:`forward` reads. It depends
+        on the condition alone, so a completion computes it once per scan (the exported condition
+        graph ends with it) instead of at every denoiser step.
+
+        Args:
+            cond_feats: ``[M_c, D]`` float32 condition encoder output.
+        """
+        return stage_condition_rows(cond_feats, self.null_cond, [self.fusion[n].cond_mlp for n in self.stage_names])
+
+    def forward(self, y_t: Tensor, t: Tensor, cond_rows: Tensor, maps: Maps) -> Tensor:
         """Predict the unit noise.
 
         Args:
             y_t: ``[N, 3 + C]`` float32 noised points (absolute xyz metres, logits).
             t: ``[B]`` int64 timestep of each scan (indexes the schedule table; the sinusoidal
                 encoding uses it as float).
-            cond_feats: ``[M_c, D]`` float32 condition encoder output.
+            cond_rows: ``[S, M_c + 1, H]`` float32 :meth:`condition_rows` of the condition.
             maps: int64 tensors from ``denoiser_inputs``: ``p2v_order``, ``p2v_offsets``,
                 ``p2v_index``, every ``subm_s*`` / ``down_s*`` / ``up_s*`` plan, and
                 ``cond_idx_s{s}``, ``batch_s{s}`` ``[M_s]`` for every level ``s``, and ``cond_offset``
@@ -106,13 +117,12 @@ class Denoiser(nn.Module):
         Returns:
             ``[N, 3 + C]`` float32 predicted unit noise ``eps_theta``.
         """
-        cond_rows = torch.cat([cond_feats, self.null_cond], dim=0)  # [M_c + 1, D]
         tau = timestep_embedding(t, self.time_dim)  # [B, time_dim]
 
         def modulate(stage: int, feats: Tensor) -> Tensor:
             s = self.stage_strides[stage]
             layer = self.fusion[self.stage_names[stage]]
-            return layer(feats, cond_rows, maps[f"cond_idx_s{s}"], tau, maps[f"batch_s{s}"])  # [M_s, width]
+            return layer(feats, cond_rows[stage], maps[f"cond_idx_s{s}"], tau, maps[f"batch_s{s}"])  # [M_s, width]
 
         s_t = y_t[:, 3:]  # [N, C]
         sig_b = self.sigmas.index_select(0, t.to(torch.int64))  # [B]
@@ -136,10 +146,30 @@ class DiffusionModel(nn.Module):
         self.condition = ConditionEncoder(config.condition, config.denoiser, config.num_classes)
         self.denoiser = Denoiser(config.denoiser, config.num_classes, config.diffusion)
 
+    def encode(self, cond_x: Tensor, cond_maps: Maps) -> Tensor:
+        """The condition as the denoiser reads it: ``cond_x [N_c, 3 + C]`` with its pyramid
+        ``cond_maps`` -> ``[S, M_c + 1, H]`` (``Denoiser.condition_rows`` of the encoder's output)."""
+        return self.denoiser.condition_rows(self.condition(cond_x, cond_maps))
+
     def forward(self, y_t: Tensor, t: Tensor, cond_x: Tensor, cond_maps: Maps, maps: Maps) -> Tensor:
         """``eps_theta(Y_t, X, t)``: ``cond_x [N_c, 3 + C]`` with its pyramid ``cond_maps``."""
-        cond_feats = self.condition(cond_x, cond_maps)  # [M_c, D]
-        return self.denoiser(y_t, t, cond_feats, maps)  # [N, 3 + C]
+        return self.denoiser(y_t, t, self.encode(cond_x, cond_maps), maps)  # [N, 3 + C]
+
+
+class ConditionGraph(nn.Module):
+    """What the exported condition graph computes, ``DiffusionModel.encode``: the condition
+    encoder, then every fusion stage's ``MLP_c``. It holds only those parts of the model, so the
+    graph carries no other weights."""
+
+    def __init__(self, model: DiffusionModel) -> None:
+        super().__init__()
+        self.condition = model.condition
+        self.null_cond = model.denoiser.null_cond
+        self.cond_mlps = nn.ModuleList([model.denoiser.fusion[n].cond_mlp for n in model.denoiser.stage_names])
+
+    def forward(self, cond_x: Tensor, cond_maps: Maps) -> Tensor:
+        """``[N_c, 3 + C]`` + pyramid -> ``[S, M_c + 1, H]``."""
+        return stage_condition_rows(self.condition(cond_x, cond_maps), self.null_cond, list(self.cond_mlps))
 
 
 class DenoiserAdapter:
@@ -151,21 +181,22 @@ class DenoiserAdapter:
     build (DESIGN.md), combined as ``eps_u + w (eps_c - eps_u)`` (LiDiff).
 
     Args:
-        denoiser: the torch module.  cond_feats: ``[M_c, D]``.  cond: its index.
+        denoiser: the torch module.  cond_rows: ``[S, M_c + 1, H]`` (``DiffusionModel.encode``).
+        cond: its index.
         voxel_size, levels: the denoiser's.  guidance: w.  batch: ``[N]`` scan ids or None.
     """
 
     def __init__(
         self,
         denoiser: Denoiser,
-        cond_feats: Tensor,
+        cond_rows: Tensor,
         cond: ConditionIndex,
         voxel_size: float,
         levels: int,
         guidance: float = 1.0,
         batch: np.ndarray | None = None,
     ) -> None:
-        self.denoiser, self.cond_feats, self.cond = denoiser, cond_feats, cond
+        self.denoiser, self.cond_rows, self.cond = denoiser, cond_rows, cond
         self.voxel_size, self.levels, self.guidance = voxel_size, levels, float(guidance)
         self.batch = batch
         self.num_scans = 1 if batch is None else int(np.max(batch)) + 1
@@ -174,12 +205,12 @@ class DenoiserAdapter:
     @torch.no_grad()
     def batched_eps(self, y_t: Tensor, t: int, copies: int) -> Tensor:
         """The net on ``copies`` stacked copies of ``y_t`` (cond, then NULL): ``[copies N, 3 + C]``."""
-        device = self.cond_feats.device  # the net's device; the sampler's tensors may live elsewhere
+        device = self.cond_rows.device  # the net's device; the sampler's tensors may live elsewhere
         pts = y_t[:, :3].detach().cpu().numpy()  # [N, 3]
         maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.voxel_size, self.levels, self.batch, copies), device)
         tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=device)  # [B]
         y_in = y_t.to(device, torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
-        return self.denoiser(y_in, tt, self.cond_feats, maps)  # [copies N, 3 + C]
+        return self.denoiser(y_in, tt, self.cond_rows, maps)  # [copies N, 3 + C]
 
     @torch.no_grad()
     def __call__(self, y_t: Tensor, t: int) -> Tensor:
@@ -192,9 +223,9 @@ def make_adapter(
     """Encode the condition of one scan ``cond_x [N_c, 3 + C]`` and wrap the denoiser."""
     cond = condition_inputs(cond_x, config.denoiser.voxel_size, config.condition.unet.levels)
     device = next(model.parameters()).device
-    cond_feats = model.condition(torch.from_numpy(np.asarray(cond_x, np.float32)).to(device), maps_to_torch(cond.pyramid.tensors, device))
+    cond_rows = model.encode(torch.from_numpy(np.asarray(cond_x, np.float32)).to(device), maps_to_torch(cond.pyramid.tensors, device))
     w = config.guidance.weight if guidance is None else guidance
-    return DenoiserAdapter(model.denoiser, cond_feats, cond, config.denoiser.voxel_size, config.denoiser.unet.levels, w), cond
+    return DenoiserAdapter(model.denoiser, cond_rows, cond, config.denoiser.voxel_size, config.denoiser.unet.levels, w), cond
 
 
 def complete_scan(

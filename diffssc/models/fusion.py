@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from .blocks import mlp
 
-__all__ = ["timestep_embedding", "FusionLayer"]
+__all__ = ["timestep_embedding", "FusionLayer", "stage_condition_rows"]
 
 
 def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tensor:
@@ -30,9 +30,20 @@ def timestep_embedding(t: Tensor, dim: int, max_period: float = 10000.0) -> Tens
     return emb
 
 
+def stage_condition_rows(cond_feats: Tensor, null_cond: Tensor, cond_mlps: list[nn.Module]) -> Tensor:
+    """``MLP_c`` of each fusion stage (``cond_mlps``, execution order) over the condition rows
+    ``[M_c, D]`` and the NULL row ``[1, D]`` -> ``[S, M_c + 1, H]``."""
+    rows = torch.cat([cond_feats, null_cond], dim=0)  # [M_c + 1, D]
+    return torch.stack([m(rows) for m in cond_mlps])  # [S, M_c + 1, H]
+
+
 class FusionLayer(nn.Module):
     """``F' = F * MLP([MLP_c(C)[cond_idx], MLP_t(tau)[batch]])`` for one stage (``MLP_c`` is
     row-local, so ``MLP_c(C)[cond_idx] = MLP_c(C[cond_idx])``).
+
+    ``MLP_c(C)`` depends on the condition alone: :func:`stage_condition_rows` computes it once
+    per scan (the exported condition graph ends with it) and :meth:`forward` takes its rows, so a
+    denoiser step does not recompute it.
 
     Args:
         cond_width: D (condition feature width).  time_dim: width of ``tau``.
@@ -48,17 +59,16 @@ class FusionLayer(nn.Module):
     def forward(
         self,
         feats: Tensor,  # [M_s, width]
-        cond_rows: Tensor,  # [M_c + 1, D] condition features + NULL row
+        cond_rows: Tensor,  # [M_c + 1, hidden] MLP_c of the condition rows + NULL row
         cond_idx: Tensor,  # [M_s] int64 row of the closest condition voxel (M_c = NULL)
         tau: Tensor,  # [B, time_dim]
         batch: Tensor,  # [M_s] int64 scan of each voxel
     ) -> Tensor:
-        # the MLP is row-local, so it runs on the condition rows before they are spread to the
-        # stage's voxels: fewer rows (M_c + 1 < M_s). A gather of the raw condition rows depends on
-        # graph inputs only, and onnxruntime's node order ran the decoder stages' gathers during
-        # the encoder and held them until their stage (docs/benchmarks.md, "Guidance, and the
-        # fusion layers' condition rows")
-        c = self.cond_mlp(cond_rows).index_select(0, cond_idx)  # [M_s, hidden]
+        # MLP_c ran on the condition rows before they are spread to the stage's voxels (fewer
+        # rows: M_c + 1 < M_s), once per scan. A gather of graph inputs only was run by
+        # onnxruntime's node order during the encoder and held until its stage (docs/benchmarks.md,
+        # "Guidance, and the fusion layers' condition rows"), so the gather sits here, next to its use
+        c = cond_rows.index_select(0, cond_idx)  # [M_s, hidden]
         e = self.time_mlp(tau).index_select(0, batch)  # [M_s, hidden]
         w = self.out_mlp(torch.cat([c, e], dim=1))  # [M_s, width]
         return feats * w  # [M_s, width]
