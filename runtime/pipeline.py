@@ -99,14 +99,17 @@ class Pipeline:
 
     @classmethod
     def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
-                 load_gate: bool = True, precision: str = "fp32", cpu_arena: str = "shared") -> "Pipeline":
+                 load_gate: bool = True, precision: str = "fp32", cpu_arena: str = "shared",
+                 io_binding: bool | None = None) -> "Pipeline":
         """Load ``model_dir`` (checks files, format version, manifest and class counts) and, with
         ``load_gate``, its support gate when the folder has one (``diffssc calibrate``; a gate
         of another export is refused). ``load_gate=False`` ignores the file (calibration, or
         runs that bring their own gate or none). ``provider``: ``--provider`` (``sessions.PROVIDERS``);
         ``precision``: the graph files, fp32 or a variant (``sessions.PRECISIONS``); ``cpu_arena``:
-        ``SessionOptions.cpu_arena`` (memory against speed; no output byte changes)."""
-        manifest, sessions = load_sessions(model_dir, SessionOptions(threads, provider, cpu_arena, precision))
+        ``SessionOptions.cpu_arena`` (memory against speed; no output byte changes); ``io_binding``:
+        ``SessionOptions.io_binding`` (default: on for the GPU providers)."""
+        options = SessionOptions(threads, provider, cpu_arena, precision, io_binding)
+        manifest, sessions = load_sessions(model_dir, options)
         gate_path = Path(model_dir) / GATE_FILE
         gate = None
         if load_gate and gate_path.is_file():
@@ -235,9 +238,12 @@ class Pipeline:
                      timer: dict[str, float] | None = None) -> Callable[[np.ndarray, int], np.ndarray]:
         """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph, with
         classifier-free guidance ``w`` (:func:`classifier_free_guidance`: with ``w != 1`` one
-        call runs the cond and NULL copies as one batch sharing one kernel-map build)."""
+        call runs the cond and NULL copies as one batch sharing one kernel-map build). The
+        condition rows are the same at every step: with IOBinding (GPU providers) they stay on
+        the device for the whole loop."""
         g = self.graphs["denoiser"]
         timer = timer if timer is not None else {}
+        fixed = self.sessions["denoiser"].resident({"cond_rows": cond_rows})
 
         def batched_eps(y_t: np.ndarray, t: int, copies: int) -> np.ndarray:
             t0 = time.perf_counter()
@@ -245,8 +251,8 @@ class Pipeline:
             t1 = time.perf_counter()
             y32 = y_t.astype(np.float32)  # [N, 3 + C], a C-contiguous copy
             y_in = y32 if copies == 1 else np.tile(y32, (copies, 1))  # [copies N, 3 + C]
-            feed = {"y_t": y_in, "t": np.array([t], np.int64), "cond_rows": cond_rows, **maps}
-            eps = self.sessions["denoiser"].run(feed)["eps"].astype(np.float64)  # [copies N, 3 + C]
+            feed = {"y_t": y_in, "t": np.array([t], np.int64), **maps}
+            eps = self.sessions["denoiser"].run(feed, fixed)["eps"].astype(np.float64)  # [copies N, 3 + C]
             timer["numpy_s"] = timer.get("numpy_s", 0.0) + (t1 - t0)
             timer["ort_s"] = timer.get("ort_s", 0.0) + (time.perf_counter() - t1)
             return eps

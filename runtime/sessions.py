@@ -59,6 +59,13 @@ PROVIDERS: dict[str, tuple[str, ...]] = {
 #: order of the conv plans").
 FORCE_SPINNING_STOP = "1"
 
+#: ``--provider`` -> the device of its inputs and outputs (``onnxruntime.OrtValue`` names).
+DEVICES = {"cpu": "cpu", "cuda": "cuda", "tensorrt": "cuda", "openvino": "cpu"}
+#: Providers whose sessions run through IOBinding by default: their graphs read the device's
+#: memory, so an input a loop reuses (the denoiser's condition rows) is uploaded once, not at
+#: every step. On the CPU a numpy input is read in place and there is nothing to save.
+IO_BINDING_PROVIDERS = ("cuda", "tensorrt")
+
 CPU_ARENAS = ("shared", "session", "off")
 _SHARED_ARENA: list[bool] = []  # registered once per process
 
@@ -93,12 +100,16 @@ class SessionOptions:
     ``session`` (onnxruntime's default: one arena per session) or ``off``; arenas grow in powers
     of two. An arena keeps what it allocated for reuse and never returns it, so per-session
     arenas hold the sum of the four graphs' peaks (measured in docs/benchmarks.md, "Memory").
-    ``precision`` picks the graph files (``fp32`` or a variant, ``PRECISIONS``)."""
+    ``precision`` picks the graph files (``fp32`` or a variant, ``PRECISIONS``). ``io_binding``:
+    run through onnxruntime's IOBinding, with the inputs a sampler loop reuses kept on the
+    provider's device (``GraphSession.resident``); None = on for the GPU providers
+    (``IO_BINDING_PROVIDERS``), off on the others, where it has nothing to save."""
 
     threads: int | None = None
     provider: str = "cpu"
     cpu_arena: str = "shared"
     precision: str = "fp32"
+    io_binding: bool | None = None
 
     def __post_init__(self) -> None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
@@ -122,6 +133,10 @@ class SessionOptions:
     def providers(self) -> list[str]:
         """The onnxruntime provider list of :attr:`provider`."""
         return list(PROVIDERS[self.provider])
+
+    @property
+    def uses_io_binding(self) -> bool:
+        return self.provider in IO_BINDING_PROVIDERS if self.io_binding is None else bool(self.io_binding)
 
 
 def variant_file(fp32_file: str, precision: str) -> str:
@@ -234,13 +249,40 @@ class GraphSession:
         self.path = path
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
+        self.io_binding = options.uses_io_binding
+        self.device = DEVICES[options.provider]
 
-    def run(self, feed: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        missing = [n for n in self.input_names if n not in feed]
+    def resident(self, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+        """Inputs for many :meth:`run` calls (``run(feed, resident)``): with IOBinding, copies on
+        the session's device (``OrtValue``), made once; without, the arrays themselves."""
+        unknown = sorted(set(arrays) - set(self.input_names))
+        if unknown:
+            raise ModelError(f"{self.path.name} has no inputs {unknown}")
+        if not self.io_binding:
+            return dict(arrays)
+        import onnxruntime as ort
+
+        return {n: ort.OrtValue.ortvalue_from_numpy(np.ascontiguousarray(a), self.device, 0) for n, a in arrays.items()}
+
+    def run(self, feed: dict[str, np.ndarray], resident: dict[str, Any] | None = None) -> dict[str, np.ndarray]:
+        """The graph's outputs (host arrays) for ``feed`` plus the ``resident`` inputs."""
+        given = {**feed, **(resident or {})}
+        missing = [n for n in self.input_names if n not in given]
         if missing:
             raise ModelError(f"{self.path.name}: inputs {missing[:5]} not provided")
-        outs = self.session.run(self.output_names, {n: feed[n] for n in self.input_names})
-        return dict(zip(self.output_names, outs))
+        if not self.io_binding:
+            outs = self.session.run(self.output_names, {n: given[n] for n in self.input_names})
+            return dict(zip(self.output_names, outs))
+        binding = self.session.io_binding()
+        for n in self.input_names:
+            if isinstance(given[n], np.ndarray):  # copied to the device when the provider needs it there
+                binding.bind_cpu_input(n, np.ascontiguousarray(given[n]))
+            else:
+                binding.bind_ortvalue_input(n, given[n])
+        for n in self.output_names:
+            binding.bind_output(n, "cpu")
+        self.session.run_with_iobinding(binding)
+        return dict(zip(self.output_names, binding.copy_outputs_to_cpu()))
 
 
 def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) -> tuple[dict[str, Any], dict[str, GraphSession]]:

@@ -82,10 +82,11 @@ class RecordingSession:
         self.inputs = inputs
         self.calls: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]] = []
 
-    def run(self, feed: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Run the wrapped session and record the call."""
-        out = self.session.run(feed)
-        kept = {k: np.array(v) for k, v in feed.items() if self.inputs is None or k in self.inputs}
+    def run(self, feed: dict[str, np.ndarray], resident: dict | None = None) -> dict[str, np.ndarray]:
+        """Run the wrapped session and record the call (the resident inputs with the feed)."""
+        out = self.session.run(feed, resident)
+        given = {**feed, **{k: v for k, v in (resident or {}).items() if isinstance(v, np.ndarray)}}
+        kept = {k: np.array(v) for k, v in given.items() if self.inputs is None or k in self.inputs}
         self.calls.append((kept, {k: np.array(v) for k, v in out.items()}))
         return out
 

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import onnxruntime as ort
 import pytest
 
@@ -75,3 +76,30 @@ def test_intra_op_threads_stop_spinning_when_a_run_returns(tiny_model) -> None: 
     for name, graph in pipe.sessions.items():
         opts = graph.session.get_session_options()
         assert opts.get_session_config_entry("session.force_spinning_stop") == "1", name
+
+
+def test_io_binding_is_on_for_gpu_providers_and_gives_the_same_completion(tiny_model, monkeypatch) -> None:  # noqa: ANN001
+    """IOBinding (on by default for cuda / tensorrt) keeps the denoiser's condition rows on the
+    device for the loop; run on the CPU through the same path, a completion is byte-identical."""
+    from helpers import small_scan
+
+    from diffssc_runtime.errors import ModelError
+    from diffssc_runtime.options import CompletionOptions
+    from diffssc_runtime.pipeline import Pipeline
+    from diffssc_runtime.sessions import DEVICES, IO_BINDING_PROVIDERS
+
+    assert set(DEVICES) == set(PROVIDERS) and set(IO_BINDING_PROVIDERS) <= set(PROVIDERS)
+    assert not SessionOptions(provider="cpu").uses_io_binding and SessionOptions(io_binding=True).uses_io_binding
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CUDAExecutionProvider", "CPUExecutionProvider"])
+    assert SessionOptions(provider="cuda").uses_io_binding and not SessionOptions(provider="cuda", io_binding=False).uses_io_binding
+    monkeypatch.undo()
+
+    scan, opts = small_scan(3), CompletionOptions(steps=2, seed=1, num_points=400, repeats=2)
+    plain = Pipeline.from_dir(tiny_model["model"], threads=2, load_gate=False)
+    bound = Pipeline.from_dir(tiny_model["model"], threads=2, load_gate=False, io_binding=True)
+    assert bound.sessions["denoiser"].io_binding and not plain.sessions["denoiser"].io_binding
+    a, b = plain.complete(scan, opts), bound.complete(scan, opts)
+    for name in ("points", "labels", "probs"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+    with pytest.raises(ModelError, match=r"denoiser.onnx has no inputs \['cond_feats'\]"):
+        bound.sessions["denoiser"].resident({"cond_feats": np.zeros((1, 1), np.float32)})
