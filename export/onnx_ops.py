@@ -4,10 +4,10 @@
 from the ``spans`` tensor), Gather, Reshape, MatMul (batched, one chunk per kernel offset), then
 per pair-count block ``c``: Slice of the pair list with bounds read from the ``blocks`` tensor
 (native data-dependent Slice), Gather, and for ``c > 1`` Reshape ``[n_bc, c, C_out]`` and
-ReduceSum; Concat and a final Gather restoring row order. The parts are chained only through that Concat, so
-onnxruntime (which orders the nodes depth-first from the outputs) runs one part after the other
-and frees its products before the next part's. Mirrors ``diffssc.sparse.sparse_conv_eager``
-step by step; the parity tests hold the two equal.
+ReduceSum; Concat and a final Gather restoring row order. The parts are chained only through
+that Concat, so onnxruntime (which orders the nodes depth-first from the outputs) runs one part
+after the other and frees its products before the next part's. Mirrors
+``diffssc.sparse.sparse_conv_eager`` step by step; the parity tests hold the two equal.
 """
 
 from __future__ import annotations

@@ -99,7 +99,11 @@ class Denoiser(nn.Module):
         Args:
             cond_feats: ``[M_c, D]`` float32 condition encoder output.
         """
-        return stage_condition_rows(cond_feats, self.null_cond, [self.fusion[n].cond_mlp for n in self.stage_names])
+        return stage_condition_rows(cond_feats, self.null_cond, self.cond_mlps())
+
+    def cond_mlps(self) -> list[nn.Module]:
+        """The fusion layers' condition MLPs, in stage execution order."""
+        return [self.fusion[name].cond_mlp for name in self.stage_names]
 
     def forward(self, y_t: Tensor, t: Tensor, cond_rows: Tensor, maps: Maps) -> Tensor:
         """Predict the unit noise.
@@ -165,7 +169,7 @@ class ConditionGraph(nn.Module):
         super().__init__()
         self.condition = model.condition
         self.null_cond = model.denoiser.null_cond
-        self.cond_mlps = nn.ModuleList([model.denoiser.fusion[n].cond_mlp for n in model.denoiser.stage_names])
+        self.cond_mlps = nn.ModuleList(model.denoiser.cond_mlps())
 
     def forward(self, cond_x: Tensor, cond_maps: Maps) -> Tensor:
         """``[N_c, 3 + C]`` + pyramid -> ``[S, M_c + 1, H]``."""

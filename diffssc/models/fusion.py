@@ -64,10 +64,11 @@ class FusionLayer(nn.Module):
         tau: Tensor,  # [B, time_dim]
         batch: Tensor,  # [M_s] int64 scan of each voxel
     ) -> Tensor:
-        # MLP_c ran on the condition rows before they are spread to the stage's voxels (fewer
-        # rows: M_c + 1 < M_s), once per scan. A gather of graph inputs only was run by
-        # onnxruntime's node order during the encoder and held until its stage (docs/benchmarks.md,
-        # "Guidance, and the fusion layers' condition rows"), so the gather sits here, next to its use
+        # MLP_c ran on the condition rows once per scan, before they are spread to the stage's
+        # voxels (fewer rows: M_c + 1 < M_s). This gather reads graph inputs only; onnxruntime runs
+        # it right before its stage (checked in its node order, docs/benchmarks.md "One-pair
+        # blocks..."), unlike the gathers of the raw rows an earlier graph made, which ran during
+        # the encoder and were held until their stage ("Guidance, and the fusion layers' ...")
         c = cond_rows.index_select(0, cond_idx)  # [M_s, hidden]
         e = self.time_mlp(tau).index_select(0, batch)  # [M_s, hidden]
         w = self.out_mlp(torch.cat([c, e], dim=1))  # [M_s, width]
