@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import InputError
-from .geometry import NearestIndex
-from .pyramid import BATCH_STRIDE, Pyramid, build_pyramid, level_strides
+from .geometry import NearestIndex, QueryQueue
+from .pyramid import BATCH_STRIDE, Levels, Pyramid, build_pyramid, level_strides, pyramid_levels, pyramid_plans
 
 #: Offset of the queries (doubled base-voxel units) that makes lattice ties unique.
 TIE_BREAK = np.array([1.0, 2.0**0.5, 3.0**0.5]) * 1e-6
@@ -126,36 +126,49 @@ def _point_offsets(grid: np.ndarray, idx: np.ndarray, cond: ConditionIndex, voxe
     return np.concatenate([zeros if n else off for n in null_copies])
 
 
-def _voxel_rows(pyr: Pyramid, fused: list[int], cond: ConditionIndex) -> list[np.ndarray]:
-    """Closest condition row ``[M_s]`` of every voxel of the levels at the ``fused`` strides:
-    the centre ``(2 c + 1) s`` in doubled base-voxel units, moved by ``TIE_BREAK``. Voxels the
-    memo knows are not asked again; the others of every stride go to the KD-tree in one call
-    (queries are answered independently, so the rows are those of one call each)."""
-    levels = [level_strides(len(pyr.coords)).index(s) for s in fused]  # pyramid level of each stride
-    known = [cond.voxel_rows(s, pyr.keys[lv]) for s, lv in zip(fused, levels)]  # [M_s] rows or -1
+def _voxel_queries(lv: Levels, fused: list[int], levels: list[int], cond: ConditionIndex, queue: QueryQueue
+                   ) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Enqueue the closest-condition queries of the voxels at the ``fused`` strides (pyramid
+    ``levels``): the centre ``(2 c + 1) s`` in doubled base-voxel units, moved by ``TIE_BREAK``.
+    Voxels the memo knows are not asked again. Returns per stride the rows ``[M_s]`` (-1 where
+    asked), the voxels asked ``[n_s]`` and their answers ``[n_s]`` (filled once the queue is
+    drained)."""
+    known = [cond.voxel_rows(s, lv.keys[i]) for s, i in zip(fused, levels)]  # [M_s] rows or -1
     todo = [np.flatnonzero(rows < 0) for rows in known]  # [n_s] voxels to ask
-    queries = [((2 * pyr.coords[lv][i] + 1) * s).astype(np.float64) + TIE_BREAK
-               for s, lv, i in zip(fused, levels, todo)]  # [n_s, 3]
-    found, _ = cond.index.query(np.concatenate(queries)) if queries else (np.zeros(0, np.int64), None)
-    for s, lv, rows, i, f in zip(fused, levels, known, todo, np.split(found, np.cumsum([len(i) for i in todo])[:-1])):
-        rows[i] = f
-        cond.remember(s, pyr.keys[lv], rows)
-    return known
+    found = [queue.add(((2 * lv.coords[i][t] + 1) * s).astype(np.float64) + TIE_BREAK)  # [n_s]
+             for s, i, t in zip(fused, levels, todo)]
+    return known, todo, found
 
 
 def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
                          batch: np.ndarray | None, copies: int, parts: int
                          ) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
     """The pyramid and the closest condition row of every point ``[N]`` and of every voxel
-    ``[M_s]`` of the fused strides. The points' query (the step's largest) runs while
-    this thread builds the pyramid, on the index's threads but one (faster than on all of them:
-    2.29 s against 2.48 s of numpy in a shipped completion on 2 threads, three runs each)."""
-    with ThreadPoolExecutor(1) as pool:
-        workers = max(1, cond.index.workers - 1)
-        point_query = pool.submit(cond.index.query, 2.0 * grid + TIE_BREAK, workers)  # doubled units
-        pyr = build_pyramid(points, voxel_size, levels, batch=batch, copies=copies, parts=parts)
-        level_idx = _voxel_rows(pyr, fusion_strides(levels), cond)
-        return pyr, point_query.result()[0], level_idx
+    ``[M_s]`` of the fused strides. The queries are shared out in chunks (``QueryQueue``):
+    helper threads (the index's threads but one) start on the points while this thread builds
+    the voxel sets, enqueues their queries and builds the conv plans, then joins in. A first
+    step (nothing memoised) of the shipped model took 0.85x the time of the previous order, in
+    which this thread queried the voxels only after the plans (docs/benchmarks.md)."""
+    queue = QueryQueue(cond.index)
+    point_rows = queue.add(2.0 * grid + TIE_BREAK)  # [N] doubled units
+    fused = fusion_strides(levels)
+    fused_levels = [level_strides(levels).index(s) for s in fused]  # pyramid level of each stride
+    threads = max(1, cond.index.workers - 1)
+    with ThreadPoolExecutor(threads) as pool:
+        helpers = [pool.submit(queue.drain) for _ in range(threads)]
+        try:
+            lv = pyramid_levels(points, voxel_size, levels, batch)
+            known, todo, found = _voxel_queries(lv, fused, fused_levels, cond, queue)
+        finally:
+            queue.close()
+        pyr = pyramid_plans(lv, voxel_size, copies, parts)
+        queue.drain()
+        for helper in helpers:
+            helper.result()
+    for s, i, rows, t, f in zip(fused, fused_levels, known, todo, found):
+        rows[t] = f
+        cond.remember(s, lv.keys[i], rows)
+    return pyr, point_rows, known
 
 
 def condition_inputs(

@@ -28,6 +28,7 @@ weight layout ``[K, C_in, C_out]`` of the torch modules.
 from __future__ import annotations
 
 import itertools
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -522,3 +523,56 @@ class NearestIndex:
             return np.zeros(0, np.int64), np.zeros(0)
         dist, idx = self._tree.query(queries, k=1, workers=self.workers if workers is None else workers)
         return idx.astype(np.int64, copy=False), dist
+
+
+#: Queries per chunk of a ``QueryQueue`` (the unit a free thread takes).
+QUERY_CHUNK = 8192
+
+
+class QueryQueue:
+    """Nearest-neighbour queries of one ``NearestIndex``, answered in chunks by whichever thread
+    is free.
+
+    ``add`` enqueues queries and returns the row array ``[Q]`` that ``drain`` fills. Helper
+    threads call ``drain`` first and take chunks as they come; the thread that adds them calls
+    ``close`` when it has added all, then ``drain`` to join in, then waits for the helpers. Each
+    query is answered alone, so the rows are those of one ``NearestIndex.query`` call whatever
+    the threads or chunks.
+    """
+
+    def __init__(self, index: NearestIndex, chunk: int | None = None) -> None:
+        self.index = index
+        self.chunk = int(QUERY_CHUNK if chunk is None else chunk)
+        self._chunks: list[tuple[np.ndarray, np.ndarray]] = []  # (queries [q, D], their rows [q]) views
+        self._next = 0
+        self._closed = False
+        self._cv = threading.Condition()
+
+    def add(self, queries: np.ndarray) -> np.ndarray:
+        """Enqueue ``queries`` ``[Q, D]``; returns their rows ``[Q]`` int64, filled once every
+        ``drain`` has returned."""
+        queries = np.asarray(queries, dtype=np.float64)
+        rows = np.empty(queries.shape[0], dtype=np.int64)
+        with self._cv:
+            self._chunks += [(queries[a:a + self.chunk], rows[a:a + self.chunk])
+                             for a in range(0, queries.shape[0], self.chunk)]
+            self._cv.notify_all()
+        return rows
+
+    def close(self) -> None:
+        """No more queries: ``drain`` returns once the queue is empty."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+
+    def drain(self) -> None:
+        """Answer chunks until the queue is closed and empty (on one thread of the index)."""
+        while True:
+            with self._cv:
+                while self._next == len(self._chunks) and not self._closed:
+                    self._cv.wait()
+                if self._next == len(self._chunks):
+                    return
+                queries, rows = self._chunks[self._next]
+                self._next += 1
+            rows[...] = self.index.query(queries, 1)[0]

@@ -2,7 +2,10 @@
 
 One function, ``build_pyramid``, computes every index tensor a sparse-UNet graph needs from
 the point positions; the torch training code and the onnxruntime pipeline both call it, so the
-two sides can never disagree about a kernel map. Names follow the stride of each level
+two sides can never disagree about a kernel map. It runs in two parts: ``pyramid_levels`` (the
+voxel sets of every level, cheap) and ``pyramid_plans`` (the kernel maps and conv plans), so
+that work needing only the voxel sets (the denoiser's nearest-condition queries) can run on
+another thread while the plans are built. Names follow the stride of each level
 (STYLE.md #5): ``subm_s4_*`` is the submanifold conv at stride 4, ``down_s4s8_*`` the stride-2
 conv from stride 4 to 8 and ``up_s8s4_*`` the decoder's transposed conv back, planned from the
 transpose of the same kernel map. Each conv takes the five ``ConvPlan`` tensors
@@ -21,7 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
-from .geometry import ConvPlan, KernelMap, conv_plan, downsample, quantize, submanifold_map, voxelize_coords
+from .geometry import (ConvPlan, Downsample, KernelMap, Voxelization, conv_plan, downsample, quantize, submanifold_map,
+                       voxelize_coords)
 
 #: x-shift between batched scans, in base voxels (a multiple of every level's stride).
 BATCH_STRIDE = 1 << 13
@@ -77,6 +81,69 @@ def _put(out: dict[str, np.ndarray], prefix: str, plan: ConvPlan) -> None:
         out[f"{prefix}_{part}"] = arr
 
 
+@dataclass(frozen=True)
+class Levels:
+    """The voxel sets of every level of a cloud, before any conv plan (``pyramid_levels``).
+
+    Attributes:
+        voxels: the stride-1 voxelization of the points.
+        coords: voxel coordinates ``[M_s, 3]`` per level, stride 1 first (key-sorted).
+        keys: their ``encode_keys`` per level (ascending).
+        downs: the stride-2 step from each level to the next (``len(coords) - 1`` of them).
+        num_points: N, the points voxelized.
+    """
+
+    voxels: Voxelization
+    coords: list[np.ndarray]
+    keys: list[np.ndarray]
+    downs: list[Downsample]
+    num_points: int
+
+
+def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None) -> Levels:
+    """Voxelize ``points`` ``[N, >=3]`` and downsample ``levels - 1`` times (the cheap first part of
+    :func:`build_pyramid`: its voxel sets are all the nearest-condition queries need)."""
+    if levels < 1:
+        raise InputError(f"levels must be >= 1, got {levels}")
+    coords = quantize(points, voxel_size)  # [N, 3]
+    if batch is not None:
+        batch = np.asarray(batch, dtype=np.int64)
+        if batch.shape != (coords.shape[0],):
+            raise InputError(f"batch must have shape [{coords.shape[0]}], got {batch.shape}")
+        coords = coords.copy()
+        coords[:, 0] += batch * BATCH_STRIDE
+    vox = voxelize_coords(coords)
+    all_coords, all_keys, downs = [vox.coords], [vox.keys], []
+    for _ in range(levels - 1):
+        downs.append(downsample(all_coords[-1]))
+        all_coords.append(downs[-1].coords)
+        all_keys.append(downs[-1].keys)
+    return Levels(vox, all_coords, all_keys, downs, int(coords.shape[0]))
+
+
+def pyramid_plans(lv: Levels, voxel_size: float, copies: int = 1, parts: int = 1) -> Pyramid:
+    """Every index tensor of the UNet over the voxel sets ``lv`` (the point-to-voxel tensors and
+    each level's conv plans; see :func:`build_pyramid`)."""
+    if copies < 1:
+        raise InputError(f"copies must be >= 1, got {copies}")
+    vox, n, m = lv.voxels, lv.num_points, lv.voxels.num_voxels
+    out: dict[str, np.ndarray] = {
+        "p2v_order": np.concatenate([vox.order + b * n for b in range(copies)]),
+        "p2v_offsets": np.concatenate([vox.offsets[:-1] + b * n for b in range(copies)] + [[copies * n]]),
+        "p2v_index": np.concatenate([vox.point_to_voxel + b * m for b in range(copies)]),
+    }
+    strides = level_strides(len(lv.coords))
+    for i, s in enumerate(strides):
+        subm: KernelMap = submanifold_map(lv.keys[i]).tiled(copies)
+        _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS, parts=parts))
+        if i + 1 < len(strides):
+            dmap = lv.downs[i].kmap.tiled(copies)
+            _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS, parts=parts))
+            _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS, parts=parts))
+    names = pyramid_names(len(strides))
+    return Pyramid({k: out[k] for k in names}, lv.coords, float(voxel_size), lv.keys)
+
+
 def build_pyramid(
     points: np.ndarray,
     voxel_size: float,
@@ -85,7 +152,8 @@ def build_pyramid(
     copies: int = 1,
     parts: int = 1,
 ) -> Pyramid:
-    """All index tensors of a ``levels``-level sparse UNet over ``points``.
+    """All index tensors of a ``levels``-level sparse UNet over ``points``
+    (:func:`pyramid_levels`, then :func:`pyramid_plans`).
 
     Args:
         points: ``[N, >=3]`` float positions in metres (only xyz is used).
@@ -96,36 +164,4 @@ def build_pyramid(
             ``i`` of copy ``b`` is row ``b N + i``), reusing one neighbour search.
         parts: the parts of every conv plan (``conv_plan``; the graph's ``plan_parts``).
     """
-    if levels < 1:
-        raise InputError(f"levels must be >= 1, got {levels}")
-    if copies < 1:
-        raise InputError(f"copies must be >= 1, got {copies}")
-    coords = quantize(points, voxel_size)  # [N, 3]
-    if batch is not None:
-        batch = np.asarray(batch, dtype=np.int64)
-        if batch.shape != (coords.shape[0],):
-            raise InputError(f"batch must have shape [{coords.shape[0]}], got {batch.shape}")
-        coords = coords.copy()
-        coords[:, 0] += batch * BATCH_STRIDE
-    vox = voxelize_coords(coords)
-    n, m = coords.shape[0], vox.num_voxels
-    out: dict[str, np.ndarray] = {
-        "p2v_order": np.concatenate([vox.order + b * n for b in range(copies)]),
-        "p2v_offsets": np.concatenate([vox.offsets[:-1] + b * n for b in range(copies)] + [[copies * n]]),
-        "p2v_index": np.concatenate([vox.point_to_voxel + b * m for b in range(copies)]),
-    }
-    strides = level_strides(levels)
-    level_coords, level_keys = vox.coords, vox.keys
-    all_coords, all_keys = [], []
-    for i, s in enumerate(strides):
-        all_coords.append(level_coords)
-        all_keys.append(level_keys)
-        subm: KernelMap = submanifold_map(level_keys).tiled(copies)
-        _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS, parts=parts))
-        if i + 1 < len(strides):
-            down = downsample(level_coords)
-            dmap = down.kmap.tiled(copies)
-            _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS, parts=parts))
-            _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS, parts=parts))
-            level_coords, level_keys = down.coords, down.keys
-    return Pyramid({k: out[k] for k in pyramid_names(levels)}, all_coords, float(voxel_size), all_keys)
+    return pyramid_plans(pyramid_levels(points, voxel_size, levels, batch), voxel_size, copies, parts)

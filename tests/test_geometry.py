@@ -201,15 +201,52 @@ def test_nearest_index_matches_brute_force(q_points, t_points):
     np.testing.assert_allclose(dist, d_brute)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_condition_alignment_is_the_exact_nearest_voxel(seed):
+def test_query_queue_answers_as_one_query():
+    """Chunks answered by several threads, some enqueued while the helpers already run, give
+    the rows of one query; a closed, empty queue lets every helper return."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(5)
+    index = g.NearestIndex(rng.normal(size=(300, 3)))
+    first, second = rng.normal(size=(1000, 3)), rng.normal(size=(77, 3))
+    queue = g.QueryQueue(index, chunk=13)
+    rows_a = queue.add(first)
+    with ThreadPoolExecutor(3) as pool:
+        helpers = [pool.submit(queue.drain) for _ in range(3)]
+        rows_b = queue.add(second)
+        queue.close()
+        queue.drain()
+        for h in helpers:
+            h.result(timeout=30)
+    np.testing.assert_array_equal(rows_a, index.query(first)[0])
+    np.testing.assert_array_equal(rows_b, index.query(second)[0])
+
+
+def test_denoiser_inputs_bad_points_raise_while_queries_run():
+    """Non-finite points are refused by the voxelization while the helper threads answer the
+    point queries: the error comes out and no helper is left waiting."""
+    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+
+    rng = np.random.default_rng(6)
+    cond = condition_inputs(rng.uniform(-3, 3, (200, 3)), 0.2, 3, workers=3)
+    pts = rng.uniform(-3, 3, (500, 3))
+    pts[7, 1] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        denoiser_inputs(pts, cond, 0.2, 3)
+
+
+@pytest.mark.parametrize("seed, chunk", [(0, None), (1, None), (2, 50)])
+def test_condition_alignment_is_the_exact_nearest_voxel(seed, chunk, monkeypatch):
     """``denoiser_inputs``' closest condition voxel of every point and of every fused voxel
     equals a brute-force argmin in doubled voxel units with the tie-break offset (the nearest
     is unique), and the point offsets follow from it: at every step of a sequence of moving
     clouds, where the condition's memo answers the voxels active at the step before (some
-    stay, some move, a third of the cloud jumps) and the KD-tree the rest."""
+    stay, some move, a third of the cloud jumps) and the KD-tree the rest (in one chunk, or in
+    chunks of 50 shared by the threads)."""
     from diffssc_runtime.denoiser_inputs import TIE_BREAK, condition_inputs, denoiser_inputs, fusion_strides
 
+    if chunk is not None:
+        monkeypatch.setattr(g, "QUERY_CHUNK", chunk)
     rng = np.random.default_rng(seed)
     vs, levels = 0.2, 3
     cond_pts = rng.uniform(-3, 3, (400, 3))
