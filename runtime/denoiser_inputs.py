@@ -147,7 +147,7 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
     ``[M_s]`` of the fused strides. The queries are shared out in chunks (``QueryQueue``):
     helper threads (the index's threads but one) start on the points while this thread builds
     the voxel sets, enqueues their queries and builds the conv plans, then joins in. A first
-    step (nothing memoised) of the shipped model took 0.85x the time of the previous order, in
+    step (nothing memoised) of the shipped model takes 0.88x the time of the previous order, in
     which this thread queried the voxels only after the plans (docs/benchmarks.md)."""
     queue = QueryQueue(cond.index)
     point_rows = queue.add(2.0 * grid + TIE_BREAK)  # [N] doubled units
@@ -161,7 +161,7 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
             known, todo, found = _voxel_queries(lv, fused, fused_levels, cond, queue)
         finally:
             queue.close()
-        pyr = pyramid_plans(lv, voxel_size, copies, parts)
+        pyr = pyramid_plans(lv, copies, parts)
         queue.drain()
         for helper in helpers:
             helper.result()

@@ -91,6 +91,7 @@ class Levels:
         keys: their ``encode_keys`` per level (ascending).
         downs: the stride-2 step from each level to the next (``len(coords) - 1`` of them).
         num_points: N, the points voxelized.
+        voxel_size: base voxel edge in metres.
     """
 
     voxels: Voxelization
@@ -98,6 +99,7 @@ class Levels:
     keys: list[np.ndarray]
     downs: list[Downsample]
     num_points: int
+    voxel_size: float
 
 
 def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None) -> Levels:
@@ -118,10 +120,10 @@ def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np
         downs.append(downsample(all_coords[-1]))
         all_coords.append(downs[-1].coords)
         all_keys.append(downs[-1].keys)
-    return Levels(vox, all_coords, all_keys, downs, int(coords.shape[0]))
+    return Levels(vox, all_coords, all_keys, downs, int(coords.shape[0]), float(voxel_size))
 
 
-def pyramid_plans(lv: Levels, voxel_size: float, copies: int = 1, parts: int = 1) -> Pyramid:
+def pyramid_plans(lv: Levels, copies: int = 1, parts: int = 1) -> Pyramid:
     """Every index tensor of the UNet over the voxel sets ``lv`` (the point-to-voxel tensors and
     each level's conv plans; see :func:`build_pyramid`)."""
     if copies < 1:
@@ -140,8 +142,7 @@ def pyramid_plans(lv: Levels, voxel_size: float, copies: int = 1, parts: int = 1
             dmap = lv.downs[i].kmap.tiled(copies)
             _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS, parts=parts))
             _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS, parts=parts))
-    names = pyramid_names(len(strides))
-    return Pyramid({k: out[k] for k in names}, lv.coords, float(voxel_size), lv.keys)
+    return Pyramid({k: out[k] for k in pyramid_names(len(strides))}, lv.coords, lv.voxel_size, lv.keys)
 
 
 def build_pyramid(
@@ -164,4 +165,4 @@ def build_pyramid(
             ``i`` of copy ``b`` is row ``b N + i``), reusing one neighbour search.
         parts: the parts of every conv plan (``conv_plan``; the graph's ``plan_parts``).
     """
-    return pyramid_plans(pyramid_levels(points, voxel_size, levels, batch), voxel_size, copies, parts)
+    return pyramid_plans(pyramid_levels(points, voxel_size, levels, batch), copies, parts)
