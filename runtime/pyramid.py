@@ -90,7 +90,6 @@ class Levels:
         coords: voxel coordinates ``[M_s, 3]`` per level, stride 1 first (key-sorted).
         keys: their ``encode_keys`` per level (ascending).
         downs: the stride-2 step from each level to the next (``len(coords) - 1`` of them).
-        num_points: N, the points voxelized.
         voxel_size: base voxel edge in metres.
     """
 
@@ -98,8 +97,12 @@ class Levels:
     coords: list[np.ndarray]
     keys: list[np.ndarray]
     downs: list[Downsample]
-    num_points: int
     voxel_size: float
+
+    @property
+    def num_points(self) -> int:
+        """N, the points voxelized."""
+        return int(self.voxels.point_to_voxel.shape[0])
 
 
 def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None) -> Levels:
@@ -120,7 +123,7 @@ def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np
         downs.append(downsample(all_coords[-1]))
         all_coords.append(downs[-1].coords)
         all_keys.append(downs[-1].keys)
-    return Levels(vox, all_coords, all_keys, downs, int(coords.shape[0]), float(voxel_size))
+    return Levels(vox, all_coords, all_keys, downs, float(voxel_size))
 
 
 def pyramid_plans(lv: Levels, copies: int = 1, parts: int = 1) -> Pyramid:
