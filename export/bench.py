@@ -33,16 +33,26 @@ def _session(path: Path | bytes):
     return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
 
 
-def _gemm_session(cin: int, cout: int | None = None):
-    """A session of one dense ``[rows, cin] x [cin, cout]`` MatMul (the GEMM bound)."""
+def _gemm_session(cin: int, cout: int | None = None, integer: bool = False):
+    """A session of one dense ``[rows, cin] x [cin, cout]`` product (the GEMM bound): a float32
+    MatMul, or with ``integer`` the uint8 x int8 MatMulInteger of the int8 variant's convs
+    (7-bit weights, ``precision.WEIGHT_QMAX``; int32 out)."""
     from onnx import TensorProto, helper, numpy_helper
 
+    from .precision import WEIGHT_QMAX
+
     cout = cin if cout is None else cout
-    w = np.random.default_rng(0).standard_normal((cin, cout)).astype(np.float32)
+    rng = np.random.default_rng(0)
+    if integer:
+        w = rng.integers(-WEIGHT_QMAX, WEIGHT_QMAX + 1, (cin, cout)).astype(np.int8)
+        node, a_type, y_type = helper.make_node("MatMulInteger", ["a", "w"], ["y"]), TensorProto.UINT8, TensorProto.INT32
+    else:
+        w = rng.standard_normal((cin, cout)).astype(np.float32)
+        node, a_type, y_type = helper.make_node("MatMul", ["a", "w"], ["y"]), TensorProto.FLOAT, TensorProto.FLOAT
     graph = helper.make_graph(
-        [helper.make_node("MatMul", ["a", "w"], ["y"])], "gemm",
-        [helper.make_tensor_value_info("a", TensorProto.FLOAT, ["rows", cin])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["rows", cout])],
+        [node], "gemm",
+        [helper.make_tensor_value_info("a", a_type, ["rows", cin])],
+        [helper.make_tensor_value_info("y", y_type, ["rows", cout])],
         [numpy_helper.from_array(w, "w")],
     )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
@@ -133,20 +143,23 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     return rows
 
 
-def _useful_gemm_ms(net, maps: dict[str, np.ndarray], repeats: int) -> float:  # noqa: ANN001
+def _useful_gemm_ms(net, maps: dict[str, np.ndarray], repeats: int, integer: bool = False) -> float:  # noqa: ANN001
     """The GEMM bound of a net's convs: each conv's useful product ``[pairs, C_in] x [C_in, C_out]``
     (pairs incl. the centre = the rows a perfect sparse conv multiplies) as one dense MatMul in
-    onnxruntime, timed and summed over the convs."""
+    onnxruntime, timed and summed over the convs; ``integer``: as uint8 x int8 MatMulInteger
+    (the products of a perfect int8 conv, quantization not counted)."""
     from diffssc.sparse import SparseConv3d
 
     sessions: dict[tuple[int, int], object] = {}
     timed: dict[tuple[int, int, int], float] = {}  # [rows, C_in, C_out] -> ms (repeated convs timed once)
+    rng = np.random.default_rng(2)
     total = 0.0
     for conv in (m for m in net.modules() if isinstance(m, SparseConv3d)):
         shape = (int(maps[f"{conv.key}_pairs"].shape[0]), conv.cin, conv.cout)
         if shape not in timed:
-            gemm = sessions.setdefault(shape[1:], _gemm_session(*shape[1:]))
-            a = np.random.default_rng(2).standard_normal(shape[:2]).astype(np.float32)
+            gemm = sessions.setdefault(shape[1:], _gemm_session(*shape[1:], integer=integer))
+            a = (rng.integers(0, 256, shape[:2]).astype(np.uint8) if integer
+                 else rng.standard_normal(shape[:2]).astype(np.float32))  # [pairs, C_in]
             timed[shape] = median_ms(lambda: gemm.run(None, {"a": a}), repeats)
         total += timed[shape]
     return total
@@ -184,8 +197,8 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     """One denoiser step on the benchmark scan: ORT vs torch eager (the same plan) vs the numpy
     map build, timed in rounds that run the three one after another (the numpy build after the
     ORT step, as in a completion; the ratios are medians over the rounds), next to the
-    dense-GEMM bound of the step's useful conv FLOPs. ``config``: a
-    model of that config with seeded random weights (``bench_models``); ``points``: the
+    dense-GEMM bound of the step's useful conv FLOPs (float32; for ``precision`` int8 also the
+    uint8 x int8 bound, ``int8_gemm_bound_ms``). ``config``: a model of that config with seeded random weights (``bench_models``); ``points``: the
     denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
     ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32;
     ``cpu_arena``: ``SessionOptions.cpu_arena``."""
@@ -221,6 +234,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
         ms = round_robin_ms({"ort": lambda: pipe.sessions["denoiser"].run(feed), "numpy": numpy_step,
                              "torch": lambda: net(*args)}, repeats)  # numpy after ORT, as in a completion
         gemm_ms = _useful_gemm_ms(net, feed, repeats)
+        int8_ms = _useful_gemm_ms(net, feed, repeats, integer=True) if precision == "int8" else None
     numpy_ms, ort_ms, torch_ms = (float(np.median(ms[k])) for k in ("numpy", "ort", "torch"))
     result = {  # the ratios: medians over rounds that run ORT, numpy and torch one after another
         "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2), "gemm_bound_ms": round(gemm_ms, 2),
@@ -233,6 +247,9 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
         "threads": THREADS, "provider": provider, "precision": precision, "source": source, "model": str(model),
         "config": config or "shipped",
     }
+    if int8_ms is not None:  # the int8 graphs against the products of a perfect int8 conv
+        result["int8_gemm_bound_ms"] = round(int8_ms, 2)
+        result["ort_over_int8_gemm_bound"] = round(ort_ms / int8_ms, 2)
     if profile:
         result["profile"] = op_profile(Path(model) / denoiser_file, feed)
     return result

@@ -182,3 +182,22 @@ def test_completion_records_its_precision_and_a_rerun_at_another_is_refused(vari
     assert header["model"]["precision"] == "int8"
     assert main(argv) != 0
     assert "precision" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("integer", [False, True])
+def test_gemm_bound_sessions_compute_the_dense_product(integer):
+    """`bench step`'s GEMM bounds time a real dense product: float32 MatMul, and for the int8
+    variant the uint8 x int8 MatMulInteger with 7-bit weights (exact int32 sums)."""
+    from diffssc_export.bench import _gemm_session
+
+    cin, cout = 12, 5
+    sess = _gemm_session(cin, cout, integer=integer)
+    dtype = np.uint8 if integer else np.float32
+    w = sess.run(None, {"a": np.eye(cin, dtype=dtype)})[0]  # [C_in, C_out]: the weights themselves
+    a = np.random.default_rng(0).integers(0, 256, (7, cin)).astype(dtype)
+    y = sess.run(None, {"a": a})[0]
+    if integer:
+        assert w.dtype == y.dtype == np.int32 and np.abs(w).max() <= WEIGHT_QMAX and np.abs(w).max() > 0
+        np.testing.assert_array_equal(y, a.astype(np.int64) @ w)
+    else:
+        np.testing.assert_allclose(y, a @ w, rtol=1e-5)
