@@ -198,8 +198,8 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     map build, timed in rounds that run the three one after another (the numpy build after the
     ORT step, as in a completion; the ratios are medians over the rounds), next to the
     dense-GEMM bound of the step's useful conv FLOPs (float32; for ``precision`` int8 also the
-    uint8 x int8 bound, ``int8_gemm_bound_ms``). ``config``: a model of that config with seeded random weights (``bench_models``); ``points``: the
-    denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
+    uint8 x int8 bound, ``int8_gemm_bound_ms``). ``config``: a model of that config with seeded
+    random weights (``bench_models``); ``points``: the denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
     ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32;
     ``cpu_arena``: ``SessionOptions.cpu_arena``."""
     import onnx
