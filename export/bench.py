@@ -45,10 +45,12 @@ def _gemm_session(cin: int, cout: int | None = None, integer: bool = False):
     rng = np.random.default_rng(0)
     if integer:
         w = rng.integers(-WEIGHT_QMAX, WEIGHT_QMAX + 1, (cin, cout)).astype(np.int8)
-        node, a_type, y_type = helper.make_node("MatMulInteger", ["a", "w"], ["y"]), TensorProto.UINT8, TensorProto.INT32
+        node = helper.make_node("MatMulInteger", ["a", "w"], ["y"])
+        a_type, y_type = TensorProto.UINT8, TensorProto.INT32
     else:
         w = rng.standard_normal((cin, cout)).astype(np.float32)
-        node, a_type, y_type = helper.make_node("MatMul", ["a", "w"], ["y"]), TensorProto.FLOAT, TensorProto.FLOAT
+        node = helper.make_node("MatMul", ["a", "w"], ["y"])
+        a_type, y_type = TensorProto.FLOAT, TensorProto.FLOAT
     graph = helper.make_graph(
         [node], "gemm",
         [helper.make_tensor_value_info("a", a_type, ["rows", cin])],
@@ -199,9 +201,10 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     ORT step, as in a completion; the ratios are medians over the rounds), next to the
     dense-GEMM bound of the step's useful conv FLOPs (float32; for ``precision`` int8 also the
     uint8 x int8 bound, ``int8_gemm_bound_ms``). ``config``: a model of that config with seeded
-    random weights (``bench_models``); ``points``: the denoiser's point count (the anchor of ``points x 1``; default the model's); ``precision``: the
-    ORT graphs (a variant of a ``config`` model is written on first use); torch runs float32;
-    ``cpu_arena``: ``SessionOptions.cpu_arena``."""
+    random weights (``bench_models``); ``points``: the denoiser's point count (the anchor of
+    ``points x 1``; default the model's); ``precision``: the ORT graphs (a variant of a
+    ``config`` model is written on first use); torch runs float32; ``cpu_arena``:
+    ``SessionOptions.cpu_arena``."""
     import onnx
     import torch
 
