@@ -53,9 +53,17 @@ def test_same_seed_same_bytes_and_resume_skips_done_scans(reference, tmp_path, c
     assert (out / "sequences" / "00" / "predictions" / "000000.ply").stat().st_mtime_ns == before
 
 
+def _as_foreground_job() -> None:
+    """The child takes Ctrl-C as a terminal's foreground job does. A suite started in the
+    background (``cmd &`` in a script) has SIGINT ignored, the child would inherit that, and
+    Python keeps an inherited SIG_IGN."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _launch(model: Path, src: Path, out: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "diffssc.cli", *_args(model, src, out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_as_foreground_job)
 
 
 def _wait_for(proc: subprocess.Popen, ready, timeout: float = 120.0) -> bool:  # noqa: ANN001
