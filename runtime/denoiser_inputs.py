@@ -133,9 +133,10 @@ def _voxel_queries(lv: Levels, fused: list[int], levels: list[int], cond: Condit
     Voxels the memo knows are not asked again. Returns per stride the rows ``[M_s]`` (-1 where
     asked), the voxels asked ``[n_s]`` and their answers ``[n_s]`` (filled once the queue is
     drained)."""
-    known = [cond.voxel_rows(s, lv.keys[i]) for s, i in zip(fused, levels)]  # [M_s] rows or -1
+    coords, keys = lv.coords, lv.keys
+    known = [cond.voxel_rows(s, keys[i]) for s, i in zip(fused, levels)]  # [M_s] rows or -1
     todo = [np.flatnonzero(rows < 0) for rows in known]  # [n_s] voxels to ask
-    found = [queue.add(((2 * lv.coords[i][t] + 1) * s).astype(np.float64) + TIE_BREAK)  # [n_s]
+    found = [queue.add(((2 * coords[i][t] + 1) * s).astype(np.float64) + TIE_BREAK)  # [n_s]
              for s, i, t in zip(fused, levels, todo)]
     return known, todo, found
 
@@ -167,7 +168,7 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
             helper.result()
     for s, i, rows, t, f in zip(fused, fused_levels, known, todo, found):
         rows[t] = f
-        cond.remember(s, lv.keys[i], rows)
+        cond.remember(s, pyr.keys[i], rows)
     return pyr, point_rows, known
 
 

@@ -87,15 +87,11 @@ class Levels:
 
     Attributes:
         voxels: the stride-1 voxelization of the points.
-        coords: voxel coordinates ``[M_s, 3]`` per level, stride 1 first (key-sorted).
-        keys: their ``encode_keys`` per level (ascending).
-        downs: the stride-2 step from each level to the next (``len(coords) - 1`` of them).
+        downs: the stride-2 step from each level to the next (one per level but the last).
         voxel_size: base voxel edge in metres.
     """
 
     voxels: Voxelization
-    coords: list[np.ndarray]
-    keys: list[np.ndarray]
     downs: list[Downsample]
     voxel_size: float
 
@@ -103,6 +99,16 @@ class Levels:
     def num_points(self) -> int:
         """N, the points voxelized."""
         return int(self.voxels.point_to_voxel.shape[0])
+
+    @property
+    def coords(self) -> list[np.ndarray]:
+        """Voxel coordinates ``[M_s, 3]`` per level, stride 1 first (key-sorted)."""
+        return [self.voxels.coords] + [d.coords for d in self.downs]
+
+    @property
+    def keys(self) -> list[np.ndarray]:
+        """Their ``encode_keys`` per level (ascending)."""
+        return [self.voxels.keys] + [d.keys for d in self.downs]
 
 
 def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None) -> Levels:
@@ -118,12 +124,10 @@ def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np
         coords = coords.copy()
         coords[:, 0] += batch * BATCH_STRIDE
     vox = voxelize_coords(coords)
-    all_coords, all_keys, downs = [vox.coords], [vox.keys], []
+    downs: list[Downsample] = []
     for _ in range(levels - 1):
-        downs.append(downsample(all_coords[-1]))
-        all_coords.append(downs[-1].coords)
-        all_keys.append(downs[-1].keys)
-    return Levels(vox, all_coords, all_keys, downs, float(voxel_size))
+        downs.append(downsample(downs[-1].coords if downs else vox.coords))
+    return Levels(vox, downs, float(voxel_size))
 
 
 def pyramid_plans(lv: Levels, copies: int = 1, parts: int = 1) -> Pyramid:
@@ -137,15 +141,16 @@ def pyramid_plans(lv: Levels, copies: int = 1, parts: int = 1) -> Pyramid:
         "p2v_offsets": np.concatenate([vox.offsets[:-1] + b * n for b in range(copies)] + [[copies * n]]),
         "p2v_index": np.concatenate([vox.point_to_voxel + b * m for b in range(copies)]),
     }
-    strides = level_strides(len(lv.coords))
+    coords, keys = lv.coords, lv.keys
+    strides = level_strides(len(coords))
     for i, s in enumerate(strides):
-        subm: KernelMap = submanifold_map(lv.keys[i]).tiled(copies)
+        subm: KernelMap = submanifold_map(keys[i]).tiled(copies)
         _put(out, f"subm_s{s}", conv_plan(subm, SUBM_GROUP_OFFSETS, parts=parts))
         if i + 1 < len(strides):
             dmap = lv.downs[i].kmap.tiled(copies)
             _put(out, f"down_s{s}s{strides[i + 1]}", conv_plan(dmap, DOWN_GROUP_OFFSETS, parts=parts))
             _put(out, f"up_s{strides[i + 1]}s{s}", conv_plan(dmap.transposed(), DOWN_GROUP_OFFSETS, parts=parts))
-    return Pyramid({k: out[k] for k in pyramid_names(len(strides))}, lv.coords, lv.voxel_size, lv.keys)
+    return Pyramid({k: out[k] for k in pyramid_names(len(strides))}, coords, lv.voxel_size, keys)
 
 
 def build_pyramid(
