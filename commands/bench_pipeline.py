@@ -5,8 +5,8 @@ The completion runs in a fresh Python process (``python -m diffssc_commands.benc
 JSON``, the keyword arguments of :func:`measure`), so ``peak_rss_mb`` is the pipeline's own peak
 and not the parent's. Reports wall seconds, peak RSS, the stage split (``timings``: segmentation,
 condition, the loop's ORT and numpy seconds, refinement, filtering), the point counts and the
-settings (sampler, steps, guidance weight: the model's defaults unless ``--sampler`` /
-``--guidance`` name others; a guidance weight other than 1 runs the denoiser on two copies).
+settings (sampler, steps, guidance weight: the model's defaults unless ``--sampler``, ``--steps``
+or ``--guidance`` name others; a guidance weight other than 1 runs the denoiser on two copies).
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from diffssc_runtime.sessions import SessionOptions
 from diffssc_runtime.shipped import shipped_model
 
 
-def measure(model: str, threads: int, steps: int, provider: str = "cpu", precision: str = "fp32",
+def measure(model: str, threads: int, steps: int | None, provider: str = "cpu", precision: str = "fp32",
             cpu_arena: str = "shared", sampler: str | None = None, guidance: float | None = None) -> dict:
     """One completion of the benchmark scan in this process (the child's job)."""
     from diffssc_runtime.pipeline import Pipeline
@@ -39,14 +39,14 @@ def measure(model: str, threads: int, steps: int, provider: str = "cpu", precisi
     return {"pipeline_s": round(seconds, 2),
             "numpy_share": round(numpy_s / (numpy_s + ort_s), 3) if numpy_s + ort_s else None,
             "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-            "steps": steps, "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
+            "steps": res.settings["steps"], "points": int(res.points.shape[0]), "points_in": int(res.input_points.shape[0]),
             "sampler": res.settings["sampler"], "guidance": res.settings["guidance"],
             "timings": {k: round(v, 3) for k, v in res.timings.items()},
             "source": source, "threads": threads, "provider": provider, "precision": precision,
             "cpu_arena": cpu_arena, "model": model}
 
 
-def bench_pipeline(model_dir: str | None, steps: int = 20, threads: int = BENCH_THREADS, **settings: object) -> dict:
+def bench_pipeline(model_dir: str | None, steps: int | None = None, threads: int = BENCH_THREADS, **settings: object) -> dict:
     """:func:`measure` in a fresh process (``settings``: its keyword arguments); its JSON line."""
     kwargs = {"model": str(shipped_model(model_dir)), "threads": threads, "steps": steps, **settings}
     out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", json.dumps(kwargs)],
@@ -77,7 +77,7 @@ def bench_pipeline_main(args: argparse.Namespace) -> int:
     [--precision P] [--cpu-arena A] [--json]``."""
     SessionOptions(BENCH_THREADS, args.provider)  # refuse an unavailable --provider before the export
     CompletionOptions(steps=args.steps, sampler=args.sampler, guidance=args.guidance)  # and bad settings
-    result = bench_pipeline(_bench_model(args), args.steps or 20, provider=args.provider, precision=args.precision,
+    result = bench_pipeline(_bench_model(args), args.steps, provider=args.provider, precision=args.precision,
                             cpu_arena=args.cpu_arena, sampler=args.sampler, guidance=args.guidance)
     result["config"] = args.config or "shipped"
     if args.json:

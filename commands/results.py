@@ -33,6 +33,18 @@ ROWS = [
 ]
 
 
+#: the quality-against-steps rows of ``evaluate.sh ... steps``: (row, label, S, what is scored)
+STEP_ROWS = [
+    *((f"steps_ddim_{n}", "teacher, DDIM", n, "A (the A gate)") for n in (1, 2, 4, 8, 20, 50)),
+    *((f"steps_dpmsolver++_{n}", "teacher, DPM-Solver++ 2M", n, "A (the A gate)") for n in (4, 8, 20, 50)),
+    *((f"steps_ddim_{n}_generated_no_gate", "teacher, DDIM", n, "generated points only, no gate") for n in (4, 20)),
+    ("steps_s4", "**student s4**, DDIM", 4, "A (its own gate)"),
+    ("steps_s4_no_gate", "student s4, DDIM", 4, "A without the gate"),
+    ("steps_s4_generated_no_gate", "student s4, DDIM", 4, "generated points only, no gate"),
+]
+STEP_COUNTS = (1, 2, 4, 8, 20, 50)
+
+
 def _load(out: Path, name: str) -> dict | None:
     try:
         return {v: json.loads((out / f"{name}.{v}.json").read_text()) for v in ("kitti", "pano")}
@@ -62,16 +74,15 @@ def main(out: Path) -> None:
         print(f"| {label} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
               f"{r['kitti']['miou']:.1f} | {cd_text} | {s:.1f} | `{flags}` |" if s is not None else "")
     print()
-    print("| sampler | S | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan |")
-    print("|---|---|---|---|---|---|---|")
-    for sampler in ("ddim", "dpmsolver++"):
-        for n in (5, 10, 20, 50):
-            name = f"steps_{sampler}_{n}"
-            r = _load(out, name)
-            if r is None:
-                continue
-            print(f"| {sampler} | {n} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
-                  f"{r['kitti']['miou']:.1f} | {_seconds(out, name):.1f} |")
+    print("| model, sampler | S (net passes) | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan | rows |")
+    print("|---|---|---|---|---|---|---|---|")
+    for name, label, n, rows in STEP_ROWS:
+        r = _load(out, name)
+        if r is None:
+            continue
+        s = _seconds(out, name)
+        print(f"| {label} | {n} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
+              f"{r['kitti']['miou']:.1f} | {'-' if s is None else f'{s:.1f}'} | {rows} |")
 
 
 def plot(out: Path, path: Path) -> None:
@@ -84,7 +95,7 @@ def plot(out: Path, path: Path) -> None:
     axes = fig.subplots(1, 3)
     for sampler, marker in (("ddim", "o"), ("dpmsolver++", "s")):
         steps, iou, miou, sec = [], [], [], []
-        for n in (5, 10, 20, 50):
+        for n in STEP_COUNTS:
             r = _load(out, f"steps_{sampler}_{n}")
             if r is None:
                 continue
@@ -94,10 +105,14 @@ def plot(out: Path, path: Path) -> None:
             sec.append(_seconds(out, f"steps_{sampler}_{n}"))
         for ax, ys in zip(axes, (iou, miou, sec)):
             ax.plot(steps, ys, marker=marker, label=sampler)
+    student = _load(out, "steps_s4")
+    if student is not None:
+        for ax, y in zip(axes, (student["pano"]["iou"], student["pano"]["miou"], _seconds(out, "steps_s4"))):
+            ax.plot([4], [y], marker="*", markersize=12, linestyle="none", label="student s4")
     for ax, title in zip(axes, ("V_pano IoU (%)", "V_pano mIoU (%)", "seconds per scan")):
         ax.set_xscale("log")
         ax.minorticks_off()
-        ax.set_xticks([5, 10, 20, 50], labels=["5", "10", "20", "50"])
+        ax.set_xticks(list(STEP_COUNTS), labels=[str(n) for n in STEP_COUNTS])
         ax.set_xlabel("sampler steps S")
         ax.set_title(title)
         ax.grid(alpha=0.3)

@@ -113,8 +113,9 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     """`diffssc train NET`."""
-    t = sub.add_parser("train", help="train one net (resumable)")
-    t.add_argument("net", choices=["segmenter", "diffusion", "refiner"])
+    t = sub.add_parser("train", help="train one net, or distil a few-step student (resumable)")
+    t.add_argument("net", choices=["segmenter", "diffusion", "refiner", "distill"],
+                   help="distill: a few-step student of the config's distill.teacher (docs/training.md)")
     t.add_argument("--config", required=True, help="config name (tiny, cpu, paper) or JSON file")
     t.add_argument("--data", required=True, help="dataset root (SemanticKITTI layout)")
     t.add_argument("--out", required=True, help="run folder: checkpoints, config, metrics.jsonl")
@@ -137,6 +138,9 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     src.add_argument("--checkpoints", help="folder with segmenter/ diffusion/ refiner/ runs (writes --out)")
     src.add_argument("--model", help="an exported model folder: only add the --precision variants to it")
     e.add_argument("--out", default=None, help="model folder to write (with --checkpoints)")
+    e.add_argument("--base", default=None, metavar="MODEL_DIR",
+                   help="a distilled student (CHECKPOINTS/diffusion from `diffssc train distill`): write only its "
+                        "condition and denoiser graphs, running beside this teacher folder's segmenter and refiner")
     e.add_argument("--precision", nargs="+", choices=list(VARIANT_PRECISIONS), default=[],
                    help="also write these variants beside the fp32 graphs")
     e.set_defaults(target="export")
@@ -245,7 +249,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")
     b.add_argument("--curve", type=_nonneg_int, default=None, help="train: also N training steps along both paths")
     b.add_argument("--scans", type=int, default=4, help="batch: synthetic scans per run (default 4)")
-    b.add_argument("--steps", type=int, default=None, help="pipeline: sampler steps (default 20); batch: (default: the model's)")
+    b.add_argument("--steps", type=int, default=None, help="pipeline, batch: sampler steps (default: the model's; DDIM 20 for the shipped teacher)")
     b.add_argument("--sampler", choices=list(sampler_names()), default=None, help="pipeline: sampler (default: the model's)")
     b.add_argument("--guidance", type=float, default=None,
                    help="pipeline: classifier-free guidance weight (default: the model's; 1 = off, one denoiser copy)")

@@ -43,15 +43,20 @@ __all__ = [
     "DataConfig",
     "TrainConfig",
     "TrainingConfig",
+    "DistillConfig",
     "Config",
     "RETIRED_KEYS",
     "load_config",
     "merge_config",
     "config_names",
     "NETS",
+    "TRAIN_TASKS",
 ]
 
 NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
+#: ``diffssc train`` tasks: the three nets, and ``distill`` (a few-step student of the diffusion
+#: net, saved as a ``diffusion`` checkpoint; ``diffssc.distill``)
+TRAIN_TASKS: tuple[str, ...] = (*NETS, "distill")
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 #: top-level key of a config file naming the file it overrides (see :func:`load_config`)
 BASE_KEY = "base"
@@ -281,6 +286,32 @@ class TrainingConfig(_Section):
     segmenter: TrainConfig = field(default_factory=TrainConfig)
     diffusion: TrainConfig = field(default_factory=TrainConfig)
     refiner: TrainConfig = field(default_factory=TrainConfig)
+    distill: TrainConfig = field(default_factory=TrainConfig)
+
+
+@dataclass
+class DistillConfig(_Section):
+    """Step distillation of the diffusion net (``diffssc train distill``, docs/sampler_derivation.md
+    Sec. 7). The student is the config's diffusion net started from the teacher's weights; its
+    deploy sampler is the config's ``sampler`` (DDIM, eta 0, S steps), whose timesteps must be
+    every ``k``-th of the teacher's. Classifier-free guidance of ``guidance.weight`` runs in the
+    teacher and is folded into the student: one student step is one net pass.
+
+    Args:
+        teacher: the teacher's diffusion checkpoint (a checkpoint folder, a run folder, or a
+            model folder's ``checkpoints``), relative to the working folder; "" = no distillation.
+        teacher_sampler: the deterministic teacher chain the student learns to shortcut.
+        teacher_guidance: the guidance weight w the teacher's chain runs with (LiDiff 6; 1 = one
+            conditioned pass); folded into the student, which runs with ``guidance.weight`` 1.
+    """
+
+    teacher: str = ""
+    teacher_sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(name="ddim", steps=20))
+    teacher_guidance: float = 1.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.teacher_guidance, bool) or not isinstance(self.teacher_guidance, (int, float)):
+            raise InputError(f"distill.teacher_guidance must be a number, got {self.teacher_guidance!r}")
 
 
 #: Keys that older configs still hold (checkpoints, the shipped model's ``manifest.json``,
@@ -322,6 +353,7 @@ class Config(_Section):
     guidance: GuidanceConfig = field(default_factory=GuidanceConfig)
     data: DataConfig = field(default_factory=DataConfig)
     training: TrainingConfig = field(default_factory=TrainingConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
 
     def __post_init__(self) -> None:
         if self.num_classes != self.diffusion.num_classes:

@@ -42,6 +42,9 @@ __all__ = [
     "diffusion_batch",
     "refiner_batch",
     "diffusion_example",
+    "training_condition",
+    "batch_ids",
+    "cropped_indices",
 ]
 
 
@@ -135,7 +138,8 @@ def sample_rng(seed: int, step: int, position: int) -> np.random.Generator:
     return np.random.default_rng([seed, step, position])
 
 
-def _cat_batch(sizes: list[int]) -> np.ndarray:
+def batch_ids(sizes: list[int]) -> np.ndarray:
+    """The scan id of every row of scans of ``sizes`` rows stacked in order: ``[sum(sizes)]``."""
     return np.concatenate([np.full(s, b, np.int64) for b, s in enumerate(sizes)])
 
 
@@ -148,7 +152,7 @@ def segmenter_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
         idx = subsample_indices(n, min(n, config.segmenter.max_points), rng)
         scans.append(item["scan"][idx])
         labels.append(item["labels"][idx])
-    batch = _cat_batch([s.shape[0] for s in scans])
+    batch = batch_ids([s.shape[0] for s in scans])
     scan = np.concatenate(scans).astype(np.float32)
     levels = config.segmenter.unet.levels
     pyr = build_pyramid(scan, config.segmenter.voxel_size, levels, batch=batch)
@@ -175,9 +179,25 @@ def in_crop(xyz: np.ndarray, centre: np.ndarray | None, half: float) -> np.ndarr
     return (np.abs(xyz[:, :2] - centre) <= half).all(axis=1)
 
 
-def _cropped(idx: np.ndarray, xyz: np.ndarray, centre: np.ndarray | None, half: float) -> np.ndarray:
+def cropped_indices(idx: np.ndarray, xyz: np.ndarray, centre: np.ndarray | None, half: float) -> np.ndarray:
+    """The rows ``idx`` of ``xyz`` inside the crop box, or all of them when fewer than
+    ``MIN_CROP_POINTS`` fall inside."""
     keep = idx[in_crop(xyz[idx], centre, half)]
     return keep if keep.shape[0] >= MIN_CROP_POINTS else idx
+
+
+def training_condition(item: dict[str, Any], rng: np.random.Generator, config: Config) -> tuple[np.ndarray, np.ndarray | None]:
+    """The training condition ``cond_x`` [N_c, 3 + C] and the crop centre (None uncropped): the
+    scan subsampled to ``condition.max_points``, cropped to the box + ``data.crop_margin``, with
+    logits = logit map of its GT labels + N(0, ``cond_logit_noise``^2)."""
+    c, lm, dc = config.num_classes, config.diffusion.logit_map, config.data
+    n_scan = item["scan"].shape[0]
+    scan_idx = subsample_indices(n_scan, min(n_scan, config.condition.max_points), rng)
+    centre = crop_centre(item["scan"][scan_idx], config, rng)
+    scan_idx = cropped_indices(scan_idx, item["scan"], centre, dc.crop_size / 2 + dc.crop_margin)
+    cond_logits = labels_to_logits(item["labels"][scan_idx], c, lm.smoothing, lm.center)
+    cond_logits = cond_logits + rng.normal(0.0, config.guidance.cond_logit_noise, cond_logits.shape)
+    return np.concatenate([item["scan"][scan_idx, :3], cond_logits], axis=1).astype(np.float32), centre
 
 
 def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Config,
@@ -193,15 +213,9 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
     - ``drop``: classifier-free guidance, True with probability ``guidance.drop_prob``.
     """
     c, lm, dc = config.num_classes, config.diffusion.logit_map, config.data
-    n_scan = item["scan"].shape[0]
-    scan_idx = subsample_indices(n_scan, min(n_scan, config.condition.max_points), rng)
-    centre = crop_centre(item["scan"][scan_idx], config, rng)
-    scan_idx = _cropped(scan_idx, item["scan"], centre, dc.crop_size / 2 + dc.crop_margin)
-    cond_logits = labels_to_logits(item["labels"][scan_idx], c, lm.smoothing, lm.center)
-    cond_logits = cond_logits + rng.normal(0.0, config.guidance.cond_logit_noise, cond_logits.shape)
-    cond_x = np.concatenate([item["scan"][scan_idx, :3], cond_logits], axis=1).astype(np.float32)
+    cond_x, centre = training_condition(item, rng, config)
     gt_idx = subsample_indices(item["gt_points"].shape[0], config.upsample.total, rng)
-    gt_idx = _cropped(gt_idx, item["gt_points"], centre, dc.crop_size / 2)
+    gt_idx = cropped_indices(gt_idx, item["gt_points"], centre, dc.crop_size / 2)
     y = np.concatenate(
         [item["gt_points"][gt_idx], labels_to_logits(item["gt_labels"][gt_idx], c, lm.smoothing, lm.center)], axis=1
     ).astype(np.float32)  # [N*, 3 + C]
@@ -222,9 +236,9 @@ def diffusion_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
 
     ex = [diffusion_example(it, rng, config, diffusion, t) for it, rng in zip(items, rngs)]
     cond_x = np.concatenate([e["cond_x"] for e in ex])
-    cond_batch = _cat_batch([e["cond_x"].shape[0] for e in ex])
+    cond_batch = batch_ids([e["cond_x"].shape[0] for e in ex])
     y_t = np.concatenate([e["y_t"] for e in ex])
-    batch = _cat_batch([e["y_t"].shape[0] for e in ex])
+    batch = batch_ids([e["y_t"].shape[0] for e in ex])
     vs = config.denoiser.voxel_size
     cond = condition_inputs(cond_x, vs, config.condition.unet.levels, batch=cond_batch)
     drop = np.array([bool(e["drop"]) for e in ex])
@@ -251,7 +265,7 @@ def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
     for item, rng in zip(items, rngs):
         gt, gl = item["gt_points"], item["gt_labels"]
         centre = crop_centre(item["scan"][:, :3], config, rng)
-        idx = _cropped(subsample_indices(gt.shape[0], count, rng), gt, centre, half)
+        idx = cropped_indices(subsample_indices(gt.shape[0], count, rng), gt, centre, half)
         centre = centre if idx.shape[0] < count else None  # fell back to the whole scene
         xyz = gt[idx] + rng.normal(0.0, rc.input_noise, (idx.shape[0], 3))
         logits = labels_to_logits(gl[idx], c, lm.smoothing, lm.center) + rng.normal(0.0, rc.logit_noise, (idx.shape[0], c))
@@ -259,7 +273,7 @@ def refiner_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
         xs.append(np.concatenate([xyz, probs], axis=1).astype(np.float32))
         tgt = subsample(gt, count * rc.k, rng)
         targets.append(tgt[in_crop(tgt, centre, half)].astype(np.float32))
-    batch = _cat_batch([x.shape[0] for x in xs])
+    batch = batch_ids([x.shape[0] for x in xs])
     x = np.concatenate(xs)
     pyr = build_pyramid(x, rc.voxel_size, rc.unet.levels, batch=batch)
     return {"x": x, "batch": batch, "maps": training_maps(pyr.tensors, rc.unet.levels), "targets": targets, "sizes": [v.shape[0] for v in xs]}

@@ -27,7 +27,7 @@ from torch import Tensor, nn
 from diffssc_runtime import metrics
 from diffssc_runtime.errors import InputError
 
-from .config import NETS, Config, TrainConfig
+from .config import TRAIN_TASKS, Config, TrainConfig
 from .data import KittiFrames, diffusion_batch, refiner_batch, segmenter_batch
 from .diffusion import LocalAnisotropicDiffusion
 from .losses import diffusion_loss
@@ -36,7 +36,7 @@ from diffssc_runtime.refinement import propagate
 
 from .models import DiffusionModel, Refiner, Segmenter, class_weights, segmentation_loss, squared_chamfer_distance
 
-__all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "TASKS", "make_task", "build_model"]
+__all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "DistillTask", "TASKS", "make_task", "build_model"]
 
 Batch = dict[str, Any]
 
@@ -79,6 +79,8 @@ class NetTask:
 
     net: ClassVar[str]
     needs_gt: ClassVar[bool] = True
+    #: the net its checkpoints hold (``net`` unless the task trains another task's net)
+    checkpoint_net: ClassVar[str] = ""
 
     def __init__(self, config: Config, data_root: str | Path) -> None:
         self.config, self.root = config, Path(data_root)
@@ -96,6 +98,15 @@ class NetTask:
     @property
     def train_config(self) -> TrainConfig:
         return getattr(self.config.training, self.net)
+
+    @property
+    def saved_net(self) -> str:
+        """The net name its checkpoints carry."""
+        return self.checkpoint_net or self.net
+
+    def initial_weights(self) -> dict[str, Tensor] | None:
+        """Weights a fresh run starts from (None: the seeded initialisation)."""
+        return None
 
     @staticmethod
     def build_model(config: Config) -> nn.Module:
@@ -232,12 +243,52 @@ class RefinerTask(NetTask):
         return _mean_dicts(scores)
 
 
-TASKS: dict[str, type[NetTask]] = {t.net: t for t in (SegmenterTask, DiffusionTask, RefinerTask)}
+class DistillTask(DiffusionTask):
+    """A few-step student of the diffusion net (``diffssc.distill``; docs/sampler_derivation.md
+    Sec. 7): the teacher's architecture started from the teacher's weights, saved as a
+    ``diffusion`` checkpoint. Loss: the mean over the batch's student steps of the per-point
+    squared error to Eq. (D1)'s target unit noise, over every channel (whitened coordinates).
+    Validation, as the diffusion net's, runs the student's own sampler (``sampler.steps``)."""
+
+    net = "distill"
+    checkpoint_net = "diffusion"
+
+    def __init__(self, config: Config, data_root: str | Path) -> None:
+        from .distill import load_teacher
+
+        super().__init__(config, data_root)
+        self.teacher = load_teacher(config)
+        self.extra = {"teacher_sampler": self.teacher.sampler.config.to_dict(), "student": self.teacher.grid.to_dict(),
+                      "teacher_guidance": self.teacher.guidance}
+
+    def initial_weights(self) -> dict[str, Tensor]:
+        return self.teacher.model.state_dict()
+
+    def make_batch(self, items: list[dict[str, Any]], rngs: list[np.random.Generator]) -> Batch:
+        from .distill import distill_batch
+
+        return distill_batch(items, rngs, self.config, self.teacher)
+
+    def criterion(self, out: Tensor, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
+        per = [((p - e) ** 2).mean() for p, e in zip(_per_scan(out, b["sizes"]), _per_scan(b["eps"], b["sizes"]))]
+        total = torch.stack(per).mean()
+        return total, {"distill_mse": total}
+
+    @torch.no_grad()
+    def validate(self, model: nn.Module, device: torch.device) -> dict[str, float]:
+        tc = self.train_config
+        if tc.val_sampler_steps != self.config.sampler.steps:
+            raise InputError(f"training.distill.val_sampler_steps ({tc.val_sampler_steps}) must be the student's "
+                             f"step count sampler.steps ({self.config.sampler.steps})")
+        return super().validate(model, device)
+
+
+TASKS: dict[str, type[NetTask]] = {t.net: t for t in (SegmenterTask, DiffusionTask, RefinerTask, DistillTask)}
 
 
 def _task_class(net: str) -> type[NetTask]:
     if net not in TASKS:
-        raise InputError(f"unknown net {net!r}; choose one of {', '.join(NETS)}")
+        raise InputError(f"unknown net {net!r}; choose one of {', '.join(TRAIN_TASKS)}")
     return TASKS[net]
 
 

@@ -36,7 +36,7 @@ from torch import nn
 from diffssc_runtime.errors import InputError
 
 from .checkpoint import checkpoint_folder, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
-from .config import NETS, Config, TrainConfig, load_config
+from .config import TRAIN_TASKS, Config, TrainConfig, load_config
 from .devices import autocast, ddp_backend, dist_env, resolve_device
 from .loader import StepBatches, step_loader
 from .tasks import NetTask, build_model, make_task
@@ -107,12 +107,16 @@ def _truncate_metrics(path: Path, step: int) -> None:
     path.write_text("".join(ln + "\n" for ln in keep))
 
 
+#: the logged loss of each task, in the order the progress bar looks for it
+LOSS_KEYS = ("total", "ce", "chamfer_sq", "distill_mse")
+
+
 class _Run:
     """One training run: model, optimizer and loader on the resolved device."""
 
     def __init__(self, net: str, config: Config, data_root: str | Path, out_dir: str | Path, opts: TrainOptions) -> None:
-        if net not in NETS:
-            raise InputError(f"unknown net {net!r}; choose one of {', '.join(NETS)}")
+        if net not in TRAIN_TASKS:
+            raise InputError(f"unknown net {net!r}; choose one of {', '.join(TRAIN_TASKS)}")
         self.rank, self.world, local_rank = dist_env()
         self.tc: TrainConfig = getattr(config.training, net)
         self.device = resolve_device(self.tc.device, local_rank)
@@ -129,8 +133,11 @@ class _Run:
         torch.manual_seed(self.tc.seed)
         self.model = build_model(net, config).to(self.device)  # initialised on the CPU RNG: same weights on any device
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
+        self.saved_net = self.task.saved_net
         if opts.init_from is not None and not opts.resume:
             self._init_weights(Path(opts.init_from))
+        elif not opts.resume and (start := self.task.initial_weights()) is not None:
+            self.model.load_state_dict(start)  # a student starts from its teacher
         self.start = self._restore() if opts.resume else self._fresh()
         ids = [self.device.index] if self.device.type == "cuda" else None
         self.ddp: nn.Module = nn.parallel.DistributedDataParallel(self.model, device_ids=ids) if self.world > 1 else self.model
@@ -141,10 +148,10 @@ class _Run:
         if (source / "model.safetensors").is_file():
             folder = source  # a checkpoint folder
         else:  # a run folder of this net, or a folder of run folders / MODEL_DIR/checkpoints
-            folder = latest_checkpoint(source) or checkpoint_folder(source, self.net)
+            folder = latest_checkpoint(source) or checkpoint_folder(source, self.saved_net)
         ck = load_checkpoint(folder, with_state=False)
-        if ck.net and ck.net != self.net:
-            raise InputError(f"--init: {folder} holds a {ck.net!r} checkpoint, not {self.net!r}")
+        if ck.net and ck.net != self.saved_net:
+            raise InputError(f"--init: {folder} holds a {ck.net!r} checkpoint, not {self.saved_net!r}")
         try:
             self.model.load_state_dict(ck.weights)
         except RuntimeError as exc:
@@ -162,8 +169,8 @@ class _Run:
         if ckpt_dir is None:
             raise InputError(f"--resume: no checkpoint in {self.out / 'checkpoints'} (start without --resume)")
         ck = load_checkpoint(ckpt_dir)
-        if ck.net != self.net:
-            raise InputError(f"--resume: {ckpt_dir} holds a {ck.net!r} checkpoint, not {self.net!r}")
+        if ck.net != self.saved_net:
+            raise InputError(f"--resume: {ckpt_dir} holds a {ck.net!r} checkpoint, not {self.saved_net!r}")
         self.model.load_state_dict(ck.weights)
         assert ck.state is not None
         self.opt.load_state_dict(ck.state["optimizer"])  # moves the state to the parameters' device
@@ -214,7 +221,7 @@ class _Run:
             if self.world > 1:
                 torch.distributed.barrier()
         if self.rank == 0 and ((tc.ckpt_interval and done % tc.ckpt_interval == 0) or done == self.stop):
-            save_checkpoint(self.out, self.net, done, self.model, self.opt, self.config, self.task.extra)
+            save_checkpoint(self.out, self.saved_net, done, self.model, self.opt, self.config, self.task.extra)
         if self.world > 1:
             torch.distributed.barrier()
         return val
@@ -237,7 +244,7 @@ class _Run:
             val = self.after_step(last) or val
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(loss=f"{last.get('total', last.get('ce', last.get('chamfer_sq', 0.0))):.4f}")
+                bar.set_postfix(loss=f"{next(iter(last[k] for k in LOSS_KEYS if k in last), 0.0):.4f}")
         if bar is not None:
             bar.close()
         return {"step": self.stop, "last": last, "val": val, "device": str(self.device)}

@@ -86,16 +86,17 @@ def export_onnx(
 NETS = ("segmenter", "diffusion", "refiner")
 
 
-def load_trained(checkpoints: str | Path) -> dict[str, tuple[nn.Module, object]]:
+def load_trained(checkpoints: str | Path, borrowed: dict[str, Path] | None = None) -> dict[str, tuple[nn.Module, object]]:
     """``{net: (module in eval mode, config)}`` from ``CHECKPOINTS/{segmenter,diffusion,refiner}``
-    run folders (their latest checkpoint) or checkpoint folders."""
+    run folders (their latest checkpoint) or checkpoint folders; a net in ``borrowed`` is read
+    from that checkpoints folder instead (a student's base model)."""
     from diffssc.checkpoint import checkpoint_folder, load_checkpoint
     from diffssc.train import build_model
     from diffssc_runtime.errors import ModelError
 
     out = {}
     for net in NETS:
-        ckpt = load_checkpoint(checkpoint_folder(checkpoints, net), with_state=False)
+        ckpt = load_checkpoint(checkpoint_folder((borrowed or {}).get(net, checkpoints), net), with_state=False)
         model = build_model(net, ckpt.config)
         model.load_state_dict(ckpt.weights)
         out[net] = (model.eval(), ckpt.config)
@@ -193,11 +194,74 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
     }
 
 
-def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) -> dict:
+#: the graphs and nets a distilled student borrows from its base (teacher) folder
+BASE_GRAPHS = ("segmenter", "refiner")
+
+
+def distilled_entry(config) -> dict | None:  # noqa: ANN001
+    """What a student was distilled for (``config.distill``; None for a model that is not a
+    student): its sampler, steps and timesteps, the teacher's sampler and guidance weight, and
+    whether the guidance is folded in (one net pass per student step)."""
+    from diffssc_runtime.samplers import make_sampler
+    from diffssc_runtime.schedules import NoiseSchedule
+
+    dc = config.distill
+    if not dc.teacher:
+        return None
+    student = make_sampler(NoiseSchedule(config.diffusion.schedule), config.sampler)
+    return {"sampler": config.sampler.name, "steps": student.num_steps, "timesteps": student.timesteps.tolist(),
+            "teacher_sampler": dc.teacher_sampler.to_dict(), "teacher_guidance": float(dc.teacher_guidance),
+            "guidance_folded": float(dc.teacher_guidance) != 1.0, "method": "step distillation (teacher chain, Eq. D1)"}
+
+
+def student_base_entry(student_cfg, base: Path, out_dir: Path) -> dict:  # noqa: ANN001
+    """The manifest entries of a student folder ``out_dir`` beside its teacher ``base``
+    (``sessions.base_folder``), after checking it is the teacher's architecture."""
+    import os
+
+    from diffssc_runtime.errors import ModelError
+    from diffssc_runtime.sessions import read_manifest
+
+    base_manifest = read_manifest(base)
+    theirs = base_manifest["configs"]["diffusion"]
+    mine = student_cfg.to_dict()
+    differ = [k for k in ("num_classes", "denoiser", "condition", "diffusion", "upsample", "data") if
+              (mine[k]["max_range"] if k == "data" else mine[k]) != (theirs[k]["max_range"] if k == "data" else theirs[k])]
+    if differ:
+        raise ModelError(f"the student's diffusion config differs from {base}'s in {differ}: a student runs beside "
+                         "its teacher's segmenter and refiner only with the teacher's architecture")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return {"base": os.path.relpath(base.resolve(), out_dir.resolve()), "base_graphs": list(BASE_GRAPHS),
+            "base_weights_sha256": base_manifest["weights_sha256"]}
+
+
+def _write_weights(tmp: Path, out_dir: Path, trained: dict, checkpoints: str | Path, nets: tuple[str, ...]) -> list[str]:
+    """The training config and torch weights of ``nets`` into ``tmp`` (they travel with the
+    model); returns the files written, relative to ``tmp``."""
+    import shutil
+
+    from diffssc.checkpoint import checkpoint_folder
+
+    names = []
+    for net in nets:
+        (tmp / f"config_{net}.json").write_text(trained[net][1].to_json())
+        (tmp / "checkpoints" / net).mkdir(parents=True)
+        (out_dir / "checkpoints" / net).mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(checkpoint_folder(checkpoints, net) / "model.safetensors", tmp / "checkpoints" / net / "model.safetensors")
+        (tmp / "checkpoints" / net / "config.json").write_text(trained[net][1].to_json())
+        names += [f"config_{net}.json", f"checkpoints/{net}/model.safetensors", f"checkpoints/{net}/config.json"]
+    return names
+
+
+def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, base: str | Path | None = None) -> dict:
     """Export the four graphs + manifest into ``out_dir``, with the torch weights of the three
     nets in ``out_dir/checkpoints/{segmenter,diffusion,refiner}/model.safetensors`` (weights and
     config only, no optimizer state), so ``diffssc verify MODEL --checkpoints MODEL/checkpoints``
     and fine-tuning (``diffssc train --init``) work from the model folder alone.
+
+    With ``base`` (a model folder: the teacher of the student in ``CHECKPOINTS/diffusion``) the
+    folder holds only the student's condition and denoiser graphs and weights; its manifest
+    names the base (``sessions.base_folder``), whose segmenter and refiner it runs.
 
     Everything is written to a temporary folder next to ``out_dir`` first; then each file is
     moved in with an atomic rename, the manifest last (a reader that catches a half-replaced
@@ -212,35 +276,33 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0) ->
     from diffssc_runtime.errors import ModelError
     from diffssc_runtime.sessions import MANIFEST_KEY, file_sha256
 
-    from diffssc.checkpoint import checkpoint_folder
-
     from .specs import graph_specs
 
     out_dir = Path(out_dir)
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file():
         raise ModelError(f"{out_dir} exists and is not a model folder (no manifest.json); choose another --out")
-    trained = load_trained(checkpoints)
+    borrowed = {net: Path(base) / "checkpoints" for net in BASE_GRAPHS} if base is not None else {}
+    own_nets = tuple(n for n in NETS if n not in borrowed)
+    trained = load_trained(checkpoints, borrowed)
+    base_entry = {} if base is None else student_base_entry(trained["diffusion"][1], Path(base), out_dir)
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
     sha = weights_sha256([trained[n][0] for n in NETS])
-    manifest = build_manifest(graphs, specs, sha)
+    manifest = {**build_manifest(graphs, specs, sha), **base_entry}
+    if (distilled := distilled_entry(trained["diffusion"][1])) is not None:
+        manifest["distilled"] = distilled
     text = json.dumps(manifest, indent=2, sort_keys=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
         names = []
         for name, (module, _, leading) in graphs.items():
+            if name in base_entry.get("base_graphs", ()):
+                continue  # run from the base folder
             spec = specs[name]
             export_onnx(module, spec, spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, leading)
             names.append(f"{name}.onnx")
-        for net in NETS:  # the training configs and the torch weights travel with the model
-            (tmp / f"config_{net}.json").write_text(trained[net][1].to_json())
-            names.append(f"config_{net}.json")
-            (tmp / "checkpoints" / net).mkdir(parents=True)
-            (out_dir / "checkpoints" / net).mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(checkpoint_folder(checkpoints, net) / "model.safetensors", tmp / "checkpoints" / net / "model.safetensors")
-            (tmp / "checkpoints" / net / "config.json").write_text(trained[net][1].to_json())
-            names += [f"checkpoints/{net}/model.safetensors", f"checkpoints/{net}/config.json"]
+        names += _write_weights(tmp, out_dir, trained, checkpoints, own_nets)
         # manifest.json adds the sha256 of each graph file (they embed the manifest without it)
         manifest = {**manifest, "files": {n: file_sha256(tmp / n) for n in names if n.endswith(".onnx")}}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -262,9 +324,14 @@ def export_main(args) -> int:  # noqa: ANN001
         if not args.out:
             raise InputError("export --checkpoints needs --out (the model folder to write)")
         model = args.out
-        manifest = export_model(args.checkpoints, model)
-        print(f"exported {len(manifest['graphs'])} graphs to {model} (weights {manifest['weights_sha256'][:12]})")
+        if getattr(args, "base", None) and args.precision:
+            raise InputError("export --base writes a student's fp32 graphs only; its int8 / fp16 variants are not "
+                             "supported in this release (drop --precision)")
+        manifest = export_model(args.checkpoints, model, base=getattr(args, "base", None))
+        print(f"exported {len(manifest['files'])} graphs to {model} (weights {manifest['weights_sha256'][:12]})")
     else:
+        if getattr(args, "base", None):
+            raise InputError("export --base writes a student from --checkpoints (a folder whose diffusion/ is the student)")
         if not args.precision:
             raise InputError("export --model adds variants to a model folder: name them with --precision int8 fp16")
         model = args.model

@@ -231,6 +231,15 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
             _check_loop(pipe, inp, name, s, s == max(steps), report, bars)
 
 
+def borrowed_checkpoints(model_dir: str | Path) -> dict[str, Path]:
+    """The torch weights of the graphs a student runs from its base folder: ``{net: BASE/checkpoints}``."""
+    from diffssc_runtime.sessions import base_folder, read_manifest
+
+    manifest = read_manifest(model_dir)
+    base = base_folder(manifest, model_dir)
+    return {} if base is None else {net: base[0] / "checkpoints" for net in manifest["base_graphs"]}
+
+
 def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarray | None = None,
                  steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2, provider: str = "cpu",
                  precision: str = "fp32", cpu_arena: str = "shared") -> Report:
@@ -246,7 +255,10 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     torch.set_num_threads(threads)
     pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
     bars = VARIANT_BARS.get(precision)
-    trained = load_trained(checkpoints)
+    trained = load_trained(checkpoints, borrowed_checkpoints(model_dir))
+    distilled = pipe.manifest.get("distilled")
+    if distilled is not None:  # a student: its loops at the step count it was distilled for
+        steps = (int(distilled["steps"]),)
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
     if scan is None:

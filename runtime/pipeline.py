@@ -22,12 +22,11 @@ reference runs.
 
 from __future__ import annotations
 
-import contextlib
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable
 
 import numpy as np
 
@@ -42,6 +41,8 @@ from .samplers import (SamplerConfig, classifier_free_guidance, make_sampler, ma
                        seeded_noise)
 from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
+from .distillation import off_distillation
+from .stage_trace import StageTrace, timed
 from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
 from .logits import labels_to_logits, softmax
 from .upsample import subsample_indices, upsample_scan
@@ -108,6 +109,8 @@ class Pipeline:
         ``precision``: the graph files, fp32 or a variant (``sessions.PRECISIONS``); ``cpu_arena``:
         ``SessionOptions.cpu_arena`` (memory against speed; no output byte changes); ``io_binding``:
         ``SessionOptions.io_binding`` (default: on for the GPU providers)."""
+        import scipy.spatial  # noqa: F401 - the KD-trees of every completion (0.3-0.5 s): loaded with the model, not in the first scan
+
         options = SessionOptions(threads, provider, cpu_arena, precision, io_binding)
         manifest, sessions = load_sessions(model_dir, options)
         gate_path = Path(model_dir) / GATE_FILE
@@ -274,17 +277,8 @@ class Pipeline:
         """The reverse process around ``anchor`` ``[N*, 3 + C]`` -> ``y_0`` (float64)."""
         start, step_noise = seeded_noise(seed)
         raw = self.raw_denoiser(cond_rows, cond, guidance, timer)
-        if progress is not None:
-            total, calls = len(sampler.timesteps), [0]
-            inner = raw
-
-            def raw(y_t: np.ndarray, t: int) -> np.ndarray:  # noqa: F811
-                out = inner(y_t, t)
-                calls[0] += 1
-                progress(calls[0], total)
-                return out
-
-        return residual_sample(raw, anchor.astype(np.float64), start(anchor.shape), sampler, self.w_diag, step_noise)
+        return residual_sample(raw, anchor.astype(np.float64), start(anchor.shape), sampler, self.w_diag, step_noise,
+                               progress)
 
     def refine(self, xyz: np.ndarray, probs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Refiner graph: k offsets per point; points ``[N k, 3]`` and propagated probs."""
@@ -309,10 +303,10 @@ class Pipeline:
             visibility: range-image resolution and margin of the carving (defaults).
         """
         opts = options or CompletionOptions()
-        trace = _Trace({}, {})
+        trace = StageTrace({}, {})
         timings, settings = trace.timings, trace.settings
         t0 = time.perf_counter()
-        with _timed(timings, "segmentation_s"):
+        with timed(timings, "segmentation_s"):
             scan, logits = self._observe(points, labels, opts.seed)  # [N, 4], [N, C]
         input_labels = logits.argmax(axis=1).astype(np.int64)  # [N]
         input_probs = softmax(logits)  # [N, C]
@@ -325,7 +319,7 @@ class Pipeline:
         probs = softmax(y0_logits)  # [M, C]
         out_pts = y0_xyz.astype(np.float32)  # [M, 3]
         if opts.refine:
-            with _timed(timings, "refinement_s"):
+            with timed(timings, "refinement_s"):
                 out_pts, probs = self.refine(out_pts, probs)  # [M k, 3], [M k, C]
         out_pts, probs = self._filter(scan, input_probs, out_pts, probs, opts, visibility, trace)
         settings["merge_input"] = bool(opts.merge_input)
@@ -350,7 +344,7 @@ class Pipeline:
             raise InputError(f"external labels have {labels.shape[0]} rows, the scan has {raw.shape[0]} points")
         return scan, self.external_logits(labels[rows], scan.shape[0])
 
-    def _generate(self, scan: np.ndarray, logits: np.ndarray, opts: CompletionOptions, trace: "_Trace",
+    def _generate(self, scan: np.ndarray, logits: np.ndarray, opts: CompletionOptions, trace: "StageTrace",
                   progress: Callable[[int, int], None] | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Stages 2-3: upsample to the anchor, then (unless skipped) encode the condition and run
         the reverse process. Returns xyz ``[N*, 3]``, logits ``[N*, C]`` and the diffusion points."""
@@ -363,21 +357,23 @@ class Pipeline:
         smp = self.sampler(opts.sampler, opts.steps)
         w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
         settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
-        with _timed(timings, "condition_s"):
+        if (why := off_distillation(self.manifest, smp, w)) is not None:
+            warnings.warn(why, stacklevel=2)
+        with timed(timings, "condition_s"):
             cond_rows, cond = self.encode_condition(cond_x)
-        with _timed(timings, "diffusion_s"):
+        with timed(timings, "diffusion_s"):
             y0 = self.diffuse(anchor, cond_rows, cond, smp, w, opts.seed, timings, progress)  # [N*, 3 + C]
         y0_xyz = y0[:, :3].astype(np.float32)
         return y0_xyz, y0[:, 3:], y0_xyz
 
     def _filter(self, scan: np.ndarray, input_probs: np.ndarray, out_pts: np.ndarray, probs: np.ndarray,
-                opts: CompletionOptions, visibility: VisibilityConfig | None, trace: "_Trace"
+                opts: CompletionOptions, visibility: VisibilityConfig | None, trace: "StageTrace"
                 ) -> tuple[np.ndarray, np.ndarray]:
         """Stage 5: visibility carving, then the generated points' semantics and support gate."""
         settings, timings = trace.settings, trace.timings
         settings["carve"] = bool(opts.carve)
         if opts.carve:
-            with _timed(timings, "carving_s"):
+            with timed(timings, "carving_s"):
                 keep = ~free_space_mask(scan[:, :3], out_pts, visibility)  # [M]
                 out_pts, probs = out_pts[keep], probs[keep]
             settings["carved_points"] = int(keep.size - keep.sum())
@@ -397,21 +393,3 @@ class Pipeline:
             settings["gated_points"] = int(keep.size - keep.sum())
             timings["gate_s"] = time.perf_counter() - t5
         return out_pts, probs
-
-
-@dataclass
-class _Trace:
-    """What a completion records as it goes: its settings (saved in the NPZ) and stage timings."""
-
-    settings: dict[str, Any]
-    timings: dict[str, float]
-
-
-@contextlib.contextmanager
-def _timed(timings: dict[str, float], key: str) -> Iterator[None]:
-    """Add the seconds spent in the block to ``timings[key]``."""
-    t0 = time.perf_counter()
-    try:
-        yield
-    finally:
-        timings[key] = timings.get(key, 0.0) + time.perf_counter() - t0

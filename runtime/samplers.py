@@ -428,6 +428,7 @@ def sample_loop(
     x_T: A,
     sampler: Sampler,
     noise_fn: Callable[[int, Any], A] | None = None,
+    callback: Callable[[int, int], None] | None = None,
 ) -> A:
     """Run the reverse chain over ``sampler.timesteps`` and return ``x0`` (whitened).
 
@@ -438,6 +439,8 @@ def sample_loop(
         sampler: a sampler from :func:`make_sampler`; it is reset first.
         noise_fn: ``noise_fn(step_index, shape) -> noise`` of ``x``'s array type; called only
             for steps that need noise (stochastic samplers). Array-agnostic (numpy or torch).
+        callback: ``callback(steps_done, steps_total)`` after every step (progress), as
+            k-diffusion's samplers take one.
     """
     sampler.reset()
     x = x_T
@@ -451,6 +454,8 @@ def sample_loop(
                 )
             noise = noise_fn(i, x.shape)  # type: ignore[attr-defined]
         x = sampler.step(eps, t, x, noise).prev_sample
+        if callback is not None:
+            callback(i + 1, sampler.num_steps)
     return x
 
 
@@ -503,6 +508,7 @@ def residual_sample(
     sampler: Sampler,
     w_diag: A,
     noise_fn: Callable[[int, Any], A] | None = None,
+    callback: Callable[[int, int], None] | None = None,
 ) -> A:
     """The whole reverse process around an anchor, for numpy arrays or torch tensors alike.
 
@@ -513,7 +519,7 @@ def residual_sample(
     """
     adapter = ResidualAdapter(anchor, w_diag)
     x_T = initial_sample(sampler.init_noise_sigma, z)
-    x_0 = sample_loop(adapter.wrap(raw_denoise), x_T, sampler, noise_fn)
+    x_0 = sample_loop(adapter.wrap(raw_denoise), x_T, sampler, noise_fn, callback)
     return adapter.from_whitened(x_0)
 
 

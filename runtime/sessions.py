@@ -285,13 +285,41 @@ class GraphSession:
         return dict(zip(self.output_names, binding.copy_outputs_to_cpu()))
 
 
+def base_folder(manifest: dict[str, Any], model_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
+    """The base model folder of a folder that borrows graphs (a distilled student, whose
+    ``manifest["base"]`` names the teacher's folder relative to its own and ``base_graphs`` the
+    graphs it runs from there), with the base's manifest; None for a self-contained folder. The
+    base must be the export the student was made beside (``base_weights_sha256``)."""
+    rel = manifest.get("base")
+    if rel is None:
+        return None
+    where = Path(model_dir) / "manifest.json"
+    borrowed = manifest.get("base_graphs")
+    if not isinstance(rel, str) or not isinstance(borrowed, list) or any(g not in GRAPHS for g in borrowed):
+        raise ModelError(f"{where}: 'base' must be a relative folder and 'base_graphs' a list of {GRAPHS}; re-export it")
+    base = (Path(model_dir) / rel).resolve()
+    base_manifest = read_manifest(base)
+    if base_manifest.get("weights_sha256") != manifest.get("base_weights_sha256"):
+        raise ModelError(f"{where} was exported beside another export of {base} (base weights "
+                         f"{str(manifest.get('base_weights_sha256'))[:12]}, the folder has "
+                         f"{str(base_manifest.get('weights_sha256'))[:12]}); re-export it with `diffssc export --student`")
+    return base, base_manifest
+
+
 def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) -> tuple[dict[str, Any], dict[str, GraphSession]]:
     """The manifest and one ``GraphSession`` per graph (the files of ``options.precision``);
-    checks class counts agree."""
+    checks class counts agree. Graphs a student borrows (:func:`base_folder`) load from its base
+    folder and are checked against the base's manifest."""
     options = options or SessionOptions()
     manifest = read_manifest(model_dir)
     files = graph_files(manifest, Path(model_dir), options.precision)
-    sessions = {g: GraphSession(Path(model_dir) / files[g], manifest, options) for g in GRAPHS}
+    where = {g: (Path(model_dir), manifest) for g in GRAPHS}
+    base = base_folder(manifest, model_dir)
+    if base is not None:
+        base_files = graph_files(base[1], base[0], options.precision)
+        for g in manifest["base_graphs"]:
+            files[g], where[g] = base_files[g], base
+    sessions = {g: GraphSession(where[g][0] / files[g], where[g][1], options) for g in GRAPHS}
     classes = {g: manifest["graphs"][g].get("num_classes") for g in GRAPHS}
     classes["manifest"] = manifest["num_classes"]
     if len(set(classes.values())) != 1:

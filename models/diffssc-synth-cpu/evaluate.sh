@@ -74,9 +74,19 @@ if [ "$WHAT" = short ] || [ "$WHAT" = all ]; then
 fi
 if [ "$WHAT" = steps ] || [ "$WHAT" = all ]; then
   GA=$(gate A "$MODEL" full)
-  for s in ddim dpmsolver++; do
-    for n in 5 10 20 50; do
-      run "steps_${s}_$n" "$MODEL" --sampler $s --steps $n --support-gate "$GA"
-    done
+  for n in 1 2 4 8 20 50; do
+    run "steps_ddim_$n" "$MODEL" --sampler ddim --steps $n --support-gate "$GA"
   done
+  for n in 4 8 20 50; do  # DPM-Solver++ 1 and 2 are DDIM 1 and 2 (first order without history)
+    run "steps_dpmsolver++_$n" "$MODEL" --sampler dpmsolver++ --steps $n --support-gate "$GA"
+  done
+  for n in 4 20; do
+    run "steps_ddim_${n}_generated_no_gate" "$MODEL" --sampler ddim --steps $n --generated-only --no-gate
+  done
+  S4="$MODEL/students/s4"  # the distilled student (distill.sh), with its own gate
+  if [ -f "$S4/manifest.json" ]; then
+    run steps_s4 "$S4" --support-gate "$S4/support_gate.json"
+    run steps_s4_no_gate "$S4" --no-gate
+    run steps_s4_generated_no_gate "$S4" --generated-only --no-gate
+  fi
 fi
