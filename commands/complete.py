@@ -63,7 +63,7 @@ def complete_main(args: argparse.Namespace) -> int:
     spec = RunSpec(model_dir=Path(args.model), out=out, options=completion_options(args), threads=args.threads,
                    provider=args.provider, precision=args.precision, cpu_arena=args.cpu_arena, gate=_gate(args),
                    labels=Path(args.labels) if args.labels else None,
-                   progress=args.ray is None and sys.stderr.isatty())
+                   progress=args.ray is None and sys.stderr.isatty(), png=not args.no_png)
     check_writable_dir(out, "--out")
     _stop_on_sigterm()
     outcomes = None

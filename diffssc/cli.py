@@ -181,6 +181,9 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--semantics", choices=["diffusion", "nearest-observed"], default="diffusion",
                    help="class of a generated point: its sampled semantic channels (default) or the "
                         "segmenter class of the closest observed point")
+    c.add_argument("--no-png", action="store_true",
+                   help="write no PNG (the slowest output: rendering 300k points takes seconds; the PLY, NPZ and "
+                        "SSC voxels are written as always)")
     gate_group = c.add_mutually_exclusive_group()
     gate_group.add_argument("--no-gate", action="store_true",
                    help="keep generated points however far from the observation (default: the model's "

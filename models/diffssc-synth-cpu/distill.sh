@@ -1,62 +1,81 @@
 #!/usr/bin/env bash
-# Distils the shipped teacher (DDIM 20) into the 4-step student students/s4
-# (configs/synth-cpu-s4.json: one round 20 -> 4, docs/sampler_derivation.md Sec. 7), exports it
-# beside the teacher, fits its support gate on the training sequences 00 01 and scores its
-# learning curve on the synthetic val sequence 08 (12 GT frames): for each listed optimiser
-# step, the student of that step without the gate (A ungated) and its generated points alone.
-# Resumable: training continues from its last checkpoint (--resume), finished rows are kept (use a
-# fresh OUT after the student changed, or stale rows are reused).
-# Usage (from the repository root): models/diffssc-synth-cpu/distill.sh DATA_ROOT RUNS_ROOT OUT [STEP ...]
-#   the last STEP (default: the config's max_steps) is exported to models/diffssc-synth-cpu/students/s4.
+# Distils the shipped teacher (DDIM 20) into few-step students, round by round
+# (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher (configs/synth-cpu-s4.json),
+# then progressive rounds s2 = 4 -> 2 from s4 and s1 = 2 -> 1 from s2 (configs/synth-cpu-s2.json,
+# synth-cpu-s1.json; their distill.teacher is set here to the previous round's run). After each
+# round the student is exported beside the teacher, its support gate is fitted on the training
+# sequences 00 01 (as the teacher's) and it is scored on the synthetic val sequence 08 (12 GT
+# frames): A with its gate, A without the gate, the generated points alone without the gate, plus
+# the learning curve of s4 at the listed optimiser steps (ungated rows). s4 is the shipped
+# student (students/s4); s2 and s1 are written under OUT/models.
+# Resumable: each round continues from its last checkpoint (--resume), finished rows are kept (use
+# a fresh OUT after a student changed, or stale rows are reused).
+# Usage (from the repository root): models/diffssc-synth-cpu/distill.sh DATA_ROOT RUNS_ROOT OUT [S4_STEP ...]
 set -euo pipefail
 shopt -s inherit_errexit
 DATA=$(realpath "${1:?dataset root (diffssc data synth output)}")
-RUNS=${2:?folder for the training run}
-OUT=${3:?output folder of the scores}
+RUNS=$(realpath -m "${2:?folder for the training runs}")
+OUT=$(realpath -m "${3:?output folder of the scores}")
 shift 3
 HERE=$(dirname "$0")
-CFG=$HERE/configs/synth-cpu-s4.json
 DIFFSSC=${DIFFSSC:-diffssc}
 THREADS=${THREADS:-2}
-STEPS=("$@")
-[ ${#STEPS[@]} -gt 0 ] || STEPS=("$(python3 -c "import json; print(json.load(open('$CFG'))['training']['distill']['max_steps'])")")
-RUN="$RUNS/synth-cpu-s4/distill"
-resume=()
-[ -f "$RUN/checkpoints/latest.json" ] && resume=(--resume)
-$DIFFSSC train distill --config "$CFG" --data "$DATA" --out "$RUN" "${resume[@]}"
-
-mkdir -p "$OUT/gt/sequences" "$OUT/models" "$OUT/gates"
+CURVE=("$@")
+mkdir -p "$RUNS" "$OUT/gt/sequences" "$OUT/models" "$OUT/gates"
 ln -sfn "$DATA/sequences/08" "$OUT/gt/sequences/08"
-row() {  # name model step [complete args...] -> OUT/name.{kitti,pano}.json, a line of OUT/curve.jsonl
-  local name=$1 model=$2 step=$3; shift 3
+
+train_round() {  # round teacher-run -> RUNS/synth-cpu-ROUND/distill (the config with its teacher set)
+  local round=$1 teacher=$2 cfg="$HERE/configs/synth-cpu-$1.json" run="$RUNS/synth-cpu-$1/distill" resume=()
+  if [ -n "$teacher" ]; then
+    python3 -c "import json, os, sys; d = json.load(open(sys.argv[1])); d['base'] = os.path.realpath(os.path.join(os.path.dirname(sys.argv[1]), d['base'])); d['distill']['teacher'] = sys.argv[2]; json.dump(d, open(sys.argv[3], 'w'), indent=2)" \
+      "$cfg" "$teacher" "$RUNS/synth-cpu-$round.json"
+    cfg="$RUNS/synth-cpu-$round.json"
+  fi
+  [ -f "$run/checkpoints/latest.json" ] && resume=(--resume)
+  $DIFFSSC train distill --config "$cfg" --data "$DATA" --out "$run" "${resume[@]}"
+}
+export_student() {  # run checkpoint-folder dest -> a student model folder beside the teacher
+  local ck="$OUT/ckpt/$(basename "$3")"
+  mkdir -p "$ck/diffusion"
+  cp "$2"/{model.safetensors,config.json} "$ck/diffusion/"
+  $DIFFSSC export --checkpoints "$ck" --base "$HERE" --out "$3" > /dev/null
+}
+row() {  # name model [complete args...] -> OUT/name.{kitti,pano}.json, a line of OUT/curve.jsonl
+  local name=$1 model=$2; shift 2
   if [ ! -f "$OUT/$name.pano.json" ]; then
-    $DIFFSSC complete "$DATA/sequences/08" --every 5 --model "$model" --out "$OUT/$name" --threads "$THREADS" "$@" > "$OUT/$name.log"
+    $DIFFSSC complete "$DATA/sequences/08" --every 5 --model "$model" --out "$OUT/$name" --threads "$THREADS" --no-png "$@" > "$OUT/$name.log"
     for v in kitti pano; do
       $DIFFSSC evaluate --pred "$OUT/$name" --gt "$OUT/gt" --volume $v --json > "$OUT/$name.$v.json"
     done
   fi
-  python3 -c "import json; p=json.load(open('$OUT/$name.pano.json')); print(json.dumps({'row': '$name', 'step': $step, 'iou': round(p['iou'], 2), 'miou': round(p['miou'], 2)}))" >> "$OUT/curve.jsonl"
+  python3 -c "import json; p = json.load(open('$OUT/$name.pano.json')); k = json.load(open('$OUT/$name.kitti.json')); print(json.dumps({'row': '$name', 'pano': [round(p['iou'], 2), round(p['miou'], 2)], 'kitti': [round(k['iou'], 2), round(k['miou'], 2)]}))" >> "$OUT/curve.jsonl"
 }
-student() {  # step folder -> a student model folder of that step, beside the teacher
-  local step=$1 dest=$2 ck="$OUT/ckpt/step_$1"
-  mkdir -p "$ck/diffusion"
-  cp "$(printf "%s/checkpoints/step_%08d" "$RUN" "$step")"/{model.safetensors,config.json} "$ck/diffusion/"
-  $DIFFSSC export --checkpoints "$ck" --base "$HERE" --out "$dest" > /dev/null
+score() {  # name model: its own gate (fitted on 00 01), then the three rows
+  local g="$2/support_gate.json"
+  [ -f "$g" ] || $DIFFSSC calibrate "$2" --data "$DATA" --sequences 00 01 --stages full --threads "$THREADS" > "$OUT/gates/$1.log"
+  row "$1_A" "$2" --support-gate "$g"
+  row "$1_no_gate" "$2" --no-gate
+  row "$1_generated_no_gate" "$2" --generated-only --no-gate
 }
+latest() { python3 -c "import json, sys; print(sys.argv[1] + '/checkpoints/' + json.load(open(sys.argv[1] + '/checkpoints/latest.json'))['dir'])" "$1"; }
+
 : > "$OUT/curve.jsonl"
-row teacher_ddim4_no_gate "$HERE" 0 --steps 4 --no-gate
-row teacher_ddim4_generated_no_gate "$HERE" 0 --steps 4 --generated-only --no-gate
-last=${STEPS[-1]}
-for step in "${STEPS[@]}"; do
-  model="$HERE/students/step_$step"
-  [ "$step" = "$last" ] && model="$HERE/students/s4"
-  student "$step" "$model"
-  row "s4_no_gate_$step" "$model" "$step" --no-gate
-  row "s4_generated_no_gate_$step" "$model" "$step" --generated-only --no-gate
-  [ "$step" = "$last" ] || rm -rf "$model"
+row teacher_ddim4_no_gate "$HERE" --steps 4 --no-gate
+row teacher_ddim4_generated_no_gate "$HERE" --steps 4 --generated-only --no-gate
+train_round s4 ""
+for step in "${CURVE[@]}"; do  # the learning curve of round s4 (ungated)
+  m="$OUT/models/s4_step_$step"
+  [ -f "$m/manifest.json" ] || export_student s4 "$(printf "%s/synth-cpu-s4/distill/checkpoints/step_%08d" "$RUNS" "$step")" "$m"
+  row "s4_step_${step}_no_gate" "$m" --no-gate
+  row "s4_step_${step}_generated_no_gate" "$m" --generated-only --no-gate
 done
-# the shipped student's own gate (fitted on the training sequences, as the teacher's), then row A
-G="$HERE/students/s4/support_gate.json"
-[ -f "$G" ] || $DIFFSSC calibrate "$HERE/students/s4" --data "$DATA" --sequences 00 01 --stages full --threads "$THREADS" > "$OUT/gates/s4.log"
-row s4_A "$HERE/students/s4" "$last"
+[ -f "$HERE/students/s4/manifest.json" ] || export_student s4 "$(latest "$RUNS/synth-cpu-s4/distill")" "$HERE/students/s4"
+score s4 "$HERE/students/s4"
+prev="$RUNS/synth-cpu-s4/distill"
+for round in s2 s1; do
+  train_round $round "$prev"
+  [ -f "$OUT/models/$round/manifest.json" ] || export_student $round "$(latest "$RUNS/synth-cpu-$round/distill")" "$OUT/models/$round"
+  score $round "$OUT/models/$round"
+  prev="$RUNS/synth-cpu-$round/distill"
+done
 cat "$OUT/curve.jsonl"

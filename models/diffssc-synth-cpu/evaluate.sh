@@ -34,7 +34,7 @@ score() {  # name -> name.kitti.json, name.pano.json
 }
 run() {  # name model [complete args...]
   local name=$1 model=$2; shift 2
-  $DIFFSSC complete "$VAL" --every 5 --model "$model" --out "$OUT/$name" --threads "$THREADS" "$@" > "$OUT/$name.log"
+  $DIFFSSC complete "$VAL" --every 5 --model "$model" --out "$OUT/$name" --threads "$THREADS" --no-png "$@" > "$OUT/$name.log"
   score "$name"
 }
 gate() {  # name model stages -> OUT/gates/name.json, fitted on the training sequences 00 01
