@@ -46,10 +46,20 @@ STEP_COUNTS = (1, 2, 4, 8, 20, 50)
 
 
 def _load(out: Path, name: str) -> dict | None:
-    try:
-        return {v: json.loads((out / f"{name}.{v}.json").read_text()) for v in ("kitti", "pano")}
-    except FileNotFoundError:
-        return None
+    """The row's two scores, None when it was not run; a file that is not a score is named."""
+    from diffssc_runtime.errors import InputError
+
+    rows = {}
+    for v in ("kitti", "pano"):
+        path = out / f"{name}.{v}.json"
+        try:
+            rows[v] = json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise InputError(f"{path} is not a `diffssc evaluate --json` output ({exc}): its evaluation was "
+                             "interrupted or is still running; rerun evaluate.sh (it redoes the row)") from None
+    return rows
 
 
 def _seconds(out: Path, name: str) -> float | None:

@@ -515,32 +515,14 @@ class NearestIndex:
         self.workers = int(workers)
         self._tree = cKDTree(targets, leafsize=TREE_LEAF)
 
-    def query(self, queries: np.ndarray, workers: int | None = None,
-              upper_bound: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    def query(self, queries: np.ndarray, workers: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Nearest target row ``[Q]`` int64 and distance ``[Q]`` float64 for each query, on
-        ``workers`` threads (default the index's). With ``upper_bound`` a query with no target
-        closer than it gets distance ``inf`` and row ``num_targets`` (the tree prunes the rest
-        of its search); the others are the exact nearest."""
+        ``workers`` threads (default the index's)."""
         queries = np.asarray(queries, dtype=np.float64)
         if queries.shape[0] == 0:
             return np.zeros(0, np.int64), np.zeros(0)
-        dist, idx = self._tree.query(queries, k=1, workers=self.workers if workers is None else workers,
-                                     distance_upper_bound=upper_bound)
+        dist, idx = self._tree.query(queries, k=1, workers=self.workers if workers is None else workers)
         return idx.astype(np.int64, copy=False), dist
-
-    def within(self, queries: np.ndarray, radii: np.ndarray) -> np.ndarray:
-        """``[Q]`` bool: whether some target lies within ``radii [Q]`` (<=) of each query, exactly
-        as ``query(...)[1] <= radii``; queries are searched in groups of equal radius, each
-        bounded by its radius, so a small radius costs a short search."""
-        queries = np.asarray(queries, dtype=np.float64)
-        radii = np.asarray(radii, dtype=np.float64)
-        inside = np.zeros(queries.shape[0], dtype=bool)  # [Q]
-        for r in np.unique(radii[np.isfinite(radii) & (radii >= 0)]):
-            rows = np.flatnonzero(radii == r)
-            # the bound is strict (<) in the tree and a little above r, so a target at exactly r is found
-            inside[rows] = self.query(queries[rows], upper_bound=float(r) * (1 + 1e-9) + 1e-12)[1] <= r
-        inside[np.isposinf(radii)] = True
-        return inside
 
 
 #: Queries per chunk of a ``QueryQueue`` (the unit a free thread takes).

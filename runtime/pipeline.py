@@ -43,7 +43,7 @@ from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
 from .distillation import off_distillation
 from .stage_trace import StageTrace, timed
-from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask, support_radii
+from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
 from .logits import labels_to_logits, softmax
 from .upsample import subsample_indices, upsample_scan
 from .visibility import VisibilityConfig, free_space_mask
@@ -381,19 +381,14 @@ class Pipeline:
         use_gate = bool(opts.gate) and self.support_gate is not None
         settings["gate"] = use_gate
         t5 = time.perf_counter()
-        wanted = opts.semantics == "nearest-observed" or use_gate
-        observed = NearestIndex(scan[:, :3], self.threads) if wanted and out_pts.shape[0] else None
-        dist = None
-        if opts.semantics == "nearest-observed" and observed is not None:
-            nearest, dist = observed.query(out_pts)  # [M] closest observed point, m
-            probs = input_probs[nearest]  # [M, C]
+        if (opts.semantics == "nearest-observed" or use_gate) and out_pts.shape[0]:
+            nearest, dist = NearestIndex(scan[:, :3], self.threads).query(out_pts)  # [M] closest observed point, m
+            if opts.semantics == "nearest-observed":
+                probs = input_probs[nearest]  # [M, C]
         if use_gate:
             keep = np.ones(0, bool)
-            if observed is not None:
-                if dist is None:  # only "within r_c of the scan?" is asked: a search bounded by r_c
-                    keep = observed.within(out_pts, support_radii(probs.argmax(axis=1), self.support_gate))  # [M]
-                else:
-                    keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
+            if out_pts.shape[0]:
+                keep = support_mask(dist, probs.argmax(axis=1), self.support_gate)  # [M]
                 out_pts, probs = out_pts[keep], probs[keep]
             settings["gated_points"] = int(keep.size - keep.sum())
             timings["gate_s"] = time.perf_counter() - t5

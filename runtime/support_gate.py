@@ -32,7 +32,7 @@ from .config_base import ConfigSection
 from .errors import InputError
 from .io_utils import atomic_write_bytes
 
-__all__ = ["SupportGateConfig", "GATE_FILE", "support_mask", "support_radii", "read_gate", "write_gate"]
+__all__ = ["SupportGateConfig", "GATE_FILE", "support_mask", "read_gate", "write_gate"]
 
 #: File name of the calibrated gate inside a model folder.
 GATE_FILE = "support_gate.json"
@@ -85,18 +85,13 @@ class SupportGateConfig(ConfigSection):
         return cls(radii, weights_sha256, dict(calibration or {}))
 
 
-def support_radii(labels: np.ndarray, gate: SupportGateConfig) -> np.ndarray:
-    """``[M]`` the support radius (m) of each generated point's class ``labels [M]``."""
-    labels = np.asarray(labels, np.int64).reshape(-1)
-    if labels.size and (labels.min() < 0 or labels.max() >= len(CLASS_NAMES)):
-        raise InputError(f"support gate: labels must be learning classes 0..{len(CLASS_NAMES) - 1}")
-    return gate.radius_table()[labels]
-
-
 def support_mask(distances: np.ndarray, labels: np.ndarray, gate: SupportGateConfig) -> np.ndarray:
     """``[M]`` bool: True where a generated point of class ``labels [M]`` at ``distances [M]``
     from the observed scan lies within its class's support radius."""
-    return np.asarray(distances) <= support_radii(labels, gate)
+    labels = np.asarray(labels, np.int64).reshape(-1)
+    if labels.size and (labels.min() < 0 or labels.max() >= len(CLASS_NAMES)):
+        raise InputError(f"support gate: labels must be learning classes 0..{len(CLASS_NAMES) - 1}")
+    return np.asarray(distances) <= gate.radius_table()[labels]
 
 
 def read_gate(path: str | Path, weights_sha256: str | None = None) -> SupportGateConfig:

@@ -191,21 +191,3 @@ def test_shipped_gate_belongs_to_the_shipped_export() -> None:
     gate = read_gate(model / GATE_FILE, manifest["weights_sha256"])
     assert gate.calibration["sequences"] == ["00", "01"]  # training sequences, never val 08
     assert set(gate.radii) == set(CLASS_NAMES[1:])
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_bounded_support_search_equals_the_nearest_distance(seed: int) -> None:
-    """The gate's search bounded by each class radius (``NearestIndex.within``) keeps exactly the
-    points an unbounded nearest-distance query keeps, ties at the radius and radius 0 included."""
-    from diffssc_runtime.geometry import NearestIndex
-
-    rng = np.random.default_rng(seed)
-    scan = np.round(rng.uniform(-20, 20, (3000, 3)), 1)  # lattice points: exact distances occur
-    pts = np.concatenate([scan[:200],  # distance 0
-                          scan[200:400] + np.array([0.3, 0.0, 0.0]),  # exactly a radius away (0.3)
-                          rng.uniform(-22, 22, (5000, 3))])
-    radii = rng.choice([0.0, 0.1, 0.3, 0.5, 2.0, np.inf], pts.shape[0])
-    index = NearestIndex(scan, workers=2)
-    expect = index.query(pts)[1] <= radii
-    assert np.array_equal(index.within(pts, radii), expect)
-    assert expect[:200].all() and 0 < expect.sum() < pts.shape[0]
