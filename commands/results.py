@@ -38,9 +38,9 @@ STEP_ROWS = [
     *((f"steps_ddim_{n}", "teacher, DDIM", n, "A (the A gate)") for n in (1, 2, 4, 8, 20, 50)),
     *((f"steps_dpmsolver++_{n}", "teacher, DPM-Solver++ 2M", n, "A (the A gate)") for n in (4, 8, 20, 50)),
     *((f"steps_ddim_{n}_generated_no_gate", "teacher, DDIM", n, "generated points only, no gate") for n in (4, 20)),
-    ("steps_s4", "**student s4**, DDIM", 4, "A (its own gate)"),
-    ("steps_s4_no_gate", "student s4, DDIM", 4, "A without the gate"),
-    ("steps_s4_generated_no_gate", "student s4, DDIM", 4, "generated points only, no gate"),
+    ("steps_student", "**student s2**, DDIM", 2, "A (its own gate)"),
+    ("steps_student_no_gate", "student s2, DDIM", 2, "A without the gate"),
+    ("steps_student_generated_no_gate", "student s2, DDIM", 2, "generated points only, no gate"),
 ]
 STEP_COUNTS = (1, 2, 4, 8, 20, 50)
 
@@ -115,10 +115,10 @@ def plot(out: Path, path: Path) -> None:
             sec.append(_seconds(out, f"steps_{sampler}_{n}"))
         for ax, ys in zip(axes, (iou, miou, sec)):
             ax.plot(steps, ys, marker=marker, label=sampler)
-    student = _load(out, "steps_s4")
+    student = _load(out, "steps_student")
     if student is not None:
-        for ax, y in zip(axes, (student["pano"]["iou"], student["pano"]["miou"], _seconds(out, "steps_s4"))):
-            ax.plot([4], [y], marker="*", markersize=12, linestyle="none", label="student s4")
+        for ax, y in zip(axes, (student["pano"]["iou"], student["pano"]["miou"], _seconds(out, "steps_student"))):
+            ax.plot([2], [y], marker="*", markersize=12, linestyle="none", label="student s2")
     for ax, title in zip(axes, ("V_pano IoU (%)", "V_pano mIoU (%)", "seconds per scan")):
         ax.set_xscale("log")
         ax.minorticks_off()

@@ -263,3 +263,24 @@ def test_student_of_another_base_export_is_refused(student_model: Path, tmp_path
     mpath.write_text(json.dumps(m))
     with pytest.raises(ModelError, match="exported beside another export"):
         Pipeline.from_dir(copy / "students" / "s2")
+
+
+def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
+    import warnings
+
+    from diffssc_runtime.pipeline import CompletionOptions, Pipeline
+    from diffssc_runtime.sessions import read_manifest
+    from helpers import small_scan
+
+    repo = Path(__file__).resolve().parents[1]
+    student, teacher = repo / "models/diffssc-synth-cpu/students/s2", repo / "models/diffssc-synth-cpu"
+    m = read_manifest(student)
+    assert m["distilled"]["steps"] == 2 and m["distilled"]["timesteps"] == [49, 24]
+    assert m["distilled"]["teacher_sampler"]["steps"] == 4  # round 2: from the 4-step student
+    assert m["base_weights_sha256"] == read_manifest(teacher)["weights_sha256"]
+    pipe = Pipeline.from_dir(student, threads=1)
+    assert pipe.support_gate is not None  # its own gate, fitted for its weights (read_gate checks the hash)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        done = pipe.complete(small_scan(), CompletionOptions(num_points=500, repeats=2))
+    assert done.settings["steps"] == 2 and done.points.shape[0] > 0

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # Distils the shipped teacher (DDIM 20) into few-step students, round by round
-# (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher (configs/synth-cpu-s4.json),
-# then progressive rounds s2 = 4 -> 2 from s4 and s1 = 2 -> 1 from s2 (configs/synth-cpu-s2.json,
-# synth-cpu-s1.json; their distill.teacher is set here to the previous round's run). After each
-# round the student is exported beside the teacher, its support gate is fitted on the training
+# (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher (configs/synth-cpu-s4.json,
+# 400 optimiser steps), then progressive rounds s2 = 4 -> 2 from s4 and s1 = 2 -> 1 from s2
+# (configs/synth-cpu-s2.json, synth-cpu-s1.json; their distill.teacher is set here to the
+# previous round's run). s2 is the shipped student (students/s2): its run stops at step
+# S2_STEPS (default 100, as shipped; the lr schedule follows the config's 150). After each round
+# the student is exported beside the teacher, its support gate is fitted on the training
 # sequences 00 01 (as the teacher's) and it is scored on the synthetic val sequence 08 (12 GT
-# frames): A with its gate, A without the gate, the generated points alone without the gate, plus
-# the learning curve of s4 at the listed optimiser steps (ungated rows). s4 is the shipped
-# student (students/s4); s2 and s1 are written under OUT/models.
+# frames): A with its gate, A without the gate, the generated points alone without the gate,
+# plus the learning curve of s4 at the listed optimiser steps (ungated rows). s4 and s1 are
+# written under OUT/models. ROUNDS="s2" (default "s2 s1") limits the progressive rounds.
 # Resumable: each round continues from its last checkpoint (--resume), finished rows are kept (use
 # a fresh OUT after a student changed, or stale rows are reused).
 # Usage (from the repository root): models/diffssc-synth-cpu/distill.sh DATA_ROOT RUNS_ROOT OUT [S4_STEP ...]
@@ -24,15 +26,16 @@ CURVE=("$@")
 mkdir -p "$RUNS" "$OUT/gt/sequences" "$OUT/models" "$OUT/gates"
 ln -sfn "$DATA/sequences/08" "$OUT/gt/sequences/08"
 
-train_round() {  # round teacher-run -> RUNS/synth-cpu-ROUND/distill (the config with its teacher set)
+train_round() {  # round teacher-run [train args] -> RUNS/synth-cpu-ROUND/distill (the config with its teacher set)
   local round=$1 teacher=$2 cfg="$HERE/configs/synth-cpu-$1.json" run="$RUNS/synth-cpu-$1/distill" resume=()
+  shift 2
   if [ -n "$teacher" ]; then
     python3 -c "import json, os, sys; d = json.load(open(sys.argv[1])); d['base'] = os.path.realpath(os.path.join(os.path.dirname(sys.argv[1]), d['base'])); d['distill']['teacher'] = sys.argv[2]; json.dump(d, open(sys.argv[3], 'w'), indent=2)" \
       "$cfg" "$teacher" "$RUNS/synth-cpu-$round.json"
     cfg="$RUNS/synth-cpu-$round.json"
   fi
   [ -f "$run/checkpoints/latest.json" ] && resume=(--resume)
-  $DIFFSSC train distill --config "$cfg" --data "$DATA" --out "$run" "${resume[@]}"
+  $DIFFSSC train distill --config "$cfg" --data "$DATA" --out "$run" "${resume[@]}" "$@"
 }
 export_student() {  # run checkpoint-folder dest -> a student model folder beside the teacher
   local ck="$OUT/ckpt/$(basename "$3")"
@@ -69,13 +72,15 @@ for step in "${CURVE[@]}"; do  # the learning curve of round s4 (ungated)
   row "s4_step_${step}_no_gate" "$m" --no-gate
   row "s4_step_${step}_generated_no_gate" "$m" --generated-only --no-gate
 done
-[ -f "$HERE/students/s4/manifest.json" ] || export_student s4 "$(latest "$RUNS/synth-cpu-s4/distill")" "$HERE/students/s4"
-score s4 "$HERE/students/s4"
+[ -f "$OUT/models/s4/manifest.json" ] || export_student s4 "$(latest "$RUNS/synth-cpu-s4/distill")" "$OUT/models/s4"
+score s4 "$OUT/models/s4"
 prev="$RUNS/synth-cpu-s4/distill"
-for round in s2 s1; do
-  train_round $round "$prev"
-  [ -f "$OUT/models/$round/manifest.json" ] || export_student $round "$(latest "$RUNS/synth-cpu-$round/distill")" "$OUT/models/$round"
-  score $round "$OUT/models/$round"
+for round in ${ROUNDS:-s2 s1}; do
+  dest="$OUT/models/$round" extra=()
+  [ "$round" = s2 ] && dest="$HERE/students/s2" extra=(--max-steps "${S2_STEPS:-100}")
+  train_round $round "$prev" "${extra[@]}"
+  [ -f "$dest/manifest.json" ] || export_student $round "$(latest "$RUNS/synth-cpu-$round/distill")" "$dest"
+  score $round "$dest"
   prev="$RUNS/synth-cpu-$round/distill"
 done
 cat "$OUT/curve.jsonl"

@@ -83,10 +83,10 @@ if [ "$WHAT" = steps ] || [ "$WHAT" = all ]; then
   for n in 4 20; do
     run "steps_ddim_${n}_generated_no_gate" "$MODEL" --sampler ddim --steps $n --generated-only --no-gate
   done
-  S4="$MODEL/students/s4"  # the distilled student (distill.sh), with its own gate
-  if [ -f "$S4/manifest.json" ]; then
-    run steps_s4 "$S4" --support-gate "$S4/support_gate.json"
-    run steps_s4_no_gate "$S4" --no-gate
-    run steps_s4_generated_no_gate "$S4" --generated-only --no-gate
+  ST="$MODEL/students/s2"  # the shipped distilled student (distill.sh), with its own gate
+  if [ -f "$ST/manifest.json" ]; then
+    run steps_student "$ST" --support-gate "$ST/support_gate.json"
+    run steps_student_no_gate "$ST" --no-gate
+    run steps_student_generated_no_gate "$ST" --generated-only --no-gate
   fi
 fi
