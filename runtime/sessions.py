@@ -302,7 +302,8 @@ def base_folder(manifest: dict[str, Any], model_dir: str | Path) -> tuple[Path, 
     if base_manifest.get("weights_sha256") != manifest.get("base_weights_sha256"):
         raise ModelError(f"{where} was exported beside another export of {base} (base weights "
                          f"{str(manifest.get('base_weights_sha256'))[:12]}, the folder has "
-                         f"{str(base_manifest.get('weights_sha256'))[:12]}); re-export it with `diffssc export --student`")
+                         f"{str(base_manifest.get('weights_sha256'))[:12]}); re-export it with `diffssc export --checkpoints CK --base "
+                         f"{base} --out {model_dir}`")
     return base, base_manifest
 
 
@@ -312,6 +313,9 @@ def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) 
     folder and are checked against the base's manifest."""
     options = options or SessionOptions()
     manifest = read_manifest(model_dir)
+    if "base" in manifest and options.precision != "fp32":
+        raise ModelError(f"{model_dir} is a distilled student: it has fp32 graphs only in this release "
+                         f"(--precision {options.precision} is not written for students); run it with --precision fp32")
     files = graph_files(manifest, Path(model_dir), options.precision)
     where = {g: (Path(model_dir), manifest) for g in GRAPHS}
     base = base_folder(manifest, model_dir)

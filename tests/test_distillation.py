@@ -284,3 +284,11 @@ def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
         warnings.simplefilter("error")
         done = pipe.complete(small_scan(), CompletionOptions(num_points=500, repeats=2))
     assert done.settings["steps"] == 2 and done.points.shape[0] > 0
+
+
+def test_student_precision_variant_is_refused_with_the_reason(student_model: Path) -> None:
+    from diffssc_runtime.errors import ModelError
+    from diffssc_runtime.pipeline import Pipeline
+
+    with pytest.raises(ModelError, match="fp32 graphs only"):
+        Pipeline.from_dir(student_model, precision="int8")
