@@ -3,9 +3,9 @@
 # (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher (configs/synth-cpu-s4.json,
 # 400 optimiser steps), then progressive rounds s2 = 4 -> 2 from s4 and s1 = 2 -> 1 from s2
 # (configs/synth-cpu-s2.json, synth-cpu-s1.json; their distill.teacher is set here to the
-# previous round's run). s2 is the shipped student (students/s2): its run stops at step
-# S2_STEPS (default 100, as shipped; the lr schedule follows the config's 150). After each round
-# the student is exported beside the teacher, its support gate is fitted on the training
+# previous round's run). s2 is the shipped student (students/s2). The progressive rounds stop
+# at step ROUND_STEPS (default 100, as shipped and measured; the lr schedule follows the
+# configs' 150). After each round the student is exported beside the teacher, its support gate is fitted on the training
 # sequences 00 01 (as the teacher's) and it is scored on the synthetic val sequence 08 (12 GT
 # frames): A with its gate, A without the gate, the generated points alone without the gate,
 # plus the learning curve of s4 at the listed optimiser steps (ungated rows). s4 and s1 are
@@ -77,7 +77,8 @@ score s4 "$OUT/models/s4"
 prev="$RUNS/synth-cpu-s4/distill"
 for round in ${ROUNDS:-s2 s1}; do
   dest="$OUT/models/$round" extra=()
-  [ "$round" = s2 ] && dest="$HERE/students/s2" extra=(--max-steps "${S2_STEPS:-100}")
+  [ "$round" = s2 ] && dest="$HERE/students/s2"
+  extra=(--max-steps "${ROUND_STEPS:-100}")  # as measured: 100 of the configs' 150 steps
   train_round $round "$prev" "${extra[@]}"
   [ -f "$dest/manifest.json" ] || export_student $round "$(latest "$RUNS/synth-cpu-$round/distill")" "$dest"
   score $round "$dest"
