@@ -1,17 +1,18 @@
 #!/usr/bin/env bash
 # Distils the shipped teacher (DDIM 20) into few-step students, round by round
-# (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher (configs/synth-cpu-s4.json,
-# 400 optimiser steps), then progressive rounds s2 = 4 -> 2 from s4 and s1 = 2 -> 1 from s2
-# (configs/synth-cpu-s2.json, synth-cpu-s1.json; their distill.teacher is set here to the
-# previous round's run). s2 is the shipped student (students/s2). The progressive rounds stop
-# at step ROUND_STEPS (default 100, as shipped and measured; the lr schedule follows the
-# configs' 150). After each round the student is exported beside the teacher, its support gate is fitted on the training
-# sequences 00 01 (as the teacher's) and it is scored on the synthetic val sequence 08 (12 GT
-# frames): A with its gate, A without the gate, the generated points alone without the gate,
-# plus the learning curve of s4 at the listed optimiser steps (ungated rows). s4 and s1 are
-# written under OUT/models. ROUNDS="s2" (default "s2 s1") limits the progressive rounds.
-# Resumable: each round continues from its last checkpoint (--resume), finished rows are kept (use
-# a fresh OUT after a student changed, or stale rows are reused).
+# (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher
+# (configs/synth-cpu-s4.json, 400 optimiser steps), then progressive rounds s2 = 4 -> 2 from s4
+# and s1 = 2 -> 1 from s2 (configs/synth-cpu-s2.json, synth-cpu-s1.json; their distill.teacher
+# is set here to the previous round's run). s2 is the shipped student (students/s2). The
+# progressive rounds stop at step ROUND_STEPS (default 100, as shipped and measured; the lr
+# schedule follows the configs' 150). After each round the student is exported beside the
+# teacher, its support gate is fitted on the training sequences 00 01 (as the teacher's) and it
+# is scored on the synthetic val sequence 08 (12 GT frames): A with its gate, A without the
+# gate, the generated points alone without the gate, plus the learning curve of s4 at the listed
+# optimiser steps (ungated rows). s4 and s1 are written under OUT/models. ROUNDS="s2" (default
+# "s2 s1") limits the progressive rounds. Resumable: each round continues from its last
+# checkpoint (--resume), finished rows are kept (use a fresh OUT after a student changed, or
+# stale rows are reused).
 # Usage (from the repository root): models/diffssc-synth-cpu/distill.sh DATA_ROOT RUNS_ROOT OUT [S4_STEP ...]
 set -euo pipefail
 shopt -s inherit_errexit
