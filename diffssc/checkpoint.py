@@ -33,7 +33,7 @@ from diffssc_runtime.io_utils import atomic_write_bytes
 
 from .config import Config
 
-__all__ = ["save_checkpoint", "latest_checkpoint", "checkpoint_folder", "load_checkpoint", "Checkpoint", "rng_state",
+__all__ = ["save_checkpoint", "latest_checkpoint", "checkpoint_folder", "find_checkpoint", "load_checkpoint", "Checkpoint", "rng_state",
            "set_rng_state"]
 
 
@@ -103,6 +103,16 @@ def checkpoint_folder(checkpoints: str | Path, net: str) -> Path:
     if not (folder / "model.safetensors").is_file():
         raise ModelError(f"no {net} checkpoint under {run} (expected a run folder of `diffssc train {net} --out {run}`)")
     return folder
+
+
+def find_checkpoint(source: str | Path, net: str) -> Path:
+    """The checkpoint folder ``source`` names for ``net``: ``source`` itself (it holds
+    ``model.safetensors``), the latest checkpoint of a run folder, or that of ``source/net`` (a
+    folder of run folders, a model folder's ``checkpoints``)."""
+    src = Path(source)
+    if (src / "model.safetensors").is_file():
+        return src
+    return latest_checkpoint(src) or checkpoint_folder(src, net)
 
 
 @dataclass

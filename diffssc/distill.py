@@ -34,7 +34,7 @@ from diffssc_runtime.logits import labels_to_logits
 from diffssc_runtime.samplers import ResidualAdapter, Sampler, initial_sample
 from diffssc_runtime.upsample import subsample_indices
 
-from .checkpoint import checkpoint_folder, latest_checkpoint, load_checkpoint
+from .checkpoint import find_checkpoint, load_checkpoint
 from .config import Config
 from .data import batch_ids, cropped_indices, training_condition
 from .diffusion import LocalAnisotropicDiffusion
@@ -42,16 +42,7 @@ from .models import DiffusionModel
 from .models.denoiser import DenoiserAdapter, maps_to_torch
 from .sparse import training_maps
 
-__all__ = ["Teacher", "load_teacher", "distill_example", "distill_batch", "teacher_checkpoint"]
-
-
-def teacher_checkpoint(source: str | Path) -> Path:
-    """The teacher's diffusion checkpoint folder: ``source`` itself, the latest checkpoint of a
-    run folder, or ``source/diffusion`` (a model folder's ``checkpoints``)."""
-    src = Path(source)
-    if (src / "model.safetensors").is_file():
-        return src
-    return latest_checkpoint(src) or checkpoint_folder(src, "diffusion")
+__all__ = ["Teacher", "load_teacher", "distill_example", "distill_batch"]
 
 
 class Teacher:
@@ -94,7 +85,7 @@ def load_teacher(config: Config) -> Teacher:
     if not config.distill.teacher:
         raise InputError("distill.teacher is not set: name the teacher's diffusion checkpoint in the config "
                          "(e.g. \"models/diffssc-synth-cpu/checkpoints\")")
-    folder = teacher_checkpoint(config.distill.teacher)
+    folder = find_checkpoint(config.distill.teacher, "diffusion")
     ck = load_checkpoint(folder, with_state=False)
     if ck.net and ck.net != "diffusion":
         raise InputError(f"distill.teacher: {folder} holds a {ck.net!r} checkpoint, not a diffusion net")

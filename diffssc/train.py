@@ -35,7 +35,7 @@ from torch import nn
 
 from diffssc_runtime.errors import InputError
 
-from .checkpoint import checkpoint_folder, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
+from .checkpoint import find_checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
 from .config import TRAIN_TASKS, Config, TrainConfig, load_config
 from .devices import autocast, ddp_backend, dist_env, resolve_device
 from .loader import StepBatches, step_loader
@@ -145,10 +145,7 @@ class _Run:
         self.stop = self.total if opts.max_steps is None else min(self.total, int(opts.max_steps))
 
     def _init_weights(self, source: Path) -> None:
-        if (source / "model.safetensors").is_file():
-            folder = source  # a checkpoint folder
-        else:  # a run folder of this net, or a folder of run folders / MODEL_DIR/checkpoints
-            folder = latest_checkpoint(source) or checkpoint_folder(source, self.saved_net)
+        folder = find_checkpoint(source, self.saved_net)
         ck = load_checkpoint(folder, with_state=False)
         if ck.net and ck.net != self.saved_net:
             raise InputError(f"--init: {folder} holds a {ck.net!r} checkpoint, not {self.saved_net!r}")
