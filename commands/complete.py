@@ -20,7 +20,7 @@ from diffssc_runtime.dataset_run import RunSpec, run_scans
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io_utils import check_writable_dir
 from diffssc_runtime.options import CompletionOptions
-from diffssc_runtime.scans import Shard, find_scans
+from diffssc_runtime.scans import Shard, check_out_not_input, find_scans
 from diffssc_runtime.sessions import SessionOptions
 
 
@@ -55,6 +55,7 @@ def complete_main(args: argparse.Namespace) -> int:
     if args.every < 1:
         raise InputError(f"--every must be >= 1, got {args.every}")
     src, out = Path(args.scan), Path(args.out)
+    check_out_not_input(src, out)
     shard = Shard.parse(args.shard) if args.shard else Shard()
     items = shard.select(find_scans(src, tuple(args.sequences or ()))[::args.every])
     if args.labels is not None and (not src.is_file()):
@@ -71,6 +72,8 @@ def complete_main(args: argparse.Namespace) -> int:
         from diffssc_runtime.ray_run import RayOptions, ray_outcomes
 
         outcomes = ray_outcomes(spec, RayOptions(address=args.ray or None, actors=args.actors))
+    elif args.actors is not None:
+        raise InputError("--actors needs --ray (the actors are Ray's); add --ray or leave --actors out")
     keep_going = src.is_dir() and not args.fail_fast
     summary = run_scans(items, spec, shard.name, args.overwrite, keep_going, outcomes)
     print(summary.report(), file=sys.stderr if summary.failed else sys.stdout)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import json
 import random
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,7 +34,7 @@ from diffssc_runtime.io_utils import atomic_write_bytes
 
 from .config import Config
 
-__all__ = ["save_checkpoint", "latest_checkpoint", "checkpoint_folder", "find_checkpoint", "load_checkpoint", "Checkpoint", "rng_state",
+__all__ = ["save_checkpoint", "latest_checkpoint", "read_safetensors", "CHECKPOINT_FILES", "checkpoint_folder", "find_checkpoint", "load_checkpoint", "Checkpoint", "rng_state",
            "set_rng_state"]
 
 
@@ -84,12 +85,34 @@ def save_checkpoint(
     return folder
 
 
+#: The files of a complete checkpoint folder (``latest.json`` names one only once all exist).
+CHECKPOINT_FILES = ("model.safetensors", "config.json", "train_state.pt")
+
+
+def _newest_complete(root: Path) -> Path | None:
+    folders = sorted(d for d in root.glob("step_*") if d.is_dir() and all((d / f).is_file() for f in CHECKPOINT_FILES))
+    return folders[-1] if folders else None
+
+
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    """Folder of the newest complete checkpoint of a run, or None."""
-    pointer = Path(run_dir) / "checkpoints" / "latest.json"
+    """Folder of the newest complete checkpoint of a run, or None. A ``latest.json`` that is
+    unreadable (empty, torn, edited) or names a missing folder falls back, with a warning, to
+    the newest ``step_*`` folder holding all of ``CHECKPOINT_FILES``."""
+    root = Path(run_dir) / "checkpoints"
+    pointer = root / "latest.json"
     if not pointer.is_file():
         return None
-    return pointer.parent / json.loads(pointer.read_text())["dir"]
+    try:
+        folder = root / str(json.loads(pointer.read_text())["dir"])
+        if all((folder / f).is_file() for f in CHECKPOINT_FILES):
+            return folder
+        why = f"names {folder.name}, which is incomplete"
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        why = f"is unreadable ({type(exc).__name__})"
+    found = _newest_complete(root)
+    warnings.warn(f"{pointer} {why}; using the newest complete checkpoint, "
+                  f"{found.name if found else 'none'}", stacklevel=2)
+    return found
 
 
 def checkpoint_folder(checkpoints: str | Path, net: str) -> Path:
@@ -133,14 +156,28 @@ def load_checkpoint(folder: str | Path, with_state: bool = True) -> Checkpoint:
     wpath = folder / "model.safetensors"
     if not wpath.is_file():
         raise InputError(f"checkpoint weights missing: {wpath}")
-    raw = wpath.read_bytes()
-    weights = st_load(raw)
-    from safetensors import safe_open
-
-    with safe_open(str(wpath), framework="pt") as f:
-        meta = f.metadata() or {}
+    weights, meta = read_safetensors(wpath)
     config = Config.from_dict(json.loads(meta["config"])) if "config" in meta else Config.from_json((folder / "config.json").read_text())
     state = None
     if with_state:
-        state = torch.load(folder / "train_state.pt", weights_only=False, map_location="cpu")
+        spath = folder / "train_state.pt"
+        try:
+            state = torch.load(spath, weights_only=False, map_location="cpu")
+        except (OSError, RuntimeError, EOFError, ValueError) as exc:
+            raise InputError(f"{spath}: not a readable training state, truncated or damaged ({type(exc).__name__}); "
+                             "resume from an earlier checkpoint (point latest.json at it) or start again") from None
     return Checkpoint(weights, config, meta.get("net", ""), int(meta.get("step", -1)), state)
+
+
+def read_safetensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """The tensors and metadata of a ``.safetensors`` file; a truncated or damaged file is an
+    ``InputError`` naming it (safetensors' own error does not)."""
+    raw = path.read_bytes()
+    try:
+        weights = st_load(raw)
+        header_len = int.from_bytes(raw[:8], "little")
+        meta = json.loads(raw[8:8 + header_len]).get("__metadata__") or {}
+    except Exception as exc:  # noqa: BLE001 - SafetensorError is not importable by a stable name
+        raise InputError(f"{path}: not a readable safetensors file, truncated or damaged ({type(exc).__name__}: "
+                         f"{str(exc)[:120]}); copy or export it again") from None
+    return weights, meta

@@ -143,6 +143,8 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                         "condition and denoiser graphs, running beside this teacher folder's segmenter and refiner")
     e.add_argument("--precision", nargs="+", choices=list(VARIANT_PRECISIONS), default=[],
                    help="also write these variants beside the fp32 graphs")
+    e.add_argument("--allow-mixed", action="store_true",
+                   help="export checkpoints trained with configs that disagree (refused by default, naming them)")
     e.set_defaults(target="export")
 
 

@@ -33,7 +33,9 @@ from typing import Any
 import torch
 from torch import nn
 
+from diffssc_runtime.config_base import differences
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.io_utils import atomic_write_bytes, remove_stale_temporaries
 
 from .checkpoint import find_checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
 from .config import TRAIN_TASKS, Config, TrainConfig, load_config
@@ -99,12 +101,38 @@ def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
         f.write(json.dumps(record) + "\n")
 
 
+def _logged_step(line: str) -> int | None:
+    """The step of one ``metrics.jsonl`` line; None for a line torn by a kill (or not a record)."""
+    try:
+        rec = json.loads(line)
+    except json.JSONDecodeError:
+        return None
+    step = rec.get("step", 0) if isinstance(rec, dict) else None
+    return step if isinstance(step, int) and not isinstance(step, bool) else None
+
+
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Drop records logged after the checkpoint we resume from (they will be redone)."""
+    """Drop records logged after the checkpoint we resume from (they will be redone) and any
+    line a kill tore; the file is replaced atomically."""
     if not path.is_file():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln).get("step", 0) <= step]
-    path.write_text("".join(ln + "\n" for ln in keep))
+    keep = [ln for ln in path.read_text(errors="replace").splitlines() if (s := _logged_step(ln)) is not None and s <= step]
+    atomic_write_bytes(path, "".join(ln + "\n" for ln in keep).encode())
+
+
+#: ``TrainConfig`` fields that say how a run executes, not what it computes: a resumed run may
+#: change them (every other difference from the checkpoint's config is refused).
+RUN_FIELDS = ("device", "workers", "prefetch", "log_interval", "ckpt_interval", "val_interval", "val_sampler_steps")
+
+
+def resume_differences(saved: Config, config: Config, net: str) -> list[str]:
+    """Where ``config`` differs from the config the checkpoint was trained with, ``RUN_FIELDS``
+    of ``net`` left out."""
+    a, b = saved.to_dict(), config.to_dict()
+    for d in (a, b):
+        for key in RUN_FIELDS:
+            d["training"][net].pop(key, None)
+    return differences(a, b)
 
 
 #: the logged loss of each task, in the order the progress bar looks for it
@@ -129,6 +157,8 @@ class _Run:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.metrics_path = self.out / "metrics.jsonl"
+        if self.rank == 0:
+            remove_stale_temporaries(folder=self.out)  # what a killed checkpoint write left
         self.task: NetTask = make_task(net, config, data_root)
         torch.manual_seed(self.tc.seed)
         self.model = build_model(net, config).to(self.device)  # initialised on the CPU RNG: same weights on any device
@@ -158,7 +188,7 @@ class _Run:
         if self.rank == 0:
             if self.metrics_path.exists():
                 self.metrics_path.unlink()
-            (self.out / "config.json").write_text(self.config.to_json())
+            atomic_write_bytes(self.out / "config.json", self.config.to_json().encode())
         return 0
 
     def _restore(self) -> int:
@@ -168,14 +198,23 @@ class _Run:
         ck = load_checkpoint(ckpt_dir)
         if ck.net != self.saved_net:
             raise InputError(f"--resume: {ckpt_dir} holds a {ck.net!r} checkpoint, not {self.saved_net!r}")
-        self.model.load_state_dict(ck.weights)
+        diff = resume_differences(ck.config, self.config, self.net)
+        if diff:
+            raise InputError(f"--resume: {self.out} was trained with another config ({'; '.join(diff[:6])}"
+                             f"{'; ...' if len(diff) > 6 else ''}); resume with the run's own config "
+                             f"({self.out / 'config.json'}), or start a new --out (--init {self.out} fine-tunes from it)")
+        try:
+            self.model.load_state_dict(ck.weights)
+        except RuntimeError as exc:
+            raise InputError(f"--resume: {ckpt_dir} does not fit the {self.net} net of this config "
+                             f"({str(exc).splitlines()[0]})") from None
         assert ck.state is not None
         self.opt.load_state_dict(ck.state["optimizer"])  # moves the state to the parameters' device
         set_rng_state(ck.state["rng"])
         start = int(ck.state["step"])
         if self.rank == 0:
             _truncate_metrics(self.metrics_path, start)
-            (self.out / "config.json").write_text(self.config.to_json())
+            atomic_write_bytes(self.out / "config.json", self.config.to_json().encode())
         return start
 
     def step(self, step: int, batch: dict[str, Any], wait_s: float) -> dict[str, Any]:

@@ -15,6 +15,8 @@ from torch import nn
 
 from diffssc_runtime.io_utils import atomic_path
 
+from .checkpoint_set import check_config_set
+
 from .onnx_ops import translation_table
 from .specs import GraphSpec
 
@@ -253,7 +255,8 @@ def _write_weights(tmp: Path, out_dir: Path, trained: dict, checkpoints: str | P
     return names
 
 
-def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, base: str | Path | None = None) -> dict:
+def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, base: str | Path | None = None,
+                 allow_mixed: bool = False) -> dict:
     """Export the four graphs + manifest into ``out_dir``, with the torch weights of the three
     nets in ``out_dir/checkpoints/{segmenter,diffusion,refiner}/model.safetensors`` (weights and
     config only, no optimizer state), so ``diffssc verify MODEL --checkpoints MODEL/checkpoints``
@@ -266,7 +269,8 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     Everything is written to a temporary folder next to ``out_dir`` first; then each file is
     moved in with an atomic rename, the manifest last (a reader that catches a half-replaced
     folder gets a clear weights-hash mismatch, never a silent mix). Other files in ``out_dir``
-    (a model card, scripts) are kept; a non-empty folder that is not a model folder is refused.
+    (a model card, scripts) are kept; a non-empty folder that is not a model folder is refused,
+    and so is a set of checkpoints whose configs disagree (``checkpoint_set``; ``allow_mixed``).
     """
     import json
     import os
@@ -279,11 +283,14 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     from .specs import graph_specs
 
     out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ModelError(f"--out {out_dir} is a file; name the model folder to write")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file():
         raise ModelError(f"{out_dir} exists and is not a model folder (no manifest.json); choose another --out")
     borrowed = {net: Path(base) / "checkpoints" for net in BASE_GRAPHS} if base is not None else {}
     own_nets = tuple(n for n in NETS if n not in borrowed)
     trained = load_trained(checkpoints, borrowed)
+    check_config_set({net: cfg for net, (_, cfg) in trained.items()}, allow_mixed)
     base_entry = {} if base is None else student_base_entry(trained["diffusion"][1], Path(base), out_dir)
     graphs = graph_modules(trained)
     specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
@@ -327,7 +334,8 @@ def export_main(args) -> int:  # noqa: ANN001
         if getattr(args, "base", None) and args.precision:
             raise InputError("export --base writes a student's fp32 graphs only; its int8 / fp16 variants are not "
                              "supported in this release (drop --precision)")
-        manifest = export_model(args.checkpoints, model, base=getattr(args, "base", None))
+        manifest = export_model(args.checkpoints, model, base=getattr(args, "base", None),
+                                allow_mixed=bool(getattr(args, "allow_mixed", False)))
         print(f"exported {len(manifest['files'])} graphs to {model} (weights {manifest['weights_sha256'][:12]})")
     else:
         if getattr(args, "base", None):

@@ -249,13 +249,15 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
 
     from diffssc_runtime.benchmarks import reference_scan
 
-    from .onnx_export import graph_modules, load_trained
+    from .checkpoint_set import check_export_source
+    from .onnx_export import NETS, graph_modules, load_trained, weights_sha256
     from .specs import graph_specs
 
     torch.set_num_threads(threads)
     pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
     bars = VARIANT_BARS.get(precision)
     trained = load_trained(checkpoints, borrowed_checkpoints(model_dir))
+    check_export_source(pipe.manifest, weights_sha256([trained[n][0] for n in NETS]), checkpoints)
     distilled = pipe.manifest.get("distilled")
     if distilled is not None:  # a student: its loops at the step count it was distilled for
         steps = (int(distilled["steps"]),)

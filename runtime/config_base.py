@@ -24,6 +24,18 @@ def to_plain(value: Any) -> Any:
     return value
 
 
+def differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
+    """``["section.key: old -> new", ...]`` for every leaf where two nested dicts differ (sorted)."""
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
+    return out
+
+
 _SCALARS = (bool, int, float, str)
 
 

@@ -21,10 +21,13 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from . import formats
+from .budget import scan_budget
+from .disk import DiskFullError, check_free_space
 from .errors import DiffsscError, InputError
+from .io_utils import remove_stale_temporaries
 from .journal import Journal, file_identity
 from .options import CompletionOptions
-from .outputs import KINDS, output_paths, remove_stale_temporaries, write_outputs
+from .outputs import KINDS, output_paths, remove_outputs, write_outputs
 from .pipeline import Pipeline
 from .scans import ScanItem, read_points
 from .support_gate import read_gate
@@ -62,7 +65,8 @@ class RunSpec:
 
 @dataclass
 class ScanOutcome:
-    """How one scan went: done (with the kinds written) or failed (with the message)."""
+    """How one scan went: done (with the kinds written) or failed (with the message); a
+    ``fatal`` failure (the disk is full) is not the scan's fault and stops the run."""
 
     item: ScanItem
     input_id: dict[str, Any] | None = None
@@ -70,6 +74,7 @@ class ScanOutcome:
     seconds: float = 0.0
     error: str | None = None
     summary: str = ""
+    fatal: bool = False
 
 
 def load_pipeline(spec: RunSpec) -> Pipeline:
@@ -132,11 +137,13 @@ class ScanWorker:
         """Complete ``item`` and write its outputs; a failure is returned, not raised."""
         t0 = time.perf_counter()
         try:
-            input_id = file_identity(item.path)
             points = read_points(item.path)
+            input_id = file_identity(item.path)
             progress = _progress_bar(item.path.name) if self.spec.progress else None
             result = self.pipe.complete(points, self.spec.options, labels=self.external, progress=progress)
             written = write_outputs(result, output_paths(self.spec.out, item.sequence, item.frame), self.spec.png)
+        except DiskFullError as exc:
+            return ScanOutcome(item, error=str(exc), seconds=time.perf_counter() - t0, fatal=True)
         except Exception as exc:  # noqa: BLE001 - recorded per scan; KeyboardInterrupt still stops the run
             if not isinstance(exc, DiffsscError):
                 traceback.print_exc(file=sys.stderr)
@@ -145,6 +152,10 @@ class ScanWorker:
         return ScanOutcome(item, input_id, written, time.perf_counter() - t0,
                            summary=f"{result.input_points.shape[0]} points in -> {result.points.shape[0]} out "
                                    f"in {t:.2f} s")
+
+    def ready(self) -> bool:
+        """Answered once the worker is loaded (a Ray actor that started)."""
+        return True
 
     def identity(self) -> dict[str, Any]:
         """The journal header of this worker's run."""
@@ -180,17 +191,30 @@ def plan_run(items: list[ScanItem], spec: RunSpec, journal: Journal) -> tuple[li
 
 
 def record(journal: Journal, spec: RunSpec, outcome: ScanOutcome, summary: RunSummary) -> None:
-    """Journal one outcome, count it and print its line."""
+    """Journal one outcome, count it and print its line. A failed scan keeps no outputs (of this
+    run or an older one); a fatal failure (disk full) raises ``DiskFullError`` unrecorded."""
     item = outcome.item
+    paths = output_paths(spec.out, item.sequence, item.frame)
     if outcome.error is None:
-        paths = output_paths(spec.out, item.sequence, item.frame)
         journal.record_done(item.key, outcome.input_id or {}, {k: paths[k] for k in outcome.outputs}, outcome.seconds)
         summary.completed += 1
         print(f"{item.path.name}: {outcome.summary} -> {paths['npz'].parent}", flush=True)
-    else:
-        journal.record_failed(item.key, item.path, outcome.error)
-        summary.failed.append((item, outcome.error))
-        print(f"{item.path.name}: FAILED: {outcome.error}", file=sys.stderr, flush=True)
+        return
+    remove_outputs(paths)
+    if outcome.fatal:
+        raise DiskFullError(outcome.error)
+    journal.record_failed(item.key, item.path, outcome.error)
+    summary.failed.append((item, outcome.error))
+    print(f"{item.path.name}: FAILED: {outcome.error}", file=sys.stderr, flush=True)
+
+
+def preflight(worker: ScanWorker) -> None:
+    """Refuse the run's settings before the first scan: the sampler, steps and memory of one
+    completion (``Pipeline.check_options``) and the disk space of one scan's outputs."""
+    spec, pipe = worker.spec, worker.pipe
+    pipe.check_options(spec.options)
+    budget = scan_budget(pipe.manifest, *pipe.upsample_size(spec.options.num_points, spec.options.repeats))
+    check_free_space(spec.out, budget.output_bytes, "one scan's outputs")
 
 
 def run_scans(items: list[ScanItem], spec: RunSpec, shard_name: str = "", overwrite: bool = False,
@@ -200,16 +224,22 @@ def run_scans(items: list[ScanItem], spec: RunSpec, shard_name: str = "", overwr
 
     ``outcomes(todo)`` yields one ``ScanOutcome`` per scan to do, in any order (default: a
     ``ScanWorker`` in this process, in order). Without ``keep_going`` the first failure raises
-    ``InputError`` after it is journaled."""
+    ``InputError`` after it is journaled. The journal's lock is held until the run ends."""
     worker = ScanWorker(spec)
+    preflight(worker)
     journal = Journal.open(spec.out, worker.identity(), shard_name, overwrite)
-    todo, skipped = plan_run(items, spec, journal)
-    summary = RunSummary(skipped=skipped)
-    stream: Iterator[ScanOutcome] = iter(outcomes(todo) if outcomes is not None else map(worker.complete, todo))
-    for outcome in stream:
-        record(journal, spec, outcome, summary)
-        if outcome.error is not None and not keep_going:
-            raise InputError(outcome.error)
-    # a worker killed mid-write (another process, a Ray actor) leaves temporaries behind
-    remove_stale_temporaries([p for it in todo for p in output_paths(spec.out, it.sequence, it.frame).values()])
+    stream: Iterator[ScanOutcome] = iter(())
+    try:
+        todo, skipped = plan_run(items, spec, journal)
+        summary = RunSummary(skipped=skipped)
+        stream = iter(outcomes(todo) if outcomes is not None else map(worker.complete, todo))
+        for outcome in stream:
+            record(journal, spec, outcome, summary)
+            if outcome.error is not None and not keep_going:
+                raise InputError(outcome.error)
+        # a worker killed mid-write (another process, a Ray actor) leaves temporaries behind
+        remove_stale_temporaries([p for it in todo for p in output_paths(spec.out, it.sequence, it.frame).values()])
+    finally:
+        getattr(stream, "close", lambda: None)()  # stops the Ray actors of a run that raised
+        journal.close()
     return summary

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import io
 import os
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Mapping
@@ -469,8 +471,9 @@ def read_npz(path: PathLike, required: Iterable[str] = ()) -> dict[str, np.ndarr
     try:
         with np.load(p, allow_pickle=False) as z:
             out = {k: z[k] for k in z.files}
-    except (ValueError, OSError) as exc:
-        raise InputError(f"{p}: not a readable .npz file ({exc})") from None
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
+        raise InputError(f"{p}: not a readable .npz file, truncated or damaged ({type(exc).__name__}: {exc}); "
+                         "write it again (np.savez)") from None
     missing = [k for k in required if k not in out]
     if missing:
         raise InputError(f"{p}: missing arrays {missing} (has {sorted(out)})")

@@ -1,12 +1,22 @@
-"""Atomic file writing: write to a temporary file in the same folder, then rename."""
+"""Atomic file writing: write to a temporary file in the same folder, then rename.
+
+A temporary is named ``.NAME.PID-XXXXXXXXXXXX.tmp``: the target's name and the writing
+process, so a cleanup removes only what a dead writer left (:func:`remove_stale_temporaries`)
+and never the file another live run is writing.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import secrets
 from pathlib import Path
-from typing import Iterator
+from typing import Iterable, Iterator
+
+from .disk import disk_full_error, is_disk_full
+
+_TEMPORARY = re.compile(r"\.(?P<target>.+)\.(?:(?P<pid>\d+)-)?[0-9a-f]{12}\.tmp")
 
 
 def _umask_mode() -> int:
@@ -25,16 +35,21 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     On an exception the temporary file is removed and `path` is left untouched, so a
     reader never sees a partial file. The temporary is named before it is created, inside the
     ``try``: a KeyboardInterrupt (Ctrl-C, or SIGTERM in ``diffssc complete``) at any point,
-    even right after the file appears, leaves nothing behind.
+    even right after the file appears, leaves nothing behind. A full disk (or quota) raises
+    ``DiskFullError`` naming ``path`` and the space left.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp_path = path.parent / f".{path.name}.{secrets.token_hex(6)}.tmp"
+    tmp_path = path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(6)}.tmp"
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         yield tmp_path
         os.chmod(tmp_path, _DEFAULT_MODE)  # created 0600 above; published files are 0644 & ~umask
         os.replace(tmp_path, path)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise disk_full_error(path, exc) from None
+        raise
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
@@ -59,3 +74,48 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to `path` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return False  # this process writes nothing outside an open atomic_path: its leftovers are stale
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def stale_temporary(name: str) -> str | None:
+    """The target name of ``name`` when it is a temporary of :func:`atomic_path` whose writer is
+    no longer running (or unnamed: written before the pid was part of the name); else None."""
+    m = _TEMPORARY.fullmatch(name)
+    if m is None or (m.group("pid") is not None and _alive(int(m.group("pid")))):
+        return None
+    return m.group("target")
+
+
+def remove_stale_temporaries(paths: Iterable[Path] | None = None, folder: Path | None = None) -> int:
+    """Delete the temporaries dead writers left: for any of ``paths`` (beside each), or for
+    every file under ``folder`` (recursively). A temporary of a live process (another run
+    writing the same folder) is kept. Returns how many were removed."""
+    by_dir: dict[Path, set[str] | None] = {}
+    for p in paths or ():
+        names = by_dir.setdefault(p.parent, set())
+        assert names is not None
+        names.add(p.name)
+    if folder is not None and folder.is_dir():
+        for d in [folder, *(p for p in folder.rglob("*") if p.is_dir())]:
+            by_dir[d] = None
+    removed = 0
+    for d, names in by_dir.items():
+        if not d.is_dir():
+            continue
+        for entry in os.scandir(d):
+            target = stale_temporary(entry.name)
+            if target is not None and (names is None or target in names):
+                Path(entry.path).unlink(missing_ok=True)
+                removed += 1
+    return removed

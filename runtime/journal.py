@@ -11,7 +11,13 @@ settings. Every later record is one scan's outcome::
 A scan counts as done only when its record exists AND its outputs are there with the recorded
 sizes AND its input is unchanged, so a run killed at any point resumes to the same bytes. A
 record is appended (flushed and fsync'ed) only after every output file is in place; a torn last
-line from a kill is ignored. A rerun with other settings is refused unless ``overwrite``.
+line from a kill is ignored, and so is a record of the wrong shape (edited by hand: its scan is
+redone). A rerun with other settings is refused unless ``overwrite``; a journal that holds no
+completed scan locks nothing (it is replaced). A journal whose first record is not its header is
+refused: the settings its scans were made with are unknown.
+
+One run at a time writes a journal: :mod:`.run_lock` holds ``JOURNAL.lock`` from :meth:`Journal.open`
+to :meth:`Journal.close`.
 """
 
 from __future__ import annotations
@@ -23,7 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .config_base import differences
+from .disk import disk_full_error, is_disk_full
 from .errors import InputError
+from .io_utils import atomic_write_bytes
+from .run_lock import RunLock, holder, is_locked
 
 FORMAT = 1
 PATTERN = "journal*.jsonl"
@@ -61,15 +71,17 @@ def _read_records(path: Path) -> list[dict[str, Any]]:
     return records
 
 
-def _differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
-    out = []
-    for k in sorted(set(old) | set(new)):
-        a, b = old.get(k), new.get(k)
-        if isinstance(a, dict) and isinstance(b, dict):
-            out += _differences(a, b, f"{prefix}{k}.")
-        elif a != b:
-            out.append(f"{prefix}{k}: {a!r} -> {b!r}")
-    return out
+def _is_count(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
+def valid_done(rec: dict[str, Any]) -> bool:
+    """Whether ``rec`` is a done record of the shape :meth:`Journal.record_done` writes (a
+    record edited into another shape is ignored: its scan is redone)."""
+    inp, outs = rec.get("input"), rec.get("outputs")
+    return (rec.get("kind") == "done" and isinstance(rec.get("scan"), str) and isinstance(inp, dict)
+            and _is_count(inp.get("size")) and _is_count(inp.get("mtime_ns")) and isinstance(inp.get("sha256"), str)
+            and isinstance(outs, dict) and all(isinstance(k, str) and _is_count(v) for k, v in outs.items()))
 
 
 @dataclass
@@ -79,44 +91,47 @@ class Journal:
     path: Path
     header: dict[str, Any]
     done: dict[str, dict[str, Any]] = field(default_factory=dict)
+    lock: RunLock | None = None
 
     @classmethod
     def open(cls, out: Path, header: dict[str, Any], shard_name: str = "", overwrite: bool = False) -> "Journal":
-        """Open (or start) the journal of this run in ``out``. Every journal already there must
-        carry the same header; one with other settings is refused (``overwrite``: removed and
-        its scans redone). Done records of all of them (other shards' included) count."""
+        """Lock and open (or start) the journal of this run in ``out``. Every journal already there
+        must carry the same header; one with other settings and completed scans is refused
+        (``overwrite``: removed and its scans redone). Done records of all of them (other
+        shards' included) count. Call :meth:`close` when the run ends."""
         header = {"kind": "run", "format": FORMAT, **header}
         out.mkdir(parents=True, exist_ok=True)
         path = out / (f"journal.{shard_name}.jsonl" if shard_name else "journal.jsonl")
-        done: dict[str, dict[str, Any]] = {}
-        for other in sorted(out.glob(PATTERN)):
-            records = _read_records(other)
-            if not records:
-                continue
-            diff = _differences(records[0], header)
-            if diff and not overwrite:
-                raise InputError(
-                    f"{out} holds completions made with other settings ({'; '.join(diff[:4])}; see {other.name}); "
-                    "complete into another --out, or pass --overwrite to redo them with these settings"
-                )
-            if diff:
-                other.unlink()
-                continue
-            done.update({r["scan"]: r for r in records[1:] if r.get("kind") == "done" and "scan" in r})
-        journal = cls(path, header, done)
-        if not path.is_file() or not _read_records(path):
-            journal._append(header, truncate=True)
-        elif not path.read_bytes().endswith(b"\n"):
-            with open(path, "a", encoding="utf-8") as f:  # end a line torn by a kill before appending
-                f.write("\n")
+        lock = RunLock.acquire(path)
+        try:
+            journal = cls(path, header, _done_records(out, path, header, overwrite), lock)
+            journal._start()
+        except BaseException:
+            lock.release()
+            raise
         return journal
+
+    def close(self) -> None:
+        """Release the run's lock (idempotent)."""
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
+
+    def _start(self) -> None:
+        if not self.path.is_file() or not _read_records(self.path):
+            try:
+                atomic_write_bytes(self.path, (json.dumps(self.header, sort_keys=True) + "\n").encode())
+            except OSError as exc:
+                raise (disk_full_error(self.path, exc) if is_disk_full(exc) else exc) from None
+        elif not self.path.read_bytes().endswith(b"\n"):
+            self._write("\n")  # end a line torn by a kill before appending
 
     def is_done(self, key: str, input_path: Path, outputs: dict[str, Path]) -> bool:
         """Whether scan ``key`` was completed from this very input, all its outputs intact."""
         rec = self.done.get(key)
-        if rec is None or not _same_input(rec.get("input", {}), input_path):
+        if rec is None or not _same_input(rec["input"], input_path):
             return False
-        for kind, size in rec.get("outputs", {}).items():
+        for kind, size in rec["outputs"].items():
             p = outputs.get(kind)
             if p is None or not p.is_file() or p.stat().st_size != size:
                 return False
@@ -126,16 +141,52 @@ class Journal:
         """Append the done record of ``key`` (call it after every output file is in place)."""
         rec = {"kind": "done", "scan": key, "input": input_id, "seconds": round(seconds, 3),
                "outputs": {k: p.stat().st_size for k, p in outputs.items()}}
-        self._append(rec)
+        self._write(json.dumps(rec, sort_keys=True) + "\n")
         self.done[key] = rec
 
     def record_failed(self, key: str, input_path: Path, error: str) -> None:
-        self._append({"kind": "failed", "scan": key, "input": str(input_path), "error": error})
+        self._write(json.dumps({"kind": "failed", "scan": key, "input": str(input_path), "error": error},
+                               sort_keys=True) + "\n")
         self.done.pop(key, None)
 
-    def _append(self, record: dict[str, Any], truncate: bool = False) -> None:
-        line = json.dumps(record, sort_keys=True) + "\n"
-        with open(self.path, "w" if truncate else "a", encoding="utf-8") as f:
-            f.write(line)
-            f.flush()
-            os.fsync(f.fileno())
+    def _write(self, text: str) -> None:
+        try:
+            with open(self.path, "a", encoding="utf-8") as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+        except OSError as exc:
+            if is_disk_full(exc):
+                raise disk_full_error(self.path, exc) from None
+            raise
+
+
+def _done_records(out: Path, path: Path, header: dict[str, Any], overwrite: bool) -> dict[str, dict[str, Any]]:
+    """The done records of every journal in ``out`` whose header is ``header``; journals of other
+    settings are refused, or removed when they hold no completed scan or ``overwrite``."""
+    done: dict[str, dict[str, Any]] = {}
+    for other in sorted(out.glob(PATTERN)):
+        records = _read_records(other)
+        if not records:
+            continue
+        if records[0].get("kind") != "run" and not overwrite:
+            raise InputError(
+                f"{other}: its first record is not the run header (a {records[0].get('kind')!r} record): the "
+                "journal was edited or damaged, so the settings of its scans are unknown; move it away (its "
+                "scans are then redone) or pass --overwrite to redo them with these settings"
+            )
+        scans = [r for r in records[1:] if valid_done(r)]
+        diff = differences(records[0], header) if records[0].get("kind") == "run" else ["header: missing"]
+        if not diff:
+            done.update({r["scan"]: r for r in scans})
+            continue
+        if other != path and is_locked(other):
+            raise InputError(f"{out}: another run with other settings is completing into this folder "
+                             f"({holder(other)}; {other.name}: {'; '.join(diff[:4])}); complete into another --out")
+        if scans and not overwrite:
+            raise InputError(
+                f"{out} holds completions made with other settings ({'; '.join(diff[:4])}; see {other.name}); "
+                "complete into another --out, or pass --overwrite to redo them with these settings"
+            )
+        other.unlink()  # other settings, and nothing completed with them (or --overwrite)
+    return done

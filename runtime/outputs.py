@@ -15,7 +15,6 @@ Under ``OUT/sequences/SS/`` for frame ``FFFFFF``:
 from __future__ import annotations
 
 import json
-import os
 import warnings
 from pathlib import Path
 
@@ -68,21 +67,12 @@ def write_outputs(result: Completion, paths: dict[str, Path], png: bool = True) 
     return written
 
 
-def remove_stale_temporaries(paths: list[Path]) -> int:
-    """Delete the temporary files a killed writer left for any of ``paths`` (``.NAME.*.tmp``
-    beside each, as ``io_utils.atomic_path`` makes them); returns how many were removed.
-    Only these names are touched, so concurrent runs on other scans are unaffected."""
-    by_dir: dict[Path, set[str]] = {}
-    for p in paths:
-        by_dir.setdefault(p.parent, set()).add(p.name)
-    removed = 0
-    for folder, names in by_dir.items():
-        if not folder.is_dir():
-            continue
-        for entry in os.scandir(folder):
-            if entry.name.startswith(".") and entry.name.endswith(".tmp"):
-                target = entry.name[1:].rsplit(".", 2)[0]  # ".NAME.XXXXXX.tmp" -> NAME
-                if target in names:
-                    Path(entry.path).unlink(missing_ok=True)
-                    removed += 1
+def remove_outputs(paths: dict[str, Path]) -> list[str]:
+    """Delete every output file of one scan that exists (a failed scan keeps none of an older
+    run's: ``diffssc evaluate`` would score them); returns the kinds removed."""
+    removed = []
+    for kind, p in paths.items():
+        if p.is_file():
+            p.unlink()
+            removed.append(kind)
     return removed

@@ -37,8 +37,10 @@ from .geometry import NearestIndex
 from .options import CompletionOptions
 from .pyramid import build_pyramid
 from .refinement import propagate
+from .budget import check_memory, scan_budget
 from .samplers import (SamplerConfig, classifier_free_guidance, make_sampler, make_w_diag, residual_sample,
                        seeded_noise)
+from .scans import check_distinct, check_scan_array
 from .schedules import NoiseSchedule, ScheduleConfig
 from .sessions import GraphSession, SessionOptions, load_sessions
 from .distillation import off_distillation
@@ -127,21 +129,14 @@ class Pipeline:
         per-point work (the segmenter's memory grows with the points: about 8 KB each).
 
         Returns the scan ``[N', 4]`` float32 and the row of each kept point in the input ``[N']``."""
-        scan = np.asarray(scan, dtype=np.float32)
-        if scan.ndim != 2 or scan.shape[1] < 3:
-            raise InputError(f"scan must have shape [N, 3] or [N, 4], got {scan.shape}")
-        if scan.shape[0] == 0:
-            raise InputError("empty scan (0 points): nothing to complete")
-        for cols, what in ((slice(0, 3), "x, y, z coordinates"), (slice(3, 4), "remission (4th column)")):
-            bad = int((~np.isfinite(scan[:, cols])).any(axis=1).sum())
-            if bad:
-                raise InputError(f"{bad} of {scan.shape[0]} points have NaN/Inf {what}; drop or fix them first")
+        scan = check_scan_array(scan)
         r = float(self.manifest.get("max_range", V_SPHERE_RADIUS))
         rows = np.flatnonzero(in_v_sphere(scan, r))  # [N']
         if rows.size == 0:
             far = float(np.linalg.norm(scan[:, :3], axis=1).min())
             raise InputError(f"no point of the scan lies within V_sphere ({r:g} m of the sensor; the closest is "
                              f"{far:.1f} m away): is it in the LiDAR frame, in metres?")
+        check_distinct(scan[rows, :3])
         if rows.size > MAX_INPUT_POINTS:
             warnings.warn(
                 f"scan has {rows.size} points within {r:g} m; subsampling to {MAX_INPUT_POINTS} "
@@ -262,6 +257,15 @@ class Pipeline:
 
         return classifier_free_guidance(batched_eps, guidance)
 
+    def check_options(self, opts: CompletionOptions) -> None:
+        """Refuse settings this model cannot run, before any work (:mod:`.budget`): the sampler
+        and its step count, and an anchor whose memory estimate exceeds the memory available."""
+        if opts.diffusion:
+            self.sampler(opts.sampler, opts.steps)
+        w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
+        copies = 2 if opts.diffusion and w != 1.0 else 1
+        check_memory(scan_budget(self.manifest, *self.upsample_size(opts.num_points, opts.repeats), copies))
+
     def sampler(self, name: str | None, steps: int | None):  # noqa: ANN201
         """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""
         cfg = dict(self.manifest["sampler"])
@@ -303,6 +307,7 @@ class Pipeline:
             visibility: range-image resolution and margin of the carving (defaults).
         """
         opts = options or CompletionOptions()
+        self.check_options(opts)
         trace = StageTrace({}, {})
         timings, settings = trace.timings, trace.settings
         t0 = time.perf_counter()

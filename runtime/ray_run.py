@@ -12,6 +12,7 @@ restarted by Ray and its scan retried; what it left half-written is removed at t
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Any, Iterator
 
@@ -32,6 +33,11 @@ class RayOptions:
     address: str | None = None
     actors: int | None = None
 
+    def __post_init__(self) -> None:
+        a = self.actors
+        if a is not None and (isinstance(a, bool) or not isinstance(a, int) or a < 1):
+            raise InputError(f"--actors must be an integer >= 1, got {a!r}")
+
 
 def _ray() -> Any:
     try:
@@ -43,12 +49,16 @@ def _ray() -> Any:
 
 
 def _actor_count(ray: Any, spec: RunSpec, options: RayOptions) -> int:
-    if options.actors is not None:
-        if options.actors < 1:
-            raise InputError(f"--actors must be >= 1, got {options.actors}")
-        return options.actors
-    cpus = int(ray.cluster_resources().get("CPU", 1))
-    return max(1, cpus // max(1, spec.threads or 1))
+    """Actors that can all run at once: one per ``--threads`` CPUs of the cluster, or ``--actors``
+    when it fits (more would wait for a CPU that never frees: it is capped, with a warning)."""
+    fit = max(1, int(ray.cluster_resources().get("CPU", 1)) // max(1, spec.threads or 1))
+    if options.actors is None:
+        return fit
+    if options.actors > fit:
+        warnings.warn(f"--actors {options.actors}: the cluster has CPUs for {fit} actor(s) of --threads "
+                      f"{spec.threads or 1}; running {fit}", stacklevel=2)
+        return fit
+    return options.actors
 
 
 def _init(ray: Any, options: RayOptions) -> bool:
@@ -82,26 +92,35 @@ def ray_outcomes(spec: RunSpec, options: RayOptions):  # noqa: ANN201 - returns 
 
 
 def _complete_on_actors(ray: Any, spec: RunSpec, options: RayOptions, todo: list[ScanItem]) -> Iterator[ScanOutcome]:
+    """The driver's work queue: an actor gets its first scan once it has started (answered
+    ``ready``) and its next one when it returns a result, so an actor that never gets a CPU
+    never holds a scan. Scans no actor could take are returned failed."""
     cpus = float(max(1, spec.threads or 1))
     actor_cls = ray.remote(num_cpus=cpus, max_restarts=MAX_RETRIES, max_task_retries=MAX_RETRIES)(ScanWorker)
     actors = [actor_cls.remote(spec) for _ in range(min(_actor_count(ray, spec, options), len(todo)))]
     queue = list(reversed(todo))
-    running: dict[Any, tuple[Any, ScanItem]] = {}
+    running: dict[Any, tuple[Any, ScanItem | None]] = {actor.ready.remote(): (actor, None) for actor in actors}
 
     def submit(actor: Any) -> None:
         if queue:
             item = queue.pop()
             running[actor.complete.remote(item)] = (actor, item)
 
-    for actor in actors:
-        submit(actor)
-    while running:
-        ready, _ = ray.wait(list(running), num_returns=1)
+    while True:
+        refs = [r for r, (_, item) in running.items() if queue or item is not None]
+        if not refs:
+            break
+        ready, _ = ray.wait(refs, num_returns=1)
         actor, item = running.pop(ready[0])
         try:
-            outcome = ray.get(ready[0])
+            result = ray.get(ready[0])
         except ray.exceptions.RayError as exc:  # the actor died more than MAX_RETRIES times
-            outcome = ScanOutcome(item, error=f"{item.path}: Ray worker lost after {MAX_RETRIES} retries "
+            if item is not None:
+                yield ScanOutcome(item, error=f"{item.path}: Ray worker lost after {MAX_RETRIES} retries "
                                               f"({type(exc).__name__}: {str(exc).splitlines()[0]})")
+            continue
         submit(actor)
-        yield outcome
+        if item is not None:
+            yield result
+    for item in reversed(queue):
+        yield ScanOutcome(item, error=f"{item.path}: no Ray actor could start (each needs {cpus:g} CPU(s))")

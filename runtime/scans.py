@@ -8,6 +8,7 @@ dataset is split into shards deterministically (``--shard I/N``).
 
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,9 @@ SCAN_SUFFIXES = (".bin", ".ply", ".npz")
 
 def read_points(path: Path) -> np.ndarray:
     """A scan ``[N, 4]`` (or ``[N, 3]``) float32 from ``.bin``, ``.ply`` or ``.npz`` (key ``points``)."""
+    if path.is_symlink() and not path.exists():
+        raise InputError(f"{path}: a symbolic link that does not resolve (-> {os.readlink(path)}: missing, "
+                         "or a loop of links); point it at the scan or remove it")
     if path.suffix == ".bin":
         return formats.read_scan(path)
     if path.suffix == ".ply":
@@ -36,6 +40,44 @@ def read_points(path: Path) -> np.ndarray:
         raise InputError(f"{path}: unsupported scan format (use .bin, .ply or .npz)")
     formats.check_finite(pts[:, :3], path)
     return pts
+
+
+#: A scan with fewer distinct point positions than this is refused: it is not a LiDAR sweep (all
+#: points at the sensor origin, or one return repeated), and the reverse process would invent a
+#: full scene around nothing.
+MIN_DISTINCT_POINTS = 100
+
+
+def check_scan_array(scan: np.ndarray) -> np.ndarray:
+    """``scan`` as float32 ``[N, >=3]`` with finite values; ``InputError`` naming the defect."""
+    scan = np.asarray(scan, dtype=np.float32)
+    if scan.ndim != 2 or scan.shape[1] < 3:
+        raise InputError(f"scan must have shape [N, 3] or [N, 4], got {scan.shape}")
+    if scan.shape[0] == 0:
+        raise InputError("empty scan (0 points): nothing to complete")
+    for cols, what in ((slice(0, 3), "x, y, z coordinates"), (slice(3, 4), "remission (4th column)")):
+        bad = int((~np.isfinite(scan[:, cols])).any(axis=1).sum())
+        if bad:
+            raise InputError(f"{bad} of {scan.shape[0]} points have NaN/Inf {what}; drop or fix them first")
+    return scan
+
+
+def check_distinct(xyz: np.ndarray) -> None:
+    """Refuse points ``[N, 3]`` with fewer than ``MIN_DISTINCT_POINTS`` distinct positions (1 cm)."""
+    def distinct(rows: np.ndarray) -> int:
+        q = np.clip(np.round(rows.astype(np.float64) * 100.0) + 2**20, 0, 2**21 - 1).astype(np.int64)  # [n, 3]
+        return int(np.unique((q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]).size)
+
+    xyz = np.asarray(xyz)
+    if distinct(xyz[: 8 * MIN_DISTINCT_POINTS]) >= MIN_DISTINCT_POINTS:
+        return  # a real sweep passes on its first rows
+    count = distinct(xyz)
+    if count < MIN_DISTINCT_POINTS:
+        raise InputError(
+            f"the scan has {xyz.shape[0]} points in range but only {count} distinct positions (1 cm "
+            f"cells; at least {MIN_DISTINCT_POINTS} needed): it is not a LiDAR sweep (points at the sensor "
+            "origin, or one return repeated); check how the file was written"
+        )
 
 
 @dataclass(frozen=True)
@@ -64,9 +106,28 @@ def scan_item(path: Path) -> ScanItem:
     return ScanItem(path, seq, path.stem)
 
 
+def scan_folder(folder: Path) -> Path:
+    """The folder the scans of ``folder`` are read from: its ``velodyne/`` when it has one."""
+    return folder / "velodyne" if (folder / "velodyne").is_dir() else folder
+
+
 def _folder_scans(folder: Path) -> list[Path]:
-    folder = folder / "velodyne" if (folder / "velodyne").is_dir() else folder
-    return sorted(p for p in folder.iterdir() if p.suffix in SCAN_SUFFIXES and p.is_file())
+    """The scan files of a folder; a link that does not resolve is listed too (the run records it
+    as a failed scan, naming it, instead of skipping it silently)."""
+    return sorted(p for p in scan_folder(folder).iterdir()
+                  if p.suffix in SCAN_SUFFIXES and (p.is_file() or (p.is_symlink() and not p.exists())))
+
+
+def check_out_not_input(src: Path, out: Path) -> None:
+    """Refuse an output root that is the input folder (or the folder its scans are in): the
+    outputs' ``sequences/`` would make it look like a dataset root, so a rerun (the resume of a
+    killed run) would find no scans."""
+    if not src.is_dir():
+        return
+    inputs = {src.resolve(), scan_folder(src).resolve()}
+    if out.resolve() in inputs:
+        raise InputError(f"--out {out} is the input folder {src}: its outputs (OUT/sequences/...) would mix with "
+                         "the scans and a rerun could not find them; choose another --out (e.g. a sibling folder)")
 
 
 def find_scans(src: Path, sequences: tuple[str, ...] = ()) -> list[ScanItem]:
