@@ -97,7 +97,7 @@ class ScanItem:
 def scan_item(path: Path) -> ScanItem:
     """``.../sequences/08/velodyne/000123.bin`` -> (08, 000123); the sequence is ``00`` when
     the path holds no ``sequences/SS/`` folder."""
-    parts = path.resolve().parts
+    parts = (*path.parent.resolve().parts, path.name)  # the link's own place, even when it does not resolve
     seq = "00"
     if "sequences" in parts:
         i = len(parts) - 1 - parts[::-1].index("sequences")
