@@ -92,3 +92,13 @@ def test_cli_ray_flag_resumes_a_local_run(tiny_model, tmp_path, local_ray, capsy
     assert main(args + ["--ray", "--actors", "1"]) == 0  # scan 1 on Ray, the others skipped
     assert "completed 1 scan(s), skipped 2" in capsys.readouterr().out
     assert len(_outputs(out)) == 3 * 5
+
+
+def test_more_actors_than_cpus_are_capped_and_every_scan_completes(tiny_model, tmp_path, local_ray):
+    """4 actors of 1 CPU asked on 2 CPUs: two would never start and hold their scans forever."""
+    src = _folder(tmp_path / "data", 4)
+    out = tmp_path / "out"
+    spec = _spec(tiny_model["model"], out)
+    with pytest.warns(UserWarning, match="CPUs for 2 actor"):
+        summary = run_scans(find_scans(src), spec, outcomes=ray_outcomes(spec, RayOptions(actors=4)))
+    assert summary.completed == 4 and not summary.failed
