@@ -9,11 +9,11 @@ failed; the cost of a completion is a function of its settings, so it is checked
   available is refused naming ``--points`` / ``--repeats`` and the estimate;
 * one scan's outputs (two SSC volumes, the NPZ and the PLY) must fit on the output disk.
 
-The memory model is a fit of measured peak RSS (``/usr/bin/time -v diffssc complete``, 2 threads):
-the shipped model (widest layer 64 channels) takes 650 MB at N* = 48k and 1315 MB at 192k, about
-4.6 KB per anchor point over a 430 MB base; the paper configuration (256 channels) about
-11.4 KB per point at 180k. Two points fix ``per point = 2.3 KB + 35 B x width`` (docs/benchmarks.md,
-"Peak memory").
+The memory model is a fit of measured peak RSS (docs/benchmarks.md, "Peak memory against the
+anchor size"): the shipped model (widest layer 64 channels) takes 674 / 914 / 1314 MB at
+N* = 48k / 96k / 192k, about 4.6 KB per anchor point over a base of about 460 MiB; the paper
+configuration (256 channels, fp32, guidance folded) 2.85 GB at 180k, about 13 KB per point.
+The two widths fix ``per point = 1.7 KB + 45 B x width`` (times the guidance copies).
 """
 
 from __future__ import annotations
@@ -25,10 +25,10 @@ from typing import Any
 from .errors import InputError
 
 #: Peak memory of a completion that does not grow with the anchor (sessions, segmenter, numpy).
-BASE_BYTES = 450 * 2**20
+BASE_BYTES = 460 * 2**20
 #: Per anchor point: a constant part and a part per channel of the denoiser's widest layer.
-POINT_BYTES = 2300
-POINT_CHANNEL_BYTES = 35
+POINT_BYTES = 1700
+POINT_CHANNEL_BYTES = 45
 #: SSC volumes of every scan: V_kitti 256x256x32 and V_pano 512x256x32, uint16.
 VOLUME_BYTES = (256 * 256 * 32 + 512 * 256 * 32) * 2
 #: NPZ (xyz, label, fp16 probabilities) and PLY bytes per output point, excluding the classes.

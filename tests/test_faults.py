@@ -242,12 +242,13 @@ def test_an_anchor_beyond_the_memory_is_refused_naming_the_flags(reference, tmp_
 
 
 def test_the_memory_estimate_covers_the_measured_peak():
-    """docs/benchmarks.md "Peak memory": 650 MB at 48k and 1315 MB at 192k anchor points."""
+    """docs/benchmarks.md "Peak memory against the anchor size": 674 / 914 / 1314 MB at 48k / 96k /
+    192k anchor points."""
     from diffssc_runtime.budget import scan_budget
     from diffssc_runtime.sessions import read_manifest
 
     manifest = read_manifest(Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu")
-    for points, measured in ((12000, 650e6), (48000, 1315e6)):
+    for points, measured in ((12000, 674e6), (24000, 914e6), (48000, 1314e6)):
         est = scan_budget(manifest, points, 4).peak_bytes
         assert measured <= est <= 1.5 * measured, (points, est)
 
