@@ -8,8 +8,11 @@ differ in how they were trained (``training``, ``distill``, the training-data pa
 the rest; ``diffssc export`` refuses a set with any unless ``--allow-mixed`` (each graph keeps
 its own config in the manifest, so a deliberate mix still runs as trained).
 
-``diffssc verify`` compares the checkpoints' weight hash with the manifest's before it computes
-anything: checkpoints of another export used to run the whole 15-minute parity suite to fail.
+``diffssc verify`` checks the checkpoints against the manifest before the long checks: checkpoints
+of another config are refused at once (``check_export_configs``), and checkpoints whose weights
+are not the export's (another training run, an edited tensor) get the fast per-graph checks, which
+show where they differ, but not the sampling loops. Both used to run the whole 15-minute parity
+suite before they failed.
 """
 
 from __future__ import annotations
@@ -26,7 +29,9 @@ FREE_DATA_KEYS = ("crop_size", "crop_margin", "train_sequences", "val_sequences"
 
 
 def _deployed(config: Any) -> dict[str, Any]:
-    d = {k: v for k, v in config.to_dict().items() if k not in FREE_SECTIONS}
+    """The part of a config (a ``Config`` or its dict) that a deployed model depends on."""
+    full = config if isinstance(config, dict) else config.to_dict()
+    d = {k: v for k, v in full.items() if k not in FREE_SECTIONS}
     d["data"] = {k: v for k, v in d.get("data", {}).items() if k not in FREE_DATA_KEYS}
     return d
 
@@ -50,12 +55,24 @@ def check_config_set(configs: dict[str, Any], allow_mixed: bool = False) -> None
         )
 
 
-def check_export_source(manifest: dict[str, Any], sha: str, checkpoints: Any) -> None:
-    """Refuse to verify a model folder against checkpoints it was not exported from (their
-    weight hash ``sha`` differs from the manifest's ``weights_sha256``)."""
-    if sha != manifest.get("weights_sha256"):
+def check_export_configs(manifest: dict[str, Any], configs: dict[str, Any], checkpoints: Any) -> None:
+    """Refuse to verify a model folder against checkpoints trained with another config than the
+    one each net was exported with (``manifest["configs"]``): their graphs cannot match, and the
+    parity suite would run for minutes before it said so."""
+    diffs = [f"{net}: {d}" for net, cfg in configs.items() if net in manifest.get("configs", {})
+             for d in differences(_deployed(manifest["configs"][net]), _deployed(cfg))]
+    if diffs:
         raise ModelError(
-            f"--checkpoints {checkpoints}: these weights (sha256 {sha[:12]}) are not the ones the model folder was "
-            f"exported from ({str(manifest.get('weights_sha256'))[:12]}); verify against the checkpoints of that "
-            "export (MODEL/checkpoints), or export these first"
+            f"--checkpoints {checkpoints}: trained with another config than the model folder was exported with "
+            f"({'; '.join(diffs[:5])}{'; ...' if len(diffs) > 5 else ''}); verify against the checkpoints of "
+            "that export (MODEL/checkpoints), or export these first"
         )
+
+
+def source_mismatch(manifest: dict[str, Any], sha: str, checkpoints: Any) -> str | None:
+    """The failure line when the checkpoints' weight hash ``sha`` is not the manifest's (the
+    per-graph checks then show where they differ; the long sampling loops are skipped)."""
+    if sha == manifest.get("weights_sha256"):
+        return None
+    return (f"--checkpoints {checkpoints}: these weights (sha256 {sha[:12]}) are not the ones the model folder was "
+            f"exported from ({str(manifest.get('weights_sha256'))[:12]}); the sampling loops were not run")

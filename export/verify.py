@@ -249,7 +249,7 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
 
     from diffssc_runtime.benchmarks import reference_scan
 
-    from .checkpoint_set import check_export_source
+    from .checkpoint_set import check_export_configs, source_mismatch
     from .onnx_export import NETS, graph_modules, load_trained, weights_sha256
     from .specs import graph_specs
 
@@ -257,7 +257,8 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
     bars = VARIANT_BARS.get(precision)
     trained = load_trained(checkpoints, borrowed_checkpoints(model_dir))
-    check_export_source(pipe.manifest, weights_sha256([trained[n][0] for n in NETS]), checkpoints)
+    check_export_configs(pipe.manifest, {net: cfg for net, (_, cfg) in trained.items()}, checkpoints)
+    mismatch = source_mismatch(pipe.manifest, weights_sha256([trained[n][0] for n in NETS]), checkpoints)
     distilled = pipe.manifest.get("distilled")
     if distilled is not None:  # a student: its loops at the step count it was distilled for
         steps = (int(distilled["steps"]),)
@@ -267,7 +268,10 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
         scan = reference_scan()[0]
     report = Report()
     verify_graphs(pipe, graphs, specs, scan, report, bars)
-    verify_loops(pipe, trained, scan, report, steps, bars=bars)
+    if mismatch is not None:
+        report.failures.append(mismatch)
+    else:
+        verify_loops(pipe, trained, scan, report, steps, bars=bars)
     if report.failures:
         raise VerifyError(f"{model_dir}: {len(report.failures)} parity check(s) failed:\n  " + "\n  ".join(report.failures))
     return report

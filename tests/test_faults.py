@@ -272,17 +272,32 @@ def test_a_truncated_safetensors_is_named_by_export_and_verify(reference, tmp_pa
     _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys, str(weights))
 
 
-def test_verify_against_checkpoints_of_another_export_is_refused_at_once(reference, tmp_path, capsys):
-    from diffssc.checkpoint import latest_checkpoint
+def _retrained_segmenter(reference, tmp_path: Path, **segmenter: object) -> Path:
+    """A copy of the tiny checkpoints whose segmenter is another 1-step run (``segmenter``:
+    config fields changed)."""
+    from diffssc.config import Config
     from diffssc.train import TrainOptions, train
     from helpers import small_config
 
     ck = _copy_checkpoints(reference, tmp_path)
     shutil.rmtree(ck / "segmenter")
-    train("segmenter", small_config("segmenter", steps=1), reference_data(reference), ck / "segmenter",
-          TrainOptions(progress=False))
-    assert latest_checkpoint(ck / "segmenter") is not None
-    _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys, "not the ones the model folder")
+    cfg = small_config("segmenter", steps=1).to_dict()
+    cfg["segmenter"].update(segmenter)
+    train("segmenter", Config.from_dict(cfg), reference_data(reference), ck / "segmenter", TrainOptions(progress=False))
+    return ck
+
+
+def test_verify_against_checkpoints_of_another_config_is_refused_at_once(reference, tmp_path, capsys):
+    ck = _retrained_segmenter(reference, tmp_path, voxel_size=0.5)
+    _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
+             "trained with another config", "segmenter: segmenter.voxel_size")
+
+
+def test_verify_against_other_weights_skips_the_sampling_loops(reference, tmp_path, capsys):
+    ck = _retrained_segmenter(reference, tmp_path)
+    err = _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
+                   "not the ones the model folder was exported from", "the sampling loops were not run")
+    assert "graph segmenter" in err  # the per-graph checks ran and name where the weights differ
 
 
 def reference_data(reference) -> Path:
@@ -290,16 +305,7 @@ def reference_data(reference) -> Path:
 
 
 def test_export_of_checkpoints_with_disagreeing_configs_is_refused(reference, tmp_path, capsys):
-    from diffssc.train import TrainOptions, train
-    from helpers import small_config
-
-    ck = _copy_checkpoints(reference, tmp_path)
-    shutil.rmtree(ck / "segmenter")
-    cfg = small_config("segmenter", steps=1).to_dict()
-    cfg["segmenter"]["voxel_size"] = 0.5
-    from diffssc.config import Config
-
-    train("segmenter", Config.from_dict(cfg), reference_data(reference), ck / "segmenter", TrainOptions(progress=False))
+    ck = _retrained_segmenter(reference, tmp_path, voxel_size=0.5)
     _refused(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m")], capsys, "different configs",
              "segmenter.voxel_size")
     assert not (tmp_path / "m" / "manifest.json").exists()
