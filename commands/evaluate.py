@@ -30,3 +30,16 @@ def evaluate_main(args: argparse.Namespace) -> int:
     else:
         print(format_table(result))
     return 0
+
+
+def evaluate_segmenter_main(args: argparse.Namespace) -> int:
+    """``diffssc evaluate-segmenter ROOT --model MODEL [--scans N] [--json]``."""
+    from pathlib import Path
+
+    from diffssc_runtime.pipeline import Pipeline
+    from diffssc_runtime.segmenter_eval import format_scores, score_segmenter
+
+    pipe = Pipeline.from_dir(args.model, args.threads)
+    result = score_segmenter(pipe, Path(args.root), args.scans)
+    print(json.dumps(result) if args.json else format_scores(result))
+    return 0

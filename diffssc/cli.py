@@ -16,11 +16,13 @@ from typing import Callable, Sequence
 _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "data synth": ("diffssc_commands.data", "synth_main", None),
     "data gt": ("diffssc_commands.data", "gt_main", None),
+    "data compare": ("diffssc_commands.data", "compare_main", None),
     "train": ("diffssc.train", "train_main", "train"),
     "export": ("diffssc_export.onnx_export", "export_main", "export"),
     "verify": ("diffssc_export.verify", "verify_main", "export"),
     "complete": ("diffssc_commands.complete", "complete_main", None),
     "evaluate": ("diffssc_commands.evaluate", "evaluate_main", None),
+    "evaluate-segmenter": ("diffssc_commands.evaluate", "evaluate_segmenter_main", None),
     "calibrate": ("diffssc_commands.calibrate", "calibrate_main", None),
     "bench": ("diffssc_export.bench", "bench_main", "export"),
     "bench pipeline": ("diffssc_commands.bench_pipeline", "bench_pipeline_main", None),
@@ -90,7 +92,7 @@ def sampler_names() -> tuple[str, ...]:
 
 
 def _add_data(sub: argparse._SubParsersAction) -> None:
-    """`diffssc data synth|gt`."""
+    """`diffssc data synth|gt|compare`."""
     data = sub.add_parser("data", help="synthetic data and ground truth in SemanticKITTI layout")
     dsub = data.add_subparsers(dest="data_command", required=True)
     s = dsub.add_parser("synth", help="procedural street sequences, simulated HDL-64E, SemanticKITTI layout")
@@ -102,6 +104,9 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--beams", type=int, default=64)
     s.add_argument("--azimuth-steps", type=int, default=2000)
     s.add_argument("--no-gt", action="store_true", help="skip ground-truth generation")
+    s.add_argument("--world", default=None, metavar="JSON",
+                   help="overrides of the sensor and street generator, e.g. {\"lidar\": {\"layout\": \"hdl64e\"}, "
+                        "\"scene\": {\"curb_height\": 0.12}} (docs/data.md)")
     s.set_defaults(target="data synth")
     g = dsub.add_parser("gt", help="ground truth by aggregating labelled sweeps (paper: panoramic settings)")
     g.add_argument("--root", required=True, help="dataset root holding sequences/SS")
@@ -109,6 +114,13 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--volume", choices=["pano", "kitti", "both"], default="both")
     g.add_argument("--every", type=int, default=5, help="write SSC voxel files for every Nth frame")
     g.set_defaults(target="data gt")
+    c = dsub.add_parser("compare", help="statistics of a synthetic set against a real one (table + plot)")
+    c.add_argument("synth", help="synthetic dataset root (sequences/SS/velodyne, labels)")
+    c.add_argument("real", help="real dataset root (e.g. SemanticKITTI; labels used where present)")
+    c.add_argument("--out", required=True, help="folder for compare.json, compare.md, compare.png")
+    c.add_argument("--scans", type=int, default=30, help="scans per root, evenly spaced (0: every scan)")
+    c.add_argument("--no-png", action="store_true")
+    c.set_defaults(target="data compare")
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
@@ -218,6 +230,14 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     ev.add_argument("--volume", choices=["pano", "kitti"], default="kitti")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(target="evaluate")
+    es = sub.add_parser("evaluate-segmenter", help="point accuracy and per-class IoU of the model's segmenter on "
+                                                   "labelled scans (e.g. real SemanticKITTI)")
+    es.add_argument("root", help="dataset root with sequences/SS/velodyne and labels/")
+    es.add_argument("--model", required=True)
+    es.add_argument("--scans", type=int, default=0, help="at most this many scans, evenly spaced (0: all)")
+    es.add_argument("--threads", type=int, default=None)
+    es.add_argument("--json", action="store_true")
+    es.set_defaults(target="evaluate-segmenter")
 
 
 def _add_calibrate(sub: argparse._SubParsersAction) -> None:

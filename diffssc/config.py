@@ -23,12 +23,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from diffssc_runtime.config_base import ConfigSection, to_plain
+from diffssc_runtime.config_base import ConfigSection, merge_config, to_plain
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.formats import V_SPHERE_RADIUS
 from diffssc_runtime.geometry import MAX_PARTS
 from diffssc_runtime.samplers import SamplerConfig
 
+from .augment import AugmentConfig
 from .diffusion import DiffusionConfig
 from .losses import LossConfig
 
@@ -247,6 +248,7 @@ class TrainConfig(_Section):
         precision: ``fp32`` or ``bf16`` (autocast of the forward pass, CUDA only).
         workers: ``DataLoader`` worker processes building the batches (0 = in the training
             process); ``prefetch`` batches are built ahead by each worker.
+        augment: training augmentations of the raw scan (``diffssc.augment``; segmenter only).
     """
 
     lr: float = 1e-3
@@ -267,6 +269,7 @@ class TrainConfig(_Section):
     precision: str = "fp32"
     workers: int = 0
     prefetch: int = 2
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
 
     def __post_init__(self) -> None:
         if self.precision not in ("fp32", "bf16"):
@@ -287,6 +290,12 @@ class TrainingConfig(_Section):
     diffusion: TrainConfig = field(default_factory=TrainConfig)
     refiner: TrainConfig = field(default_factory=TrainConfig)
     distill: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self) -> None:
+        for net in ("diffusion", "refiner", "distill"):
+            if getattr(self, net).augment.active:
+                raise InputError(f"training.{net}.augment: augmentations apply to the segmenter only "
+                                 "(training.segmenter.augment)")
 
 
 @dataclass
@@ -412,16 +421,6 @@ def load_config(name_or_path: str | Path) -> Config:
         return Config.from_dict(data)
     except InputError as exc:
         raise InputError(f"{path}: {exc}") from exc
-
-
-def merge_config(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """``base`` with ``overrides`` applied: objects merge key by key (recursively), any other
-    value (lists included) replaces the base's. Neither argument is changed."""
-    out = dict(base)
-    for key, value in overrides.items():
-        below = out.get(key)
-        out[key] = merge_config(below, value) if isinstance(value, dict) and isinstance(below, dict) else value
-    return out
 
 
 def _read_config_file(path: Path, chain: tuple[Path, ...]) -> dict[str, Any]:

@@ -29,6 +29,7 @@ from diffssc_runtime.pyramid import build_pyramid
 from diffssc_runtime.logits import labels_to_logits, softmax
 from diffssc_runtime.upsample import subsample, subsample_indices
 
+from .augment import augment_scan
 from .config import Config
 from .diffusion import LocalAnisotropicDiffusion
 from .sparse import training_maps
@@ -145,13 +146,15 @@ def batch_ids(sizes: list[int]) -> np.ndarray:
 
 def segmenter_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], config: Config) -> dict[str, Any]:
     """Batched scans for the segmenter: ``scan`` [N, 4], ``labels`` [N], ``batch`` [N],
-    ``maps`` (pyramid tensors, numpy). Each scan is subsampled to ``segmenter.max_points``."""
+    ``maps`` (pyramid tensors, numpy). Each scan is augmented (``training.segmenter.augment``),
+    then subsampled to ``segmenter.max_points``."""
     scans, labels = [], []
     for item, rng in zip(items, rngs):
-        n = item["scan"].shape[0]
+        scan, lab = augment_scan(item["scan"], item["labels"], config.training.segmenter.augment, rng)  # [N', 4], [N']
+        n = scan.shape[0]
         idx = subsample_indices(n, min(n, config.segmenter.max_points), rng)
-        scans.append(item["scan"][idx])
-        labels.append(item["labels"][idx])
+        scans.append(scan[idx])
+        labels.append(lab[idx])
     batch = batch_ids([s.shape[0] for s in scans])
     scan = np.concatenate(scans).astype(np.float32)
     levels = config.segmenter.unet.levels

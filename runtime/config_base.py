@@ -24,6 +24,16 @@ def to_plain(value: Any) -> Any:
     return value
 
 
+def merge_config(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``overrides`` applied: objects merge key by key (recursively), any other
+    value (lists included) replaces the base's. Neither argument is changed."""
+    out = dict(base)
+    for key, value in overrides.items():
+        below = out.get(key)
+        out[key] = merge_config(below, value) if isinstance(value, dict) and isinstance(below, dict) else value
+    return out
+
+
 def differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
     """``["section.key: old -> new", ...]`` for every leaf where two nested dicts differ (sorted)."""
     out = []

@@ -20,7 +20,7 @@ from diffssc_runtime.synth.sequence import SynthConfig, build_sequence, syntheti
 
 def _args(out: Path, **kw: object) -> argparse.Namespace:
     d = dict(out=str(out), sequences=1, frames=20, seed=0, first_sequence=0, beams=64,
-             azimuth_steps=1000, no_gt=False)
+             azimuth_steps=1000, no_gt=False, world=None)
     d.update(kw)
     return argparse.Namespace(**d)
 

@@ -16,10 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config_base import ConfigSection
+from ..errors import InputError
 
 from .scene import RAW, Scene
 
-# mean remission per raw id (rough HDL-64E-like values, reflective signs/markings bright)
+# mean remission per raw id (rough HDL-64E-like values, reflective signs/markings bright): the
+# "flat" model of the first synthetic world (LUT + Gaussian noise of ``remission_noise``)
 _REMISSION_MEAN: dict[int, float] = {
     RAW["road"]: 0.22, RAW["lane-marking"]: 0.65, RAW["parking"]: 0.24, RAW["sidewalk"]: 0.30,
     RAW["other-ground"]: 0.27, RAW["terrain"]: 0.38, RAW["building"]: 0.30, RAW["fence"]: 0.26,
@@ -27,6 +29,18 @@ _REMISSION_MEAN: dict[int, float] = {
     RAW["car"]: 0.20, RAW["moving-car"]: 0.20, RAW["truck"]: 0.25, RAW["other-vehicle"]: 0.25,
     RAW["bicycle"]: 0.18, RAW["motorcycle"]: 0.20, RAW["person"]: 0.28, RAW["bicyclist"]: 0.24,
 }
+
+# remission per raw id as the real SemanticKITTI scans show it, mean and std (the "measured"
+# model): the classes present in the three real scans of sequence 00 take their measured figures
+# (docs/data.md, `diffssc data compare`); the others keep their flat mean with the median real
+# spread, 0.13. Only statistics of the real scans shape the world; no real label trains a net.
+_REMISSION_MEASURED: dict[int, tuple[float, float]] = {
+    RAW["road"]: (0.22, 0.12), RAW["parking"]: (0.30, 0.08), RAW["sidewalk"]: (0.30, 0.08),
+    RAW["terrain"]: (0.31, 0.11), RAW["building"]: (0.43, 0.15), RAW["fence"]: (0.30, 0.12),
+    RAW["vegetation"]: (0.33, 0.13), RAW["trunk"]: (0.31, 0.14), RAW["pole"]: (0.20, 0.17),
+    RAW["traffic-sign"]: (0.36, 0.24), RAW["car"]: (0.15, 0.19), RAW["moving-car"]: (0.15, 0.19),
+}
+_MEDIAN_REAL_SPREAD = 0.13
 
 
 def _remission_lut() -> np.ndarray:
@@ -36,7 +50,38 @@ def _remission_lut() -> np.ndarray:
     return lut
 
 
+def _measured_luts() -> tuple[np.ndarray, np.ndarray]:
+    mean = _remission_lut().copy()  # [260]
+    std = np.full(260, _MEDIAN_REAL_SPREAD, np.float64)  # [260]
+    for raw, (m, s) in _REMISSION_MEASURED.items():
+        mean[raw], std[raw] = m, s
+    for a in (mean, std):
+        a.setflags(write=False)
+    return mean, std
+
+
 REMISSION_LUT: np.ndarray = _remission_lut()
+REMISSION_MEASURED_MEAN, REMISSION_MEASURED_STD = _measured_luts()
+REMISSION_MODELS = ("measured", "flat")
+BEAM_LAYOUTS = ("uniform", "hdl64e")
+#: Where the HDL-64E's upper block of lasers ends (degrees).
+HDL64E_SPLIT_DEG = -8.33
+
+
+def draw_remission(raw: np.ndarray, z: np.ndarray, model: str = "measured", noise: float = 0.05) -> np.ndarray:
+    """Remission ``[N]`` in [0, 1] of points of raw ids ``raw [N]`` from standard normals ``z [N]``.
+
+    ``measured``: a gamma distribution with the class's measured mean and std, drawn by the
+    quantile of ``z`` (skewed as real remission is: many dark returns and a bright tail, e.g. a
+    car's paint against its plates and lights). ``flat``: the class mean + ``noise`` * z."""
+    if model == "flat":
+        return np.clip(REMISSION_LUT[raw] + noise * z, 0.0, 1.0)
+    from scipy.special import gammaincinv, ndtr
+
+    m, s = REMISSION_MEASURED_MEAN[raw], REMISSION_MEASURED_STD[raw]  # [N], [N]
+    shape, scale = (m / s) ** 2, s * s / m
+    u = np.clip(ndtr(z), 1e-12, 1.0 - 1e-12)
+    return np.clip(gammaincinv(shape, u) * scale, 0.0, 1.0)
 
 
 @dataclass
@@ -47,7 +92,10 @@ class LidarConfig(ConfigSection):
         beams: vertical channels, uniform from elev_max_deg down to elev_min_deg.
         azimuth_steps: horizontal samples per revolution.
         max_range / min_range: metres; farther/closer hits give no return.
-        range_noise: Gaussian sigma (m) along the ray.  remission_noise: Gaussian sigma.
+        range_noise: Gaussian sigma (m) along the ray.
+        remission: ``measured`` (per-class distributions of real scans, :func:`draw_remission`) or
+            ``flat`` (the first world: class mean + Gaussian ``remission_noise``).
+        layout: beam elevations, ``uniform`` or ``hdl64e`` (two blocks, as the real sensor).
         height: sensor height above the ground (m), KITTI 1.73.
     """
 
@@ -59,11 +107,27 @@ class LidarConfig(ConfigSection):
     min_range: float = 1.0
     range_noise: float = 0.02
     remission_noise: float = 0.05
+    remission: str = "measured"
+    layout: str = "uniform"
+
+    def __post_init__(self) -> None:
+        if self.layout not in BEAM_LAYOUTS:
+            raise InputError(f"lidar.layout must be one of {', '.join(BEAM_LAYOUTS)}, got {self.layout!r}")
+        if self.remission not in REMISSION_MODELS:
+            raise InputError(f"lidar.remission must be one of {', '.join(REMISSION_MODELS)}, got {self.remission!r}")
     height: float = 1.73
 
     def elevations(self) -> np.ndarray:
-        """[B] beam elevations in radians, descending."""
-        return np.deg2rad(np.linspace(self.elev_max_deg, self.elev_min_deg, self.beams))
+        """[B] beam elevations in radians, descending: uniform, or (``layout`` ``hdl64e``) the
+        HDL-64E's two blocks, the upper half of the beams at a third of the lower half's spacing
+        down to ``HDL64E_SPLIT_DEG`` (64 beams: 1/3 deg above -8.33 deg, 1/2 deg below -8.83 deg)."""
+        if self.layout == "uniform":
+            return np.deg2rad(np.linspace(self.elev_max_deg, self.elev_min_deg, self.beams))
+        upper = self.beams // 2
+        top = np.linspace(self.elev_max_deg, HDL64E_SPLIT_DEG, upper)
+        gap = (HDL64E_SPLIT_DEG - self.elev_min_deg) / max(self.beams - upper, 1)
+        bottom = np.linspace(HDL64E_SPLIT_DEG - gap, self.elev_min_deg, self.beams - upper)
+        return np.deg2rad(np.concatenate([top, bottom]))
 
     def azimuths(self) -> np.ndarray:
         """[A] column azimuths in radians, -pi + (a + 0.5) * 2 pi / A."""
@@ -112,7 +176,7 @@ def _candidate_pairs(centers_s: np.ndarray, radii: np.ndarray, cfg: LidarConfig
     n_b, n_a = cfg.beams, cfg.azimuth_steps
     daz = 2 * np.pi / n_a
     elev = cfg.elevations()  # [B] descending
-    dbeam = abs(elev[0] - elev[-1]) / max(n_b - 1, 1)
+    dbeam = float(np.abs(np.diff(elev)).max()) if n_b > 1 else 0.0  # the widest gap (uniform: the spacing)
     dxy = np.hypot(centers_s[:, 0], centers_s[:, 1])  # [P]
     dist = np.linalg.norm(centers_s, axis=1)  # [P]
     r = radii * 1.02 + 1e-3
@@ -242,7 +306,7 @@ def simulate_scan(scene: Scene, pose: np.ndarray, cfg: LidarConfig, rng: np.rand
     rng_m = hits.range[keep] + rng.normal(0.0, cfg.range_noise, int(keep.sum()))  # [N]
     pts = cfg.directions()[keep] * rng_m[:, None]  # [N, 3]
     raw = hits.raw[keep]
-    rem = np.clip(REMISSION_LUT[raw] + rng.normal(0.0, cfg.remission_noise, len(raw)), 0.0, 1.0)
+    rem = draw_remission(raw, rng.normal(0.0, 1.0, len(raw)), cfg.remission, cfg.remission_noise)  # [N]
     scan = np.concatenate([pts, rem[:, None]], axis=1).astype(np.float32)  # [N, 4]
     label = raw.astype(np.uint32) | (hits.inst[keep].astype(np.uint32) << 16)  # [N]
     return scan, label

@@ -168,6 +168,9 @@ class SceneConfig(ConfigSection):
     Attributes:
         seed: scene seed.   length: metres of road the ego drives (the scene adds `margin`
         on both ends).   *_per_100m: mean object counts per 100 m and side.
+        curb_height: the sidewalks stand this high above the road (m; 0: one flat ground, as
+            the first world).   hedges_per_100m: hedges (vegetation boxes) on the terrain band.
+        The last two draw after everything else, so at 0 the scene keeps its bytes.
     """
 
     seed: int = 0
@@ -183,6 +186,8 @@ class SceneConfig(ConfigSection):
     parked_cars_per_100m: float = 5.0
     people_per_100m: float = 3.0
     moving_cars: int = 2
+    curb_height: float = 0.0
+    hedges_per_100m: float = 0.0
 
 
 @dataclass
@@ -440,4 +445,23 @@ def generate_scene(cfg: SceneConfig) -> tuple[Scene, EgoPath]:
     left_park = _guaranteed_objects(ctx)
     _random_objects(ctx, cfg, parking, left_park)
     ego = _ego_and_traffic(ctx, cfg)
+    _curbs_and_hedges(ctx, cfg)
     return ctx.b.build(), ego
+
+
+def _curbs_and_hedges(ctx: _Ctx, cfg: SceneConfig) -> None:
+    """Raised sidewalks (one box per side) and hedges along the terrain band."""
+    b, rng = ctx.b, ctx.rng
+    for side in (1, -1):
+        if cfg.curb_height > 0:  # 10 m boxes: each one's bounding sphere keeps the ray culling tight
+            ys = sorted((side * ctx.side_in, side * (ctx.side_in + ctx.sw)))
+            for xs in np.arange(ctx.x0, ctx.x1, 10.0):
+                b.box((float(xs), ys[0], 0.0), (float(min(xs + 10.0, ctx.x1)), ys[1], cfg.curb_height), RAW["sidewalk"])
+        if cfg.hedges_per_100m <= 0:
+            continue
+        for _ in range(int(rng.poisson(cfg.hedges_per_100m * (ctx.x1 - ctx.x0) / 100.0))):
+            x, ln = float(rng.uniform(ctx.x0, ctx.x1)), float(rng.uniform(2.0, 12.0))
+            depth, height = float(rng.uniform(0.6, 1.5)), float(rng.uniform(0.8, 2.2))
+            yc = side * (ctx.side_in + ctx.sw + max(ctx.terr, depth) / 2)
+            if ctx.free(x, x + ln, yc - depth / 2, yc + depth / 2):
+                b.box((x, yc - depth / 2, 0.0), (x + ln, yc + depth / 2, height), RAW["vegetation"])

@@ -1,0 +1,59 @@
+"""The model's segmenter scored point by point on labelled scans (``diffssc evaluate-segmenter
+ROOT --model MODEL``): how well the first stage, whose classes a completion inherits, labels
+real SemanticKITTI scans. Each scan is cropped to V_sphere as a completion crops it; points
+labelled unlabelled (class 0) are ignored. Per scan: point accuracy and the mIoU over the classes
+present in that scan; over all scans: one confusion matrix, its accuracy and per-class IoU.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import classes, formats, metrics
+from .errors import InputError
+from .scan_statistics import dataset_scans
+
+
+def _confusion(pred: np.ndarray, target: np.ndarray, c: int) -> np.ndarray:
+    m = target != classes.UNLABELED
+    return np.bincount(pred[m] * c + target[m], minlength=c * c).reshape(c, c)  # [C, C] rows pred
+
+
+def _scores(conf: np.ndarray) -> dict[str, Any]:
+    present = conf.sum(axis=0)[1:] > 0  # [C - 1]
+    iou = metrics.class_iou(conf)[1:]  # [C - 1]
+    per_class = {classes.CLASS_NAMES[i + 1]: round(100 * float(iou[i]), 2) for i in np.flatnonzero(present)}
+    return {"accuracy": round(100 * float(np.trace(conf) / max(int(conf.sum()), 1)), 2),
+            "miou": round(100 * float(iou[present].mean()) if present.any() else 0.0, 2), "per_class": per_class}
+
+
+def score_segmenter(pipe: Any, root: Path, max_scans: int = 0) -> dict[str, Any]:  # noqa: ANN401 - a Pipeline
+    """Scores of ``pipe``'s segmenter on the labelled scans of the dataset ``root`` (percent)."""
+    items = [(s, lab) for s, lab in dataset_scans(Path(root), max_scans) if lab is not None]
+    if not items:
+        raise InputError(f"{root}: no labelled scans (sequences/SS/velodyne/*.bin with labels/*.label)")
+    c = pipe.num_classes
+    total = np.zeros((c, c), np.int64)
+    scans = []
+    for scan_path, label_path in items:
+        scan = formats.read_scan(scan_path)
+        target = classes.learning_map(formats.read_label(label_path, len(scan))).astype(np.int64)  # [N]
+        prepared, rows = pipe.prepare_scan(scan)
+        pred = pipe.segment(prepared).argmax(axis=1).astype(np.int64)  # [N']
+        conf = _confusion(pred, target[rows], c)
+        total += conf
+        scans.append({"scan": f"{scan_path.parent.parent.name}/{scan_path.stem}", **_scores(conf)})
+    return {"scans": scans, "all": _scores(total)}
+
+
+def format_scores(result: dict[str, Any]) -> str:
+    """A table: one row per scan, then per-class IoU over all scans (percent)."""
+    lines = [f"{'scan':<12}{'accuracy':>10}{'mIoU':>8}"]
+    lines += [f"{s['scan']:<12}{s['accuracy']:>10.1f}{s['miou']:>8.1f}" for s in result["scans"]]
+    a = result["all"]
+    lines += [f"{'all':<12}{a['accuracy']:>10.1f}{a['miou']:>8.1f}", "", "per-class IoU over all scans:"]
+    lines += [f"  {name:<14}{v:6.1f}" for name, v in a["per_class"].items()]
+    return "\n".join(lines)
