@@ -38,8 +38,9 @@ def compare_table(synth: dict[str, Any], real: dict[str, Any]) -> str:
     lines = ["| figure | real | synthetic |", "|---|---|---|",
              f"| scans | {real['scans']} | {synth['scans']} |",
              f"| points per scan | {real['points_per_scan']:.0f} | {synth['points_per_scan']:.0f} |",
-             f"| beam rings found / spacing | {real['rings']} / {real['ring_spacing_deg']:.2f} deg | "
-             f"{synth['rings']} / {synth['ring_spacing_deg']:.2f} deg |",
+             f"| rings per scan (point order) | {real['rings']:.0f} | {synth['rings']:.0f} |",
+             f"| ring spacing above / below -8.5 deg | {real['spacing_upper_deg']:.2f} / "
+             f"{real['spacing_lower_deg']:.2f} deg | {synth['spacing_upper_deg']:.2f} / {synth['spacing_lower_deg']:.2f} deg |",
              f"| elevation range | {real['elevation_min_deg']:.1f} .. {real['elevation_max_deg']:.1f} deg | "
              f"{synth['elevation_min_deg']:.1f} .. {synth['elevation_max_deg']:.1f} deg |"]
     bins = real["range_bins_m"]

@@ -4,7 +4,10 @@ real SemanticKITTI (``diffssc data compare SYNTH_ROOT REAL_ROOT``).
 Per learning class (where labels exist): the share of points, the remission distribution (a
 40-bin histogram, mean, std), the height above the ground and the visible size of each object
 (the extent of one instance's points). Per scan: points, points per range bin, and the beam
-pattern (the elevation histogram, the rings found in it and their spacing). numpy only.
+pattern: the elevation histogram, and the rings of each scan found in its point order (a
+SemanticKITTI ``.bin`` stores the points ring by ring, each ring one turn of azimuth, as the
+simulator does), with their median elevation and spacing above and below the HDL-64E's block
+split at -8.5 deg. numpy only.
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ class ScanStatistics:
     range_hist: np.ndarray = field(default=None)  # type: ignore[assignment]  # [8]
     elevation_hist: np.ndarray = field(default=None)  # type: ignore[assignment]  # [E]
     sizes: dict[int, list[list[float]]] = field(default_factory=dict)
+    ring_counts: list[int] = field(default_factory=list)
+    ring_elevations: list[np.ndarray] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         c = self.num_classes
@@ -73,6 +78,7 @@ class ScanStatistics:
         self.range_hist += np.histogram(dist, RANGE_BINS)[0]
         elev = np.degrees(np.arcsin(np.clip(xyz[:, 2] / np.maximum(dist, 1e-9), -1.0, 1.0)))  # [N]
         self.elevation_hist += np.histogram(elev, ELEVATION_BINS)[0]
+        self._add_rings(xyz, elev)
         height = xyz[:, 2] - ground_height(xyz, labels)  # [N]
         rbin = np.clip(np.searchsorted(REMISSION_BINS, rem, side="right") - 1, 0, len(REMISSION_BINS) - 2)
         np.add.at(self.remission_hist, (cls, rbin), 1)
@@ -91,19 +97,36 @@ class ScanStatistics:
                     ext = pts.max(axis=0) - pts.min(axis=0)  # [3]
                     self.sizes.setdefault(c, []).append([float(max(ext[:2])), float(min(ext[:2])), float(ext[2])])
 
-    def rings(self) -> tuple[int, float]:
-        """Beam rings found in the elevation histogram (local maxima holding at least 0.2 % of the
-        points) and their median spacing in degrees."""
-        h = np.convolve(self.elevation_hist, np.ones(3) / 3, mode="same")  # [E]
-        peak = (h[1:-1] > h[:-2]) & (h[1:-1] >= h[2:]) & (h[1:-1] > 0.002 * max(self.points, 1))
-        centres = 0.5 * (ELEVATION_BINS[1:] + ELEVATION_BINS[:-1])[1:-1][peak]
-        return int(peak.sum()), float(np.median(np.diff(centres))) if len(centres) > 1 else 0.0
+    def _add_rings(self, xyz: np.ndarray, elev: np.ndarray) -> None:
+        """Rings of one scan: a new ring starts where the azimuth wraps back by more than pi."""
+        if len(xyz) < 2:
+            return
+        az = np.arctan2(xyz[:, 1], xyz[:, 0])  # [N]
+        ring = np.concatenate([[0], np.cumsum(np.diff(az) < -np.pi)])  # [N]
+        counts = np.bincount(ring)
+        big = np.flatnonzero(counts >= 50)  # a ring holds hundreds of points; a few strays are not one
+        self.ring_counts.append(int(len(big)))
+        self.ring_elevations.append(np.sort([np.median(elev[ring == r]) for r in big])[::-1])
+
+    def rings(self) -> dict[str, float]:
+        """Median over scans of the ring count and of the ring spacing (degrees) above and below
+        -8.5 deg."""
+        if not self.ring_counts:
+            return {"rings": 0, "spacing_upper_deg": 0.0, "spacing_lower_deg": 0.0}
+        upper, lower = [], []
+        for el in self.ring_elevations:
+            gaps, mid = -np.diff(el), 0.5 * (el[1:] + el[:-1])
+            upper += gaps[mid > -8.5].tolist()
+            lower += gaps[mid <= -8.5].tolist()
+        return {"rings": float(np.median(self.ring_counts)),
+                "spacing_upper_deg": float(np.median(upper)) if upper else 0.0,
+                "spacing_lower_deg": float(np.median(lower)) if lower else 0.0}
 
     def summary(self) -> dict[str, Any]:
         """JSON-ready figures: per scan and per class (classes without points are left out)."""
         n = np.maximum(self.class_points, 1)[:, None]
         mean = self.moments / n  # [C, 4]
-        rings, spacing = self.rings()
+        rings = self.rings()
         per_class = {}
         for c in np.flatnonzero(self.class_points):
             sizes = np.array(self.sizes.get(int(c), []), np.float64).reshape(-1, 3)
@@ -117,7 +140,7 @@ class ScanStatistics:
             }
         return {"scans": self.scans, "points_per_scan": self.points / max(self.scans, 1), "labelled": self.labelled,
                 "range_bins_m": RANGE_BINS.tolist(), "range_share": (self.range_hist / max(self.points, 1)).tolist(),
-                "rings": rings, "ring_spacing_deg": spacing,
+                **rings,
                 "elevation_min_deg": _elevation_quantile(self.elevation_hist, 0.001),
                 "elevation_max_deg": _elevation_quantile(self.elevation_hist, 0.999),
                 "elevation_hist": self.elevation_hist.tolist(), "classes": per_class}

@@ -20,14 +20,16 @@ from diffssc_runtime.synth.lidar import REMISSION_LUT, LidarConfig, draw_remissi
 from diffssc_runtime.synth.scene import RAW
 
 
-def test_measured_remission_has_the_measured_mean_and_spread():
+def test_measured_remission_has_the_measured_zeros_mean_and_spread():
+    """The figures of the three real scans (docs/data.md): zero share, non-zero mean and std."""
     z = np.random.default_rng(0).standard_normal(400_000)
-    for name, (mean, std) in {"car": (0.15, 0.19), "building": (0.43, 0.15), "road": (0.22, 0.12)}.items():
+    for name, (zero, mean, std) in {"car": (0.45, 0.27, 0.18), "building": (0.024, 0.438, 0.137),
+                                    "road": (0.13, 0.24, 0.086), "pole": (0.273, 0.273, 0.14)}.items():
         r = draw_remission(np.full(len(z), RAW[name]), z)
-        assert abs(r.mean() - mean) < 0.01 and abs(r.std() - std) < 0.015, name
-        assert r.min() >= 0.0 and r.max() <= 1.0
-    dark = draw_remission(np.full(len(z), RAW["car"]), z)
-    assert np.median(dark) < 0.15  # skewed: most returns darker than the mean, a bright tail
+        nz = r[r > 0]
+        assert abs((r == 0).mean() - zero) < 0.005, name
+        assert abs(nz.mean() - mean) < 0.01 and abs(nz.std() - std) < 0.01, name
+        assert r.max() <= 1.0 and np.allclose(r * 100, np.round(r * 100))  # steps of 0.01, as stored
 
 
 def test_flat_remission_is_the_first_world():
@@ -43,7 +45,7 @@ def test_statistics_find_the_simulated_beams_and_sum_to_one():
     stats = ScanStatistics()
     stats.add(scan)
     s = stats.summary()
-    assert s["rings"] == 16 and abs(s["ring_spacing_deg"] - 26.8 / 15) < 0.1
+    assert s["rings"] == 16 and abs(s["spacing_upper_deg"] - 26.8 / 15) < 0.1 and abs(s["spacing_lower_deg"] - 26.8 / 15) < 0.1
     assert abs(sum(s["range_share"]) - 1.0) < 0.02  # beyond 80 m is left out
     assert list(s["classes"]) == ["unlabeled"]  # no labels: one class of every point
     assert s["points_per_scan"] == len(scan)
@@ -67,7 +69,7 @@ def test_compare_writes_the_table_json_and_plot(tiny_model, tmp_path, capsys):
     synth = tiny_model["data"]
     assert main(["data", "compare", str(synth), str(synth), "--out", str(tmp_path / "c"), "--scans", "4"]) == 0
     table = capsys.readouterr().out
-    assert "| beam rings found / spacing |" in table and "| road |" in table
+    assert "| rings per scan (point order) | 16 | 16 |" in table and "| road |" in table
     d = json.loads((tmp_path / "c" / "compare.json").read_text())
     assert d["real"]["scans"] == 4 and d["synthetic"]["rings"] == 16
     assert (tmp_path / "c" / "compare.png").stat().st_size > 10_000

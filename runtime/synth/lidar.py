@@ -30,17 +30,24 @@ _REMISSION_MEAN: dict[int, float] = {
     RAW["bicycle"]: 0.18, RAW["motorcycle"]: 0.20, RAW["person"]: 0.28, RAW["bicyclist"]: 0.24,
 }
 
-# remission per raw id as the real SemanticKITTI scans show it, mean and std (the "measured"
-# model): the classes present in the three real scans of sequence 00 take their measured figures
-# (docs/data.md, `diffssc data compare`); the others keep their flat mean with the median real
-# spread, 0.13. Only statistics of the real scans shape the world; no real label trains a net.
-_REMISSION_MEASURED: dict[int, tuple[float, float]] = {
-    RAW["road"]: (0.22, 0.12), RAW["parking"]: (0.30, 0.08), RAW["sidewalk"]: (0.30, 0.08),
-    RAW["terrain"]: (0.31, 0.11), RAW["building"]: (0.43, 0.15), RAW["fence"]: (0.30, 0.12),
-    RAW["vegetation"]: (0.33, 0.13), RAW["trunk"]: (0.31, 0.14), RAW["pole"]: (0.20, 0.17),
-    RAW["traffic-sign"]: (0.36, 0.24), RAW["car"]: (0.15, 0.19), RAW["moving-car"]: (0.15, 0.19),
+# remission per raw id as the real SemanticKITTI scans show it (the "measured" model): the share
+# of returns that read exactly 0, then the mean and std of the others (the three real scans of
+# sequence 00, docs/data.md, `diffssc data compare`). Vehicles take the car's figures; classes
+# absent there keep their flat mean with the median real figures (5 % zeros, spread 0.11). Only
+# statistics of the real scans shape the world; no real label trains a net.
+_CAR = (0.45, 0.27, 0.18)
+_REMISSION_MEASURED: dict[int, tuple[float, float, float]] = {
+    RAW["road"]: (0.13, 0.24, 0.086), RAW["parking"]: (0.018, 0.305, 0.073),
+    RAW["sidewalk"]: (0.016, 0.306, 0.070), RAW["building"]: (0.024, 0.438, 0.137),
+    RAW["fence"]: (0.041, 0.311, 0.107), RAW["lane-marking"]: (0.022, 0.40, 0.159),
+    RAW["vegetation"]: (0.036, 0.343, 0.112), RAW["trunk"]: (0.063, 0.329, 0.120),
+    RAW["terrain"]: (0.043, 0.324, 0.096), RAW["pole"]: (0.273, 0.273, 0.140),
+    RAW["traffic-sign"]: (0.10, 0.40, 0.24), RAW["car"]: _CAR, RAW["moving-car"]: _CAR,
+    RAW["truck"]: _CAR, RAW["other-vehicle"]: _CAR,
 }
-_MEDIAN_REAL_SPREAD = 0.13
+_MEDIAN_REAL = (0.05, 0.11)
+#: real remission is stored in steps of 0.01
+REMISSION_STEP = 0.01
 
 
 def _remission_lut() -> np.ndarray:
@@ -50,18 +57,17 @@ def _remission_lut() -> np.ndarray:
     return lut
 
 
-def _measured_luts() -> tuple[np.ndarray, np.ndarray]:
-    mean = _remission_lut().copy()  # [260]
-    std = np.full(260, _MEDIAN_REAL_SPREAD, np.float64)  # [260]
-    for raw, (m, s) in _REMISSION_MEASURED.items():
-        mean[raw], std[raw] = m, s
-    for a in (mean, std):
-        a.setflags(write=False)
-    return mean, std
+def _measured_luts() -> np.ndarray:
+    lut = np.stack([np.full(260, _MEDIAN_REAL[0]), _remission_lut(), np.full(260, _MEDIAN_REAL[1])], axis=1)  # [260, 3]
+    for raw, figures in _REMISSION_MEASURED.items():
+        lut[raw] = figures
+    lut.setflags(write=False)
+    return lut
 
 
 REMISSION_LUT: np.ndarray = _remission_lut()
-REMISSION_MEASURED_MEAN, REMISSION_MEASURED_STD = _measured_luts()
+#: [260, 3]: zero share, mean and std of the non-zero returns, per raw id
+REMISSION_MEASURED: np.ndarray = _measured_luts()
 REMISSION_MODELS = ("measured", "flat")
 BEAM_LAYOUTS = ("uniform", "hdl64e")
 #: Where the HDL-64E's upper block of lasers ends (degrees).
@@ -71,17 +77,20 @@ HDL64E_SPLIT_DEG = -8.33
 def draw_remission(raw: np.ndarray, z: np.ndarray, model: str = "measured", noise: float = 0.05) -> np.ndarray:
     """Remission ``[N]`` in [0, 1] of points of raw ids ``raw [N]`` from standard normals ``z [N]``.
 
-    ``measured``: a gamma distribution with the class's measured mean and std, drawn by the
-    quantile of ``z`` (skewed as real remission is: many dark returns and a bright tail, e.g. a
-    car's paint against its plates and lights). ``flat``: the class mean + ``noise`` * z."""
+    ``measured``: by the quantile ``u`` of ``z``, a return reads 0 when ``u`` falls in the class's
+    zero share, else the gamma distribution with the class's non-zero mean and std (skewed as
+    real remission is), in steps of 0.01 as the real scans store it. ``flat``: the class mean +
+    ``noise`` * z."""
     if model == "flat":
         return np.clip(REMISSION_LUT[raw] + noise * z, 0.0, 1.0)
     from scipy.special import gammaincinv, ndtr
 
-    m, s = REMISSION_MEASURED_MEAN[raw], REMISSION_MEASURED_STD[raw]  # [N], [N]
-    shape, scale = (m / s) ** 2, s * s / m
-    u = np.clip(ndtr(z), 1e-12, 1.0 - 1e-12)
-    return np.clip(gammaincinv(shape, u) * scale, 0.0, 1.0)
+    zero, m, s = REMISSION_MEASURED[raw].T  # [N] each
+    u = ndtr(z)  # [N] in (0, 1)
+    v = np.clip((u - zero) / (1.0 - zero), 1e-12, 1.0 - 1e-12)  # the quantile among the non-zero returns
+    r = gammaincinv((m / s) ** 2, v) * (s * s / m)
+    r = np.maximum(np.round(r / REMISSION_STEP) * REMISSION_STEP, REMISSION_STEP)  # a non-zero return reads >= 0.01
+    return np.where(u < zero, 0.0, np.clip(r, 0.0, 1.0))
 
 
 @dataclass
@@ -93,9 +102,12 @@ class LidarConfig(ConfigSection):
         azimuth_steps: horizontal samples per revolution.
         max_range / min_range: metres; farther/closer hits give no return.
         range_noise: Gaussian sigma (m) along the ray.
-        remission: ``measured`` (per-class distributions of real scans, :func:`draw_remission`) or
-            ``flat`` (the first world: class mean + Gaussian ``remission_noise``).
+        remission: ``flat`` (class mean + Gaussian ``remission_noise``: the world the shipped
+            model was trained in) or ``measured`` (per-class distributions of real scans,
+            :func:`draw_remission`).
         layout: beam elevations, ``uniform`` or ``hdl64e`` (two blocks, as the real sensor).
+        vegetation_depth: mean depth (m, exponential) a ray travels into foliage before it
+            returns (0: foliage is a hard surface, as the first world; draws nothing).
         height: sensor height above the ground (m), KITTI 1.73.
     """
 
@@ -107,8 +119,9 @@ class LidarConfig(ConfigSection):
     min_range: float = 1.0
     range_noise: float = 0.02
     remission_noise: float = 0.05
-    remission: str = "measured"
+    remission: str = "flat"
     layout: str = "uniform"
+    vegetation_depth: float = 0.0
 
     def __post_init__(self) -> None:
         if self.layout not in BEAM_LAYOUTS:
@@ -304,8 +317,11 @@ def simulate_scan(scene: Scene, pose: np.ndarray, cfg: LidarConfig, rng: np.rand
     hits = raycast(scene, pose, cfg)
     keep = np.isfinite(hits.range)  # [R]
     rng_m = hits.range[keep] + rng.normal(0.0, cfg.range_noise, int(keep.sum()))  # [N]
-    pts = cfg.directions()[keep] * rng_m[:, None]  # [N, 3]
     raw = hits.raw[keep]
+    if cfg.vegetation_depth > 0:  # foliage is porous: a ray ends somewhere inside the crown or hedge
+        veg = raw == RAW["vegetation"]
+        rng_m[veg] += rng.exponential(cfg.vegetation_depth, int(veg.sum()))
+    pts = cfg.directions()[keep] * rng_m[:, None]  # [N, 3]
     rem = draw_remission(raw, rng.normal(0.0, 1.0, len(raw)), cfg.remission, cfg.remission_noise)  # [N]
     scan = np.concatenate([pts, rem[:, None]], axis=1).astype(np.float32)  # [N, 4]
     label = raw.astype(np.uint32) | (hits.inst[keep].astype(np.uint32) << 16)  # [N]

@@ -170,7 +170,8 @@ class SceneConfig(ConfigSection):
         on both ends).   *_per_100m: mean object counts per 100 m and side.
         curb_height: the sidewalks stand this high above the road (m; 0: one flat ground, as
             the first world).   hedges_per_100m: hedges (vegetation boxes) on the terrain band.
-        The last two draw after everything else, so at 0 the scene keeps its bytes.
+        vegetation_lots: the share of building lots that hold a wall of vegetation instead.
+        These three draw nothing at 0, so the scene keeps its bytes.
     """
 
     seed: int = 0
@@ -188,6 +189,7 @@ class SceneConfig(ConfigSection):
     moving_cars: int = 2
     curb_height: float = 0.0
     hedges_per_100m: float = 0.0
+    vegetation_lots: float = 0.0
 
 
 @dataclass
@@ -345,7 +347,11 @@ def _buildings(ctx: _Ctx, cfg: SceneConfig) -> None:
             depth = float(rng.uniform(8, 15))
             yb = ctx.building_y + float(rng.uniform(0, 2))
             ys = sorted((side * yb, side * (yb + depth)))
-            b.box((xs, ys[0], 0.0), (xs + ln, ys[1], float(rng.uniform(hmin, hmax))), RAW["building"])
+            height = float(rng.uniform(hmin, hmax))
+            if cfg.vegetation_lots > 0 and rng.random() < cfg.vegetation_lots:  # a lot of trees and hedges
+                b.box((xs, ys[0], 0.0), (xs + ln, ys[1], min(height, float(rng.uniform(2.0, 7.0)))), RAW["vegetation"])
+            else:
+                b.box((xs, ys[0], 0.0), (xs + ln, ys[1], height), RAW["building"])
             xs += ln
             gap = float(rng.uniform(2, 12))
             if gap > 4 or rng.random() < 0.3:  # fence across the gap
