@@ -14,7 +14,8 @@ from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth import SPLIT_SEEDS
 from diffssc_commands.data import synth_main
 from diffssc_runtime.synth.lidar import LidarConfig, raycast, simulate_scan
-from diffssc_runtime.synth.scene import RAW, SYNTH_CLASSES, SceneBuilder, SceneConfig
+from diffssc_runtime.synth.scene import RAW, SYNTH_CLASSES, SceneBuilder
+from diffssc_runtime.synth.street import SceneConfig
 from diffssc_runtime.synth.sequence import SynthConfig, build_sequence, synthetic_tr, write_sequence
 
 

@@ -20,7 +20,8 @@ from ..config_base import ConfigSection
 from ..errors import InputError
 from ..io_utils import atomic_write_bytes
 from .lidar import LidarConfig, simulate_scan
-from .scene import EgoPath, Scene, SceneConfig, generate_scene
+from .scene import EgoPath, Scene
+from .street import SceneConfig, generate_scene
 
 
 @dataclass(frozen=True)
