@@ -171,7 +171,7 @@ def test_the_shipped_segmenter_on_the_real_scans(kitti_full, capsys):
 
 
 #: What the shipped segmenter scores at least on each real scan (README, "The real scan").
-SHIPPED_ACCURACY, SHIPPED_MIOU = 58.0, 23.0
+SHIPPED_ACCURACY, SHIPPED_MIOU = 64.0, 28.5
 
 
 # -- the world's sensor and street options ---------------------------------------------------
