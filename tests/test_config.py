@@ -35,10 +35,14 @@ def test_old_style_dict_loads_without_retired_keys() -> None:
 
 
 def test_shipped_model_configs_load() -> None:
-    """The shipped model's checkpoints still hold the retired keys (its manifest and config_*.json
-    were re-exported without them) and all three load as the same configs."""
+    """The manifest, config_*.json and the checkpoints of the shipped model load as the same
+    configs. (The checkpoints' weights were written before the retired keys were retired; their
+    safetensors metadata still holds them, the old-style configs above.)"""
+    from safetensors import safe_open
+
     manifest = json.loads((MODEL / "manifest.json").read_text())
-    saved = json.loads((MODEL / "checkpoints" / "diffusion" / "config.json").read_text())
+    with safe_open(str(MODEL / "checkpoints" / "diffusion" / "model.safetensors"), framework="pt") as f:
+        saved = json.loads(f.metadata()["config"])
     assert saved["guidance"]["cond_source"] == "gt_noisy" and "plan_parts" not in saved["denoiser"]["unet"]
     for net, d in manifest["configs"].items():
         assert Config.from_dict(d).to_dict() == load_config(MODEL / f"config_{net}.json").to_dict()
