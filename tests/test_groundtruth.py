@@ -19,7 +19,7 @@ from diffssc_commands.data import synth_main
 def gt_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("gt")
     args = argparse.Namespace(out=str(root), sequences=1, frames=10, seed=7, first_sequence=0,
-                              beams=64, azimuth_steps=1000, no_gt=True)
+                              beams=64, azimuth_steps=1000, no_gt=True, world=None)
     assert synth_main(args) == 0
     assert not (root / "sequences" / "00" / "voxels").exists()
     assert cli_main(["data", "gt", "--root", str(root), "--sequence", "00", "--every", "5"]) == 0
