@@ -6,7 +6,9 @@ load once per actor and every actor completes scans with ``--threads`` intra-op 
 write the outputs (atomically, on a file system the driver shares: the local disk, or NFS /
 Lustre on a cluster); the driver alone writes the journal, so the files and the journal are
 those of the single-process run. An actor that dies (killed, out of memory, node lost) is
-restarted by Ray and its scan retried; what it left half-written is removed at the end.
+restarted by Ray and its scan retried; what it left half-written is removed at the end. A local
+instance this run started is stopped with the run, and a watchdog process stops it if the
+driver is killed (SIGKILL leaves Ray's agents running otherwise).
 """
 
 from __future__ import annotations
@@ -71,7 +73,69 @@ def _init(ray: Any, options: RayOptions) -> bool:
     else:
         kwargs = {"address": options.address, "log_to_driver": False}
     ray.init(**kwargs)
+    if options.address is None:
+        _watch_local_ray(_descendants(os.getpid()))
     return True
+
+
+#: The watchdog of a local Ray: it waits for its stdin to close (the driver's end, on any exit,
+#: SIGKILL included) and then kills the processes the local instance started.
+_WATCHDOG = """
+import os, signal, sys
+sys.stdin.read()
+for pid in map(int, sys.argv[1:]):
+    try:
+        os.kill(pid, signal.SIGKILL)
+    except OSError:
+        pass
+"""
+
+
+def _descendants(root: int) -> list[int]:
+    """Every process below ``root`` now (from ``/proc``; empty where it cannot be read)."""
+    children: dict[int, list[int]] = {}
+    try:
+        entries = [e for e in os.listdir("/proc") if e.isdigit()]
+    except OSError:
+        return []
+    for e in entries:
+        try:
+            with open(f"/proc/{e}/stat", encoding="ascii", errors="replace") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(e))
+    out, todo = [], [root]
+    while todo:
+        for c in children.get(todo.pop(), []):
+            out.append(c)
+            todo.append(c)
+    return out
+
+
+def _watch_local_ray(pids: list[int]) -> None:
+    """Start the watchdog that stops the local Ray's processes ``pids`` when this driver ends
+    without ``ray.shutdown`` (a SIGKILL leaves Ray's agents running otherwise)."""
+    import subprocess
+    import sys
+
+    if not pids:
+        return
+    watchdog = subprocess.Popen([sys.executable, "-c", _WATCHDOG, *map(str, pids)], stdin=subprocess.PIPE,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    _WATCHDOGS.append(watchdog)  # its stdin stays open for this process's lifetime
+
+
+_WATCHDOGS: list[Any] = []
+
+
+def _stop_watchdogs() -> None:
+    """After ``ray.shutdown``: end the watchdogs without their kill (the pids are gone and may be
+    reused)."""
+    while _WATCHDOGS:
+        w = _WATCHDOGS.pop()
+        w.kill()
+        w.wait()
 
 
 def ray_outcomes(spec: RunSpec, options: RayOptions):  # noqa: ANN201 - returns the run_scans callback
@@ -87,6 +151,7 @@ def ray_outcomes(spec: RunSpec, options: RayOptions):  # noqa: ANN201 - returns 
         finally:
             if started:
                 ray.shutdown()
+                _stop_watchdogs()
 
     return outcomes
 

@@ -105,3 +105,36 @@ def test_two_runs_started_at_once_into_one_out_complete_each_scan_once(tiny_mode
     done = [r["scan"] for r in journal_records(out)[1:] if r["kind"] == "done"]
     assert sorted(done) == ["00/000000", "00/000001", "00/000002", "00/000003"]
     assert os.path.exists(out / "journal.jsonl.lock")
+
+
+def _ray_processes() -> set[int]:
+    found = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if b"ray::" in cmd or b"raylet" in cmd or b"gcs_server" in cmd or b"dashboard" in cmd:
+                found.add(int(entry.name))
+    return found
+
+
+def test_kill9_of_a_ray_driver_leaves_no_ray_process(tiny_model, tmp_path):
+    pytest.importorskip("ray")
+    src = scan_folder(tmp_path / "data", 4)
+    before = _ray_processes()
+    proc = subprocess.Popen([*_complete_argv(tiny_model["model"], src, tmp_path / "out"), "--ray", "--threads", "1"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 120 and not any(b"ray::ScanWorker" in (Path(f"/proc/{p}/cmdline").read_bytes()
+                                                                          if Path(f"/proc/{p}/cmdline").exists() else b"")
+                                                   for p in _ray_processes() - before):
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run ended before a Ray worker started"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 20 and _ray_processes() - before:
+        time.sleep(0.5)
+    assert not _ray_processes() - before, "Ray processes outlived the killed driver"
