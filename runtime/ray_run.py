@@ -72,9 +72,10 @@ def _init(ray: Any, options: RayOptions) -> bool:
         kwargs["num_cpus"] = len(os.sched_getaffinity(0))
     else:
         kwargs = {"address": options.address, "log_to_driver": False}
+    before = set(_descendants(os.getpid()))
     ray.init(**kwargs)
-    if options.address is None:
-        _watch_local_ray(_descendants(os.getpid()))
+    if options.address is None:  # the processes this call started, not the caller's own children
+        _watch_local_ray([p for p in _descendants(os.getpid()) if p not in before])
     return True
 
 
