@@ -81,8 +81,8 @@ def available_memory() -> int | None:
         return None
 
 
-def check_memory(budget: ScanBudget, available: int | None = None) -> None:
-    """Refuse a completion whose estimated peak memory exceeds the memory available."""
+def check_memory(budget: ScanBudget, available: int | None = None) -> ScanBudget:
+    """``budget``, refused when its estimated peak memory exceeds the memory available."""
     from .disk import human_bytes
 
     available = available_memory() if available is None else available
@@ -92,3 +92,4 @@ def check_memory(budget: ScanBudget, available: int | None = None) -> None:
             f"{human_bytes(budget.peak_bytes)} of memory per scan, {human_bytes(available)} is available; "
             "lower --points or --repeats (the model's defaults: leave them out)"
         )
+    return budget

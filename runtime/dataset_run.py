@@ -21,7 +21,6 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from . import formats
-from .budget import scan_budget
 from .disk import DiskFullError, check_free_space
 from .errors import DiffsscError, InputError
 from .io_utils import remove_stale_temporaries
@@ -211,10 +210,8 @@ def record(journal: Journal, spec: RunSpec, outcome: ScanOutcome, summary: RunSu
 def preflight(worker: ScanWorker) -> None:
     """Refuse the run's settings before the first scan: the sampler, steps and memory of one
     completion (``Pipeline.check_options``) and the disk space of one scan's outputs."""
-    spec, pipe = worker.spec, worker.pipe
-    pipe.check_options(spec.options)
-    budget = scan_budget(pipe.manifest, *pipe.upsample_size(spec.options.num_points, spec.options.repeats))
-    check_free_space(spec.out, budget.output_bytes, "one scan's outputs")
+    budget = worker.pipe.check_options(worker.spec.options)
+    check_free_space(worker.spec.out, budget.output_bytes, "one scan's outputs")
 
 
 def run_scans(items: list[ScanItem], spec: RunSpec, shard_name: str = "", overwrite: bool = False,

@@ -118,11 +118,8 @@ class Journal:
             self.lock = None
 
     def _start(self) -> None:
-        if not self.path.is_file() or not _read_records(self.path):
-            try:
-                atomic_write_bytes(self.path, (json.dumps(self.header, sort_keys=True) + "\n").encode())
-            except OSError as exc:
-                raise (disk_full_error(self.path, exc) if is_disk_full(exc) else exc) from None
+        if not self.path.is_file() or not _read_records(self.path):  # atomic: a full disk leaves no 0-byte journal
+            atomic_write_bytes(self.path, (json.dumps(self.header, sort_keys=True) + "\n").encode())
         elif not self.path.read_bytes().endswith(b"\n"):
             self._write("\n")  # end a line torn by a kill before appending
 

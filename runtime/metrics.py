@@ -101,18 +101,30 @@ def class_iou(conf: np.ndarray) -> np.ndarray:
     return tp / (conf.sum(axis=1) + conf.sum(axis=0) - tp + 1e-15)  # [C]
 
 
+def point_confusion(pred: np.ndarray, target: np.ndarray, num_classes: int = NUM_CLASSES) -> np.ndarray:
+    """``[C, C]`` confusion ``conf[pred, target]`` of per-point classes over the labelled points
+    (target != 0)."""
+    target = np.asarray(target).reshape(-1).astype(np.int64)  # [N]
+    mask = target != UNLABELED
+    pred = np.asarray(pred).reshape(-1).astype(np.int64)[mask]
+    return np.bincount(pred * num_classes + target[mask], minlength=num_classes**2).reshape(num_classes, num_classes)
+
+
+def point_scores(conf: np.ndarray) -> tuple[float, float, dict[int, float]]:
+    """``(accuracy, miou, {class: IoU})`` of a point confusion (fractions): the mIoU and the
+    per-class IoU over the classes 1..C-1 present in the target."""
+    present = np.flatnonzero(conf.sum(axis=0)[1:] > 0) + 1  # classes in the target
+    iou = class_iou(conf)  # [C]
+    miou = float(iou[present].mean()) if present.size else 0.0
+    return float(np.trace(conf) / max(int(conf.sum()), 1)), miou, {int(c): float(iou[c]) for c in present}
+
+
 def segmentation_scores(pred: np.ndarray, target: np.ndarray, num_classes: int = NUM_CLASSES) -> dict[str, float]:
     """Point segmentation scores over labelled points (target != 0), for training validation:
     ``accuracy`` and ``miou``, the mean IoU of classes 1..C-1 present in the target (a validation
     batch holds few classes; absent ones would only add zeros)."""
-    target = np.asarray(target).reshape(-1).astype(np.int64)  # [N]
-    mask = target != UNLABELED
-    pred = np.asarray(pred).reshape(-1).astype(np.int64)[mask]
-    conf = np.bincount(pred * num_classes + target[mask], minlength=num_classes**2).reshape(num_classes, num_classes)
-    present = conf.sum(axis=0)[1:] > 0
-    iou = class_iou(conf)[1:]
-    return {"miou": float(iou[present].mean()) if present.any() else 0.0,
-            "accuracy": float(np.trace(conf) / max(int(mask.sum()), 1))}
+    accuracy, miou, _ = point_scores(point_confusion(pred, target, num_classes))
+    return {"miou": miou, "accuracy": accuracy}
 
 
 def ssc_scores(conf: np.ndarray) -> SSCScores:

@@ -37,7 +37,7 @@ from .geometry import NearestIndex
 from .options import CompletionOptions
 from .pyramid import build_pyramid
 from .refinement import propagate
-from .budget import check_memory, scan_budget
+from .budget import ScanBudget, check_memory, scan_budget
 from .samplers import (SamplerConfig, classifier_free_guidance, make_sampler, make_w_diag, residual_sample,
                        seeded_noise)
 from .scans import check_distinct, check_scan_array
@@ -257,14 +257,14 @@ class Pipeline:
 
         return classifier_free_guidance(batched_eps, guidance)
 
-    def check_options(self, opts: CompletionOptions) -> None:
-        """Refuse settings this model cannot run, before any work (:mod:`.budget`): the sampler
-        and its step count, and an anchor whose memory estimate exceeds the memory available."""
+    def check_options(self, opts: CompletionOptions) -> ScanBudget:
+        """The estimated cost of one completion; refuses, before any work (:mod:`.budget`), the
+        sampler and step count this model cannot run and an anchor beyond the memory available."""
         if opts.diffusion:
             self.sampler(opts.sampler, opts.steps)
         w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
         copies = 2 if opts.diffusion and w != 1.0 else 1
-        check_memory(scan_budget(self.manifest, *self.upsample_size(opts.num_points, opts.repeats), copies))
+        return check_memory(scan_budget(self.manifest, *self.upsample_size(opts.num_points, opts.repeats), copies))
 
     def sampler(self, name: str | None, steps: int | None):  # noqa: ANN201
         """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""

@@ -17,17 +17,10 @@ from .errors import InputError
 from .scan_statistics import dataset_scans
 
 
-def _confusion(pred: np.ndarray, target: np.ndarray, c: int) -> np.ndarray:
-    m = target != classes.UNLABELED
-    return np.bincount(pred[m] * c + target[m], minlength=c * c).reshape(c, c)  # [C, C] rows pred
-
-
 def _scores(conf: np.ndarray) -> dict[str, Any]:
-    present = conf.sum(axis=0)[1:] > 0  # [C - 1]
-    iou = metrics.class_iou(conf)[1:]  # [C - 1]
-    per_class = {classes.CLASS_NAMES[i + 1]: round(100 * float(iou[i]), 2) for i in np.flatnonzero(present)}
-    return {"accuracy": round(100 * float(np.trace(conf) / max(int(conf.sum()), 1)), 2),
-            "miou": round(100 * float(iou[present].mean()) if present.any() else 0.0, 2), "per_class": per_class}
+    accuracy, miou, iou = metrics.point_scores(conf)
+    return {"accuracy": round(100 * accuracy, 2), "miou": round(100 * miou, 2),
+            "per_class": {classes.CLASS_NAMES[c]: round(100 * v, 2) for c, v in iou.items()}}
 
 
 def score_segmenter(pipe: Any, root: Path, max_scans: int = 0) -> dict[str, Any]:  # noqa: ANN401 - a Pipeline
@@ -43,7 +36,7 @@ def score_segmenter(pipe: Any, root: Path, max_scans: int = 0) -> dict[str, Any]
         target = classes.learning_map(formats.read_label(label_path, len(scan))).astype(np.int64)  # [N]
         prepared, rows = pipe.prepare_scan(scan)
         pred = pipe.segment(prepared).argmax(axis=1).astype(np.int64)  # [N']
-        conf = _confusion(pred, target[rows], c)
+        conf = metrics.point_confusion(pred, target[rows], c)
         total += conf
         scans.append({"scan": f"{scan_path.parent.parent.name}/{scan_path.stem}", **_scores(conf)})
     return {"scans": scans, "all": _scores(total)}

@@ -60,6 +60,20 @@ def output_bytes(out: Path) -> dict[str, bytes]:
     return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "sequences").rglob("*")) if p.is_file()}
 
 
+def processes_with(*needles: bytes) -> dict[int, bytes]:
+    """``{pid: command line}`` of the running processes whose command line holds any of ``needles``."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                cmd = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if any(n in cmd for n in needles):
+                found[int(entry.name)] = cmd
+    return found
+
+
 def temporaries(out: Path) -> list[Path]:
     """Temporary files left anywhere under ``out``."""
     return [p for p in out.rglob("*") if p.name.endswith(".tmp")]

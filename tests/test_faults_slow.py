@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import journal_records, output_bytes, scan_folder, small_config
+from helpers import journal_records, output_bytes, processes_with, scan_folder, small_config
 
 pytestmark = pytest.mark.slow
 
@@ -107,34 +107,23 @@ def test_two_runs_started_at_once_into_one_out_complete_each_scan_once(tiny_mode
     assert os.path.exists(out / "journal.jsonl.lock")
 
 
-def _ray_processes() -> set[int]:
-    found = set()
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if b"ray::" in cmd or b"raylet" in cmd or b"gcs_server" in cmd or b"dashboard" in cmd:
-                found.add(int(entry.name))
-    return found
+#: What the processes of a local Ray instance have in their command lines.
+RAY_PROCESSES = (b"ray::", b"raylet", b"gcs_server", b"dashboard")
 
 
 def test_kill9_of_a_ray_driver_leaves_no_ray_process(tiny_model, tmp_path):
     pytest.importorskip("ray")
     src = scan_folder(tmp_path / "data", 4)
-    before = _ray_processes()
+    before = set(processes_with(*RAY_PROCESSES))
     proc = subprocess.Popen([*_complete_argv(tiny_model["model"], src, tmp_path / "out"), "--ray", "--threads", "1"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 120 and not any(b"ray::ScanWorker" in (Path(f"/proc/{p}/cmdline").read_bytes()
-                                                                          if Path(f"/proc/{p}/cmdline").exists() else b"")
-                                                   for p in _ray_processes() - before):
+    while time.monotonic() - t0 < 120 and not (set(processes_with(b"ray::ScanWorker")) - before):
         time.sleep(0.2)
     assert proc.poll() is None, "the run ended before a Ray worker started"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 20 and _ray_processes() - before:
+    while time.monotonic() - t0 < 20 and set(processes_with(*RAY_PROCESSES)) - before:
         time.sleep(0.5)
-    assert not _ray_processes() - before, "Ray processes outlived the killed driver"
+    assert not set(processes_with(*RAY_PROCESSES)) - before, "Ray processes outlived the killed driver"

@@ -15,6 +15,7 @@ ray = pytest.importorskip("ray") if os.environ.get("CI", "").lower() != "true" e
 
 from helpers import journal_records as _journal  # noqa: E402
 from helpers import output_bytes as _outputs  # noqa: E402
+from helpers import processes_with  # noqa: E402
 from helpers import scan_folder as _folder  # noqa: E402
 from helpers import temporaries as _temporaries  # noqa: E402
 
@@ -38,16 +39,7 @@ def _spec(model: Path, out: Path) -> RunSpec:
 
 
 def _actor_pids() -> list[int]:
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if b"ray::ScanWorker" in cmd:
-                pids.append(int(entry.name))
-    return pids
+    return list(processes_with(b"ray::ScanWorker"))
 
 
 def test_ray_gives_the_local_bytes_and_survives_a_killed_worker(tiny_model, tmp_path, local_ray):
