@@ -19,6 +19,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "data compare": ("diffssc_commands.data", "compare_main", None),
     "train": ("diffssc.train", "train_main", "train"),
     "export": ("diffssc_export.onnx_export", "export_main", "export"),
+    "import lidiff": ("diffssc_export.lidiff_export", "import_main", "export"),
     "verify": ("diffssc_export.verify", "verify_main", "export"),
     "complete": ("diffssc_commands.complete", "complete_main", None),
     "evaluate": ("diffssc_commands.evaluate", "evaluate_main", None),
@@ -158,6 +159,24 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--allow-mixed", action="store_true",
                    help="export checkpoints trained with configs that disagree (refused by default, naming them)")
     e.set_defaults(target="export")
+
+
+def _add_import(sub: argparse._SubParsersAction) -> None:
+    """`diffssc import lidiff`."""
+    imp = sub.add_parser("import", help="import weights of other implementations (LiDiff, ScoreLiDAR)")
+    isub = imp.add_subparsers(dest="import_command", required=True)
+    li = isub.add_parser("lidiff", help="LiDiff / ScoreLiDAR Lightning checkpoints -> ONNX model folder (docs/lidiff.md)")
+    li.add_argument("--diffusion", required=True, metavar="CKPT", help="diff_net.ckpt (LiDiff, or ScoreLiDAR's student)")
+    li.add_argument("--refine", default=None, metavar="CKPT", help="refine_net.ckpt (LiDiff's refinement MinkUNet)")
+    li.add_argument("--out", required=True, metavar="MODEL_DIR", help="model folder to write")
+    li.add_argument("--layout", choices=["auto", "lidiff", "scorelidar"], default="auto",
+                    help="state-dict layout (auto: scorelidar when generator.* keys are present)")
+    li.add_argument("--steps", type=int, default=None, help="DPM-Solver++ steps (default: the checkpoint's s_steps; 8 "
+                                                             "for ScoreLiDAR)")
+    li.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight (default: the "
+                                                                  "checkpoint's train.uncond_w; 2 for ScoreLiDAR)")
+    li.add_argument("--overwrite", action="store_true", help="replace an existing MODEL_DIR")
+    li.set_defaults(target="import lidiff")
 
 
 def _add_verify(sub: argparse._SubParsersAction) -> None:
@@ -311,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The whole command line; one function a command."""
     p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_data, _add_train, _add_export, _add_verify, _add_complete, _add_evaluate, _add_calibrate,
+    for add in (_add_data, _add_train, _add_export, _add_import, _add_verify, _add_complete, _add_evaluate, _add_calibrate,
                 _add_bench, _add_demo, _add_info, _add_results):
         add(sub)
     return p

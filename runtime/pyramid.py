@@ -123,6 +123,14 @@ def pyramid_levels(points: np.ndarray, voxel_size: float, levels: int, batch: np
             raise InputError(f"batch must have shape [{coords.shape[0]}], got {batch.shape}")
         coords = coords.copy()
         coords[:, 0] += batch * BATCH_STRIDE
+    return coord_levels(coords, voxel_size, levels)
+
+
+def coord_levels(coords: np.ndarray, voxel_size: float, levels: int) -> Levels:
+    """The voxel sets of every level over integer point coordinates ``[N, 3]`` (already
+    quantized, e.g. rounded as LiDiff does: ``diffssc_runtime.lidiff.inputs``)."""
+    if levels < 1:
+        raise InputError(f"levels must be >= 1, got {levels}")
     vox = voxelize_coords(coords)
     downs: list[Downsample] = []
     for _ in range(levels - 1):

@@ -1,0 +1,216 @@
+"""``diffssc import lidiff``: LiDiff / ScoreLiDAR checkpoints -> ONNX graphs + manifest +
+safetensors, run torch-free by ``diffssc_runtime.lidiff``.
+
+Three graphs (BatchNorm folded into the convs, ``diffssc.models.lidiff.fold_batchnorm``):
+
+- ``encoder``: ``points [N_c, 3]`` + its pyramid -> ``part_feats [M_16, cs4]``;
+- ``denoiser``: ``x_t [N, 3]``, ``t [1]``, ``part_feats [R, cs4]`` + pyramid + ``match_s{s}``
+  -> ``eps [N, 3]`` (classifier-free guidance: two tiled copies in one call);
+- ``refiner`` (with ``--refine``): ``points [N, 3]`` + pyramid -> ``offsets [N, 3 k]``.
+
+The schedule, solver steps and guidance weight come from the checkpoint's hyper-parameters
+(``diff.*``, ``train.uncond_w``), with ``--steps`` / ``--guidance`` overriding them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from diffssc.models.lidiff import LidiffDenoiser, LidiffEncoder, LidiffRefiner, fold_batchnorm, lidiff_widths
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.io_utils import atomic_write_bytes
+from diffssc_runtime.lidiff.inputs import LEVELS, denoiser_inputs, encoder_inputs, lidiff_levels, match_names
+from diffssc_runtime.lidiff.manifest import FORMAT, FORMAT_VERSION, GRAPH_LEADING
+from diffssc_runtime.lidiff.sampler import VPSolverConfig
+from diffssc_runtime.pyramid import pyramid_names, pyramid_plans
+
+from .lidiff_checkpoint import LAYOUTS, REFINE_PREFIX, check_prefixes, detect_layout, load_state, read_checkpoint
+from .onnx_export import export_onnx
+from .specs import GraphSpec, pyramid_axes, random_cloud
+
+__all__ = ["ImportedNets", "graph_spec", "import_lidiff", "import_main", "load_nets"]
+
+#: Published defaults where a checkpoint's hyper-parameters are silent (LiDiff's config.yaml and
+#: its completion pipeline; ScoreLiDAR's pipeline: 8 steps, guidance 2).
+DEFAULTS = {"resolution": 0.05, "num_points": 180000, "max_range": 50.0, "min_range": 3.5, "out_dim": 96,
+            "t_steps": 1000, "beta_start": 3.5e-5, "beta_end": 0.007}
+LAYOUT_SAMPLING = {"lidiff": {"steps": 50, "guidance": 6.0}, "scorelidar": {"steps": 8, "guidance": 2.0}}
+RESOLUTION = 0.05
+
+
+def encoder_input_names() -> list[str]:
+    """The encoder's inputs: the pyramid without the transposed convs' plans (it has no decoder)."""
+    return [n for n in pyramid_names(LEVELS) if not n.startswith("up_")]
+
+
+def graph_spec(name: str, part_channels: int = 256) -> GraphSpec:
+    """The export spec of one LiDiff graph (names, symbolic axes, dummy inputs at 0.05 m;
+    ``part_channels``: the encoder's output width, ``cs4``)."""
+    axes_all = pyramid_axes(LEVELS)
+    if name in ("encoder", "refiner"):
+        names = encoder_input_names() if name == "encoder" else pyramid_names(LEVELS)
+        axes = {"points": {0: "num_points"}, **{n: axes_all[n] for n in names}}
+
+        def dummy(seed: int, n: int = 3000) -> dict[str, np.ndarray]:
+            pts = random_cloud(seed, n).astype(np.float32)
+            tensors = pyramid_plans(lidiff_levels(pts, RESOLUTION), 1, 1).tensors
+            return {"points": pts, **{k: tensors[k] for k in names}}
+
+        return GraphSpec(name, list(axes), ["part_feats" if name == "encoder" else "offsets"], axes, dummy=dummy)
+    if name != "denoiser":
+        raise InputError(f"unknown LiDiff graph {name!r}")
+    axes = {"x_t": {0: "num_points"}, "t": {}, "part_feats": {0: "num_part_rows"}, **axes_all,
+            **{m: {0: f"num_voxels_s{m.split('_s')[1]}"} for m in match_names()}}
+
+    def dummy_den(seed: int, n: int = 3000) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng(seed)
+        part = random_cloud(seed, n // 3).astype(np.float32)
+        x = (np.repeat(part, 3, axis=0) + rng.normal(0, 0.3, (3 * (n // 3), 3))).astype(np.float32)
+        cond, null = encoder_inputs(part, RESOLUTION), encoder_inputs(np.zeros((4, 3), np.float32), RESOLUTION)
+        feats = rng.normal(size=(cond.num_rows + null.num_rows, part_channels)).astype(np.float32)
+        return {"x_t": np.concatenate([x, x]), "t": np.array([500], np.int64), "part_feats": feats,
+                **denoiser_inputs(x, [cond, null], RESOLUTION)}
+
+    return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy_den)
+
+
+class ImportedNets:
+    """The torch nets of one import (eval mode, unfolded) and what configures them."""
+
+    def __init__(self, encoder: LidiffEncoder, denoiser: LidiffDenoiser, refiner: LidiffRefiner | None,
+                 settings: dict[str, Any]) -> None:
+        self.encoder, self.denoiser, self.refiner, self.settings = encoder, denoiser, refiner, settings
+
+    def graphs(self) -> dict[str, nn.Module]:
+        out: dict[str, nn.Module] = {"encoder": self.encoder, "denoiser": self.denoiser}
+        if self.refiner is not None:
+            out["refiner"] = self.refiner
+        return out
+
+
+def _get(hp: dict, section: str, key: str, default: Any) -> Any:
+    value = (hp.get(section) or {}).get(key) if isinstance(hp.get(section), dict) else None
+    return default if value is None else value
+
+
+def _settings(hp: dict, layout: str, steps: int | None, guidance: float | None, path: Path) -> dict[str, Any]:
+    """Schedule, solver, guidance and data settings from the hyper-parameters (``diff``,
+    ``train``, ``data``, ``model``), published defaults where absent, overrides applied."""
+    beta_func = _get(hp, "diff", "beta_func", "linear")
+    sampling = LAYOUT_SAMPLING[layout]
+    t_steps = int(_get(hp, "diff", "t_steps", DEFAULTS["t_steps"]))
+    s_default = sampling["steps"] if layout == "scorelidar" else int(_get(hp, "diff", "s_steps", sampling["steps"]))
+    solver = VPSolverConfig(
+        num_train_timesteps=t_steps, beta_start=float(_get(hp, "diff", "beta_start", DEFAULTS["beta_start"])),
+        beta_end=float(_get(hp, "diff", "beta_end", DEFAULTS["beta_end"])),
+        steps=int(steps if steps is not None else s_default),
+    )
+    w = guidance if guidance is not None else (
+        sampling["guidance"] if layout == "scorelidar" else float(_get(hp, "train", "uncond_w", sampling["guidance"])))
+    resolution = float(_get(hp, "data", "resolution", DEFAULTS["resolution"]))
+    if abs(resolution - RESOLUTION) > 1e-12:
+        raise InputError(f"{path}: data.resolution = {resolution}; the import supports LiDiff's {RESOLUTION} m")
+    return {
+        "layout": layout, "solver": solver.to_dict(), "guidance": float(w),
+        "training_beta_func": str(beta_func),
+        "resolution": resolution, "num_points": int(_get(hp, "data", "num_points", DEFAULTS["num_points"])),
+        "max_range": float(_get(hp, "data", "max_range", DEFAULTS["max_range"])),
+        "min_range": DEFAULTS["min_range"], "out_dim": int(_get(hp, "model", "out_dim", DEFAULTS["out_dim"])),
+    }
+
+
+def load_nets(diffusion: str | Path, refine: str | Path | None = None, layout: str = "auto",
+              steps: int | None = None, guidance: float | None = None) -> ImportedNets:
+    """Read the checkpoints and load the nets (strict key table, ``load_state``)."""
+    ckpt = read_checkpoint(diffusion)
+    layout = detect_layout(ckpt) if layout == "auto" else layout
+    if layout not in LAYOUTS:
+        raise InputError(f"unknown layout {layout!r}; choose auto, {', '.join(LAYOUTS)}")
+    enc_prefix, den_prefix, refuse = LAYOUTS[layout]
+    skipped = check_prefixes(ckpt, (enc_prefix, den_prefix), refuse)
+    settings = _settings(ckpt.hparams, layout, steps, guidance, ckpt.path)
+    settings["skipped_nets"] = skipped
+    encoder, denoiser = LidiffEncoder(3, settings["out_dim"]).eval(), LidiffDenoiser(3, settings["out_dim"]).eval()
+    load_state(encoder, ckpt, enc_prefix, "partial encoder (MinkGlobalEnc)")
+    load_state(denoiser, ckpt, den_prefix, "denoiser (MinkUNetDiff)")
+    refiner = None
+    if refine is not None:
+        rck = read_checkpoint(refine)
+        check_prefixes(rck, (REFINE_PREFIX,), True)
+        up = int(_get(rck.hparams, "train", "up_factor", 6))
+        refiner = LidiffRefiner(3, 3 * up).eval()
+        load_state(refiner, rck, REFINE_PREFIX, "refinement net (MinkUNet)")
+        settings["up_factor"] = up
+    return ImportedNets(encoder, denoiser, refiner, settings)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def import_lidiff(diffusion: str | Path, out_dir: str | Path, refine: str | Path | None = None,
+                  layout: str = "auto", steps: int | None = None, guidance: float | None = None,
+                  overwrite: bool = False) -> Path:
+    """Import the checkpoints into the model folder ``out_dir`` (written in a temporary folder
+    beside it and renamed into place: no partial model folder is ever left)."""
+    from safetensors.torch import save_file
+
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise InputError(f"{out_dir} exists; pass --overwrite to replace it")
+    nets = load_nets(diffusion, refine, layout, steps, guidance)
+    tmp = out_dir.with_name(f".{out_dir.name}.import-tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    graphs = {}
+    for name, module in nets.graphs().items():
+        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp / f"{name}.safetensors"))
+        spec = graph_spec(name, lidiff_widths(nets.settings["out_dim"])[4])
+        folded = fold_batchnorm(_copy(module))
+        export_onnx(folded, spec, spec.dummy(0), tmp / f"{name}.onnx", leading=GRAPH_LEADING[name])
+        graphs[name] = {"file": f"{name}.onnx", "weights": f"{name}.safetensors", "inputs": spec.inputs,
+                        "outputs": spec.outputs}
+    sources = {"diffusion": {"file": Path(diffusion).name, "sha256": _sha256(Path(diffusion))}}
+    if refine is not None:
+        sources["refine"] = {"file": Path(refine).name, "sha256": _sha256(Path(refine))}
+    manifest = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, **nets.settings,
+        "widths": lidiff_widths(nets.settings["out_dim"]), "graphs": graphs, "sources": sources,
+        "semantics": "none: the LiDiff family completes geometry only; classes come from a segmenter "
+                     "(diffssc complete --segmenter MODEL) or are left unlabelled",
+        "files": {f.name: _sha256(f) for f in sorted(tmp.iterdir())},
+    }
+    atomic_write_bytes(tmp / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+    if out_dir.exists():
+        shutil.rmtree(out_dir)
+    tmp.rename(out_dir)
+    return out_dir
+
+
+def _copy(module: nn.Module) -> nn.Module:
+    import copy
+
+    return copy.deepcopy(module).eval()
+
+
+def import_main(args: argparse.Namespace) -> int:
+    """`diffssc import lidiff`."""
+    out = import_lidiff(args.diffusion, args.out, args.refine, args.layout, args.steps, args.guidance, args.overwrite)
+    manifest = json.loads((out / "manifest.json").read_text())
+    solver = manifest["solver"]
+    print(f"imported {manifest['layout']} ({', '.join(manifest['graphs'])}) into {out}: "
+          f"DPM-Solver++ {solver['algorithm']} order {solver['solver_order']}, {solver['steps']} steps of T = "
+          f"{solver['num_train_timesteps']}, guidance {manifest['guidance']}")
+    if manifest.get("skipped_nets"):
+        print("skipped nets of the distillation checkpoint: "
+              + ", ".join(f"{k} ({v} keys)" for k, v in manifest["skipped_nets"].items()))
+    return 0
