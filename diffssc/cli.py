@@ -175,6 +175,9 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
                                                              "for ScoreLiDAR)")
     li.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight (default: the "
                                                                   "checkpoint's train.uncond_w; 2 for ScoreLiDAR)")
+    li.add_argument("--segmenter", default=None, metavar="MODEL_DIR",
+                    help="diffssc model whose segmenter labels the input points (default: the shipped model; "
+                         "'none': output unlabeled)")
     li.add_argument("--overwrite", action="store_true", help="replace an existing MODEL_DIR")
     li.set_defaults(target="import lidiff")
 

@@ -153,47 +153,87 @@ def load_nets(diffusion: str | Path, refine: str | Path | None = None, layout: s
     return ImportedNets(encoder, denoiser, refiner, settings)
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def import_lidiff(diffusion: str | Path, out_dir: str | Path, refine: str | Path | None = None,
                   layout: str = "auto", steps: int | None = None, guidance: float | None = None,
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, segmenter: str | Path | None = None) -> Path:
     """Import the checkpoints into the model folder ``out_dir`` (written in a temporary folder
-    beside it and renamed into place: no partial model folder is ever left)."""
-    from safetensors.torch import save_file
-
+    beside it and renamed into place: no partial model folder is ever left). ``segmenter``: the
+    diffssc model whose segmenter graph is copied to label the input (None: the shipped model
+    when found; ``"none"``: no segmenter)."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise InputError(f"{out_dir} exists; pass --overwrite to replace it")
     nets = load_nets(diffusion, refine, layout, steps, guidance)
+    seg_source = _segmenter_source(segmenter)
     tmp = out_dir.with_name(f".{out_dir.name}.import-tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    graphs = {}
-    for name, module in nets.graphs().items():
-        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp / f"{name}.safetensors"))
-        spec = graph_spec(name, lidiff_widths(nets.settings["out_dim"])[4])
-        folded = fold_batchnorm(_copy(module))
-        export_onnx(folded, spec, spec.dummy(0), tmp / f"{name}.onnx", leading=GRAPH_LEADING[name])
-        graphs[name] = {"file": f"{name}.onnx", "weights": f"{name}.safetensors", "inputs": spec.inputs,
-                        "outputs": spec.outputs}
-    sources = {"diffusion": {"file": Path(diffusion).name, "sha256": _sha256(Path(diffusion))}}
-    if refine is not None:
-        sources["refine"] = {"file": Path(refine).name, "sha256": _sha256(Path(refine))}
-    manifest = {
-        "format": FORMAT, "format_version": FORMAT_VERSION, **nets.settings,
-        "widths": lidiff_widths(nets.settings["out_dim"]), "graphs": graphs, "sources": sources,
-        "semantics": "none: the LiDiff family completes geometry only; classes come from a segmenter "
-                     "(diffssc complete --segmenter MODEL) or are left unlabelled",
-        "files": {f.name: _sha256(f) for f in sorted(tmp.iterdir())},
-    }
-    atomic_write_bytes(tmp / "manifest.json", (json.dumps(manifest, indent=2, sort_keys=True) + "\n").encode())
+    try:
+        _write_folder(tmp, nets, diffusion, refine, seg_source)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
     if out_dir.exists():
         shutil.rmtree(out_dir)
     tmp.rename(out_dir)
     return out_dir
+
+
+def _segmenter_source(segmenter: str | Path | None) -> Path | None:
+    """The diffssc model folder whose segmenter labels the input (``none``: no segmenter;
+    None: the shipped model when it is found)."""
+    from diffssc_runtime.shipped import shipped_model
+
+    if segmenter == "none":
+        return None
+    try:
+        folder = Path(segmenter) if segmenter is not None else shipped_model()
+    except InputError:
+        return None
+    from diffssc_runtime.sessions import read_manifest
+
+    manifest = read_manifest(folder)
+    if not (folder / manifest["graphs"]["segmenter"]["file"]).is_file():
+        raise InputError(f"--segmenter {folder}: the folder has no segmenter graph of its own (a distilled student "
+                         "borrows it); name its base model folder")
+    return folder
+
+
+def _write_folder(tmp: Path, nets: ImportedNets, diffusion: str | Path, refine: str | Path | None,
+                  seg_source: Path | None) -> None:
+    """Weights, graphs (each embedding the manifest), the segmenter copy and the manifest."""
+    from safetensors.torch import save_file
+
+    from diffssc_runtime.sessions import MANIFEST_KEY, file_sha256
+
+    weights = hashlib.sha256()
+    for name, module in nets.graphs().items():
+        save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp / f"{name}.safetensors"))
+        (tmp / f"{name}.safetensors").chmod(0o644)
+        weights.update(file_sha256(tmp / f"{name}.safetensors").encode())
+    sources = {"diffusion": {"file": Path(diffusion).name, "sha256": file_sha256(Path(diffusion))}}
+    if refine is not None:
+        sources["refine"] = {"file": Path(refine).name, "sha256": file_sha256(Path(refine))}
+    specs = {name: graph_spec(name, lidiff_widths(nets.settings["out_dim"])[4]) for name in nets.graphs()}
+    core = {
+        "format": FORMAT, "format_version": FORMAT_VERSION, **nets.settings, "weights_sha256": weights.hexdigest(),
+        "widths": lidiff_widths(nets.settings["out_dim"]), "sources": sources,
+        "graphs": {name: {"file": f"{name}.onnx", "weights": f"{name}.safetensors", "inputs": spec.inputs,
+                          "outputs": spec.outputs} for name, spec in specs.items()},
+        "semantics": "none: the LiDiff family completes geometry only; the input points are labelled by the "
+                     "segmenter (or --labels) and each output point takes its nearest input point's class",
+        "segmenter": {"folder": "segmenter", "source": seg_source.name} if seg_source is not None else None,
+    }
+    meta = {MANIFEST_KEY: json.dumps(core, sort_keys=True)}
+    for name, module in nets.graphs().items():
+        export_onnx(fold_batchnorm(_copy(module)), specs[name], specs[name].dummy(0), tmp / f"{name}.onnx",
+                    metadata=meta, leading=GRAPH_LEADING[name])
+    if seg_source is not None:
+        (tmp / "segmenter").mkdir()
+        for f in ("manifest.json", json.loads((seg_source / "manifest.json").read_text())["graphs"]["segmenter"]["file"]):
+            shutil.copy2(seg_source / f, tmp / "segmenter" / f)
+    files = {f.name: file_sha256(f) for f in sorted(tmp.iterdir()) if f.is_file()}
+    atomic_write_bytes(tmp / "manifest.json", (json.dumps({**core, "files": files}, indent=2, sort_keys=True) + "\n").encode())
 
 
 def _copy(module: nn.Module) -> nn.Module:
@@ -204,7 +244,8 @@ def _copy(module: nn.Module) -> nn.Module:
 
 def import_main(args: argparse.Namespace) -> int:
     """`diffssc import lidiff`."""
-    out = import_lidiff(args.diffusion, args.out, args.refine, args.layout, args.steps, args.guidance, args.overwrite)
+    out = import_lidiff(args.diffusion, args.out, args.refine, args.layout, args.steps, args.guidance, args.overwrite,
+                        args.segmenter)
     manifest = json.loads((out / "manifest.json").read_text())
     solver = manifest["solver"]
     print(f"imported {manifest['layout']} ({', '.join(manifest['graphs'])}) into {out}: "

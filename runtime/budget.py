@@ -57,10 +57,15 @@ def widest_layer(manifest: dict[str, Any]) -> int:
 def scan_budget(manifest: dict[str, Any], num_points: int, repeats: int, copies: int = 1) -> ScanBudget:
     """The cost of completing one scan with an anchor of ``num_points x repeats`` points and
     ``copies`` denoiser copies per pass (2 with classifier-free guidance, else 1)."""
-    anchor = int(num_points) * int(repeats)
-    per_point = POINT_BYTES + POINT_CHANNEL_BYTES * widest_layer(manifest) * copies
     k = int(manifest.get("refiner", {}).get("k", 1))
-    classes = int(manifest["num_classes"])
+    return anchor_budget(int(num_points) * int(repeats), widest_layer(manifest), copies, k, int(manifest["num_classes"]))
+
+
+def anchor_budget(anchor: int, widest: int, copies: int, k: int, classes: int) -> ScanBudget:
+    """The cost of a completion over ``anchor`` points with a denoiser whose widest layer has
+    ``widest`` channels, ``copies`` copies per pass, ``k`` refined points per point and
+    ``classes`` classes in the outputs."""
+    per_point = POINT_BYTES + POINT_CHANNEL_BYTES * widest * copies
     out_points = INPUT_POINTS_BOUND + anchor * k
     return ScanBudget(anchor, BASE_BYTES + anchor * per_point, VOLUME_BYTES + out_points * (OUTPUT_POINT_BYTES + 2 * classes))
 

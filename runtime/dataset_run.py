@@ -77,7 +77,17 @@ class ScanOutcome:
 
 
 def load_pipeline(spec: RunSpec) -> Pipeline:
-    """The run's ``Pipeline`` with the support gate ``spec.gate`` chose."""
+    """The run's ``Pipeline`` with the support gate ``spec.gate`` chose (a ``LidiffPipeline``
+    for a folder of imported LiDiff-family weights)."""
+    from .lidiff.manifest import is_lidiff_model
+
+    if is_lidiff_model(spec.model_dir):
+        from .lidiff.pipeline import LidiffPipeline
+
+        if spec.gate not in ("model", "none"):
+            raise InputError("--support-gate: imported LiDiff models have no support gate; leave it out")
+        return LidiffPipeline.from_dir(spec.model_dir, spec.threads, spec.provider, precision=spec.precision,  # type: ignore[return-value]
+                                       cpu_arena=spec.cpu_arena)
     pipe = Pipeline.from_dir(spec.model_dir, spec.threads, spec.provider, load_gate=spec.gate == "model",
                              precision=spec.precision, cpu_arena=spec.cpu_arena)
     if spec.gate not in ("model", "none"):

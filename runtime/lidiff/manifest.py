@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -13,7 +12,8 @@ FORMAT = "diffssc-lidiff"
 FORMAT_VERSION = 1
 #: Positional (non-index) inputs of each graph: the rest are the pyramid and match tensors.
 GRAPH_LEADING = {"encoder": 1, "denoiser": 3, "refiner": 1}
-REQUIRED = ("layout", "solver", "guidance", "resolution", "num_points", "max_range", "min_range", "graphs", "files")
+REQUIRED = ("layout", "solver", "guidance", "resolution", "num_points", "max_range", "min_range", "widths", "graphs",
+            "files", "weights_sha256")
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "GRAPH_LEADING", "is_lidiff_model", "read_lidiff_manifest"]
 
@@ -28,22 +28,16 @@ def is_lidiff_model(model_dir: str | Path) -> bool:
 
 
 def read_lidiff_manifest(model_dir: str | Path) -> dict[str, Any]:
-    """The manifest, checked: format and version, required fields, every file's sha256."""
-    model_dir = Path(model_dir)
-    path = model_dir / "manifest.json"
+    """The manifest, checked: format and version, required fields (each graph's sha256 is
+    checked when its session loads, ``sessions.GraphSession``)."""
+    path = Path(model_dir) / "manifest.json"
     try:
         manifest = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise ModelError(f"{path}: unreadable manifest ({exc})") from None
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path}: not a {FORMAT} v{FORMAT_VERSION} manifest; re-run diffssc import lidiff")
     missing = [k for k in REQUIRED if k not in manifest]
     if missing:
         raise ModelError(f"{path}: manifest lacks {', '.join(missing)}; re-run diffssc import lidiff")
-    for name, digest in manifest["files"].items():
-        f = model_dir / name
-        if not f.is_file():
-            raise ModelError(f"{f}: missing from the model folder; re-run diffssc import lidiff")
-        if hashlib.sha256(f.read_bytes()).hexdigest() != digest:
-            raise ModelError(f"{f}: sha256 differs from the manifest (damaged or edited); re-run diffssc import lidiff")
     return manifest
