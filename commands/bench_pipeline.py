@@ -28,10 +28,10 @@ from diffssc_runtime.shipped import shipped_model
 def measure(model: str, threads: int, steps: int | None, provider: str = "cpu", precision: str = "fp32",
             cpu_arena: str = "shared", sampler: str | None = None, guidance: float | None = None) -> dict:
     """One completion of the benchmark scan in this process (the child's job)."""
-    from diffssc_runtime.pipeline import Pipeline
+    from diffssc_runtime.dataset_run import open_model
 
     scan, source = reference_scan()
-    pipe = Pipeline.from_dir(model, threads, provider, precision=precision, cpu_arena=cpu_arena)
+    pipe = open_model(model, threads, provider, precision=precision, cpu_arena=cpu_arena)
     t0 = time.perf_counter()
     res = pipe.complete(scan, CompletionOptions(steps=steps, seed=0, sampler=sampler, guidance=guidance))
     seconds = time.perf_counter() - t0

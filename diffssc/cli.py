@@ -288,6 +288,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     _add_session_flags(b)
     b.add_argument("--config", default=None,
                    help="step/pipeline: a model of this config (tiny, cpu, paper or JSON) with seeded random weights; "
+                        "pipeline: also lidiff / scorelidar (the imported architecture, random weights); "
                         "train: the training config (default: cpu)")
     b.add_argument("--points", type=int, default=None, help="step: denoiser points (default: the model's anchor)")
     b.add_argument("--profile", action="store_true", help="step: add onnxruntime's profile of the denoiser (time by op type)")

@@ -21,7 +21,10 @@ __all__ = ["cache_root", "random_model"]
 #: The modules whose source decides the exported graphs' structure (the nets, the sparse ops and
 #: the exporter; a package stands for all its files). A change to one exports the models anew.
 _GRAPH_SOURCES = ("diffssc.models", "diffssc.sparse", "diffssc.config", "diffssc_export.onnx_export",
-                  "diffssc_export.onnx_ops", "diffssc_export.specs", "diffssc_export.precision")
+                  "diffssc_export.onnx_ops", "diffssc_export.specs", "diffssc_export.precision",
+                  "diffssc_export.lidiff_export", "diffssc_export.lidiff_checkpoint")
+#: Configs that name an imported LiDiff-family architecture (``lidiff_export.random_import``).
+LIDIFF_CONFIGS = ("lidiff", "scorelidar")
 
 
 def _source_digest() -> str:
@@ -58,6 +61,8 @@ def random_model(config: str, seed: int = 0, cache: Path | None = None, precisio
     from .onnx_export import export_model
     from .precision import write_variants
 
+    if config in LIDIFF_CONFIGS:
+        return _random_lidiff(config, seed, cache)
     cfg = load_config(config)
     key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}\nformat={FORMAT_VERSION}\nsource={_source_digest()}".encode())
     key = key.hexdigest()[:12]
@@ -72,4 +77,18 @@ def random_model(config: str, seed: int = 0, cache: Path | None = None, precisio
             export_model(tmp, folder, seed)
     if precision != "fp32" and precision not in read_manifest(folder).get("variants", {}):
         write_variants(folder, [precision])
+    return folder
+
+
+def _random_lidiff(layout: str, seed: int, cache: Path | None) -> Path:
+    """The cached random-weight import of ``layout`` (``random_model``'s LiDiff branch)."""
+    from diffssc_runtime.lidiff.manifest import FORMAT_VERSION
+
+    from .lidiff_export import random_import
+
+    key = hashlib.sha256(f"{layout}\nseed={seed}\nformat={FORMAT_VERSION}\nsource={_source_digest()}".encode())
+    folder = (cache or cache_root()) / "bench-models" / f"{layout}-{key.hexdigest()[:12]}"
+    if not (folder / "manifest.json").is_file():
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        random_import(layout, folder, seed)
     return folder

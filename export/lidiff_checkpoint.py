@@ -30,7 +30,8 @@ from torch import nn
 from diffssc.models.lidiff import ME_TO_OURS
 from diffssc_runtime.errors import InputError
 
-__all__ = ["LAYOUTS", "REFINE_PREFIX", "LidiffCheckpoint", "load_state", "read_checkpoint", "detect_layout"]
+__all__ = ["LAYOUTS", "REFINE_PREFIX", "LidiffCheckpoint", "load_state", "read_checkpoint", "detect_layout",
+           "minkowski_state", "write_checkpoint"]
 
 #: layout -> (encoder prefix, denoiser prefix, refuse keys of other prefixes)
 LAYOUTS: dict[str, tuple[str, str, bool]] = {
@@ -158,3 +159,25 @@ def check_prefixes(ckpt: LidiffCheckpoint, prefixes: tuple[str, ...], refuse_oth
     for k in others:
         counts[k.split(".")[0]] = counts.get(k.split(".")[0], 0) + 1
     return counts
+
+
+def minkowski_state(module: nn.Module, prefix: str) -> dict[str, torch.Tensor]:
+    """``module``'s state dict under ``prefix`` in the published layout: the inverse of
+    :func:`load_state` (kernel rows back in MinkowskiEngine's offset order)."""
+    out = {}
+    for key, value in module.state_dict().items():
+        if key.endswith(".kernel") and value.ndim == 3 and value.shape[0] in ME_TO_OURS:
+            value = value[torch.from_numpy(ME_TO_OURS[value.shape[0]])]
+        out[prefix + key] = value.detach().clone()
+    return out
+
+
+def write_checkpoint(path: str | Path, parts: dict[str, nn.Module], hparams: dict[str, Any]) -> Path:
+    """A Lightning-style checkpoint of ``parts`` (``{prefix: module}``) with ``hparams``, as
+    LiDiff's training writes it (e.g. random weights for the benchmarks, or a round trip)."""
+    state: dict[str, torch.Tensor] = {}
+    for prefix, module in parts.items():
+        state.update(minkowski_state(module, prefix))
+    path = Path(path)
+    torch.save({"state_dict": state, "hyper_parameters": hparams}, path)
+    return path

@@ -37,7 +37,7 @@ from .lidiff_checkpoint import LAYOUTS, REFINE_PREFIX, check_prefixes, detect_la
 from .onnx_export import export_onnx
 from .specs import GraphSpec, pyramid_axes, random_cloud
 
-__all__ = ["ImportedNets", "graph_spec", "import_lidiff", "import_main", "load_nets"]
+__all__ = ["ImportedNets", "graph_spec", "import_lidiff", "import_main", "load_nets", "random_import"]
 
 #: Published defaults where a checkpoint's hyper-parameters are silent (LiDiff's config.yaml and
 #: its completion pipeline; ScoreLiDAR's pipeline: 8 steps, guidance 2).
@@ -240,6 +240,31 @@ def _copy(module: nn.Module) -> nn.Module:
     import copy
 
     return copy.deepcopy(module).eval()
+
+
+def random_import(layout: str, out_dir: str | Path, seed: int = 0) -> Path:
+    """An imported model of ``layout`` (``lidiff``: 50 steps, guidance 6; ``scorelidar``: 8 steps,
+    guidance 2) at the published widths with seeded random weights (speed and memory do not
+    depend on the weights): the checkpoints are written as LiDiff's training writes them and
+    imported like real ones."""
+    import tempfile
+
+    from .lidiff_checkpoint import write_checkpoint
+
+    if layout not in LAYOUTS:
+        raise InputError(f"unknown layout {layout!r}; choose one of {', '.join(LAYOUTS)}")
+    torch.manual_seed(seed)
+    enc_prefix, den_prefix, _ = LAYOUTS[layout]
+    hp = {"diff": {"t_steps": DEFAULTS["t_steps"], "s_steps": LAYOUT_SAMPLING[layout]["steps"],
+                   "beta_start": DEFAULTS["beta_start"], "beta_end": DEFAULTS["beta_end"], "beta_func": "linear"},
+          "train": {"uncond_w": LAYOUT_SAMPLING[layout]["guidance"]}, "model": {"out_dim": DEFAULTS["out_dim"]},
+          "data": {"resolution": RESOLUTION, "num_points": DEFAULTS["num_points"], "max_range": DEFAULTS["max_range"]}}
+    with tempfile.TemporaryDirectory() as tmp:
+        diff = write_checkpoint(Path(tmp) / "diff_net.ckpt", {enc_prefix: LidiffEncoder(3, DEFAULTS["out_dim"]),
+                                                              den_prefix: LidiffDenoiser(3, DEFAULTS["out_dim"])}, hp)
+        ref = write_checkpoint(Path(tmp) / "refine_net.ckpt", {REFINE_PREFIX: LidiffRefiner(3, 18)},
+                               {"train": {"up_factor": 6}})
+        return import_lidiff(diff, out_dir, ref, layout, segmenter="none", overwrite=True)
 
 
 def import_main(args: argparse.Namespace) -> int:

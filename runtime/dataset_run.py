@@ -25,6 +25,7 @@ from .disk import DiskFullError, check_free_space
 from .errors import DiffsscError, InputError
 from .io_utils import remove_stale_temporaries
 from .journal import Journal, file_identity
+from .lidiff.manifest import FORMAT as LIDIFF_FORMAT, is_lidiff_model
 from .options import CompletionOptions
 from .outputs import KINDS, output_paths, remove_outputs, write_outputs
 from .pipeline import Pipeline
@@ -76,21 +77,24 @@ class ScanOutcome:
     fatal: bool = False
 
 
-def load_pipeline(spec: RunSpec) -> Pipeline:
-    """The run's ``Pipeline`` with the support gate ``spec.gate`` chose (a ``LidiffPipeline``
-    for a folder of imported LiDiff-family weights)."""
-    from .lidiff.manifest import is_lidiff_model
-
-    if is_lidiff_model(spec.model_dir):
+def open_model(model_dir: str | Path, threads: int | None = None, provider: str = "cpu", load_gate: bool = True,
+               precision: str = "fp32", cpu_arena: str = "shared") -> Pipeline:
+    """The pipeline of a model folder: a ``Pipeline`` for a diffssc export, a ``LidiffPipeline``
+    (the same interface) for imported LiDiff-family weights (``diffssc import lidiff``)."""
+    if is_lidiff_model(model_dir):
         from .lidiff.pipeline import LidiffPipeline
 
-        if spec.gate not in ("model", "none"):
-            raise InputError("--support-gate: imported LiDiff models have no support gate; leave it out")
-        return LidiffPipeline.from_dir(spec.model_dir, spec.threads, spec.provider, precision=spec.precision,  # type: ignore[return-value]
-                                       cpu_arena=spec.cpu_arena)
-    pipe = Pipeline.from_dir(spec.model_dir, spec.threads, spec.provider, load_gate=spec.gate == "model",
-                             precision=spec.precision, cpu_arena=spec.cpu_arena)
+        return LidiffPipeline.from_dir(model_dir, threads, provider, precision=precision,  # type: ignore[return-value]
+                                       cpu_arena=cpu_arena)
+    return Pipeline.from_dir(model_dir, threads, provider, load_gate=load_gate, precision=precision, cpu_arena=cpu_arena)
+
+
+def load_pipeline(spec: RunSpec) -> Pipeline:
+    """The run's pipeline (``open_model``) with the support gate ``spec.gate`` chose."""
+    pipe = open_model(spec.model_dir, spec.threads, spec.provider, spec.gate == "model", spec.precision, spec.cpu_arena)
     if spec.gate not in ("model", "none"):
+        if pipe.manifest.get("format") == LIDIFF_FORMAT:
+            raise InputError("--support-gate: imported LiDiff models have no support gate; leave it out")
         pipe.support_gate = read_gate(spec.gate, str(pipe.manifest.get("weights_sha256", "")))
     return pipe
 

@@ -1,5 +1,6 @@
 """Fabricated LiDiff-family checkpoints: our nets with seeded random weights and BatchNorm
-statistics, saved under the published state-dict keys with MinkowskiEngine's kernel order."""
+statistics, saved under the published state-dict keys with MinkowskiEngine's kernel order
+(``diffssc_export.lidiff_checkpoint.write_checkpoint``)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from diffssc.models.lidiff import ME_TO_OURS, LidiffDenoiser, LidiffEncoder, LidiffRefiner
+from diffssc.models.lidiff import LidiffDenoiser, LidiffEncoder, LidiffRefiner
+from diffssc_export.lidiff_checkpoint import write_checkpoint
 
 HPARAMS = {
     "diff": {"beta_start": 3.5e-5, "beta_end": 0.007, "beta_func": "linear", "t_steps": 1000, "s_steps": 50},
@@ -29,25 +31,14 @@ def randomize_batchnorm(net: nn.Module, seed: int) -> nn.Module:
     return net.eval()
 
 
-def me_state(net: nn.Module, prefix: str) -> dict[str, torch.Tensor]:
-    """``net``'s state dict under ``prefix`` with kernels in MinkowskiEngine's offset order."""
-    out = {}
-    for key, value in net.state_dict().items():
-        if key.endswith(".kernel") and value.ndim == 3:
-            value = value[torch.from_numpy(ME_TO_OURS[value.shape[0]])]
-        out[prefix + key] = value.clone()
-    return out
-
-
 def fabricate(folder: Path, out_dim: int = 24, seed: int = 0, prefix: str = "model.") -> dict:
     """``diff_net.ckpt`` and ``refine_net.ckpt`` in ``folder``; returns the source nets."""
     torch.manual_seed(seed)
     nets = {"encoder": LidiffEncoder(3, out_dim), "denoiser": LidiffDenoiser(3, out_dim), "refiner": LidiffRefiner(3, 18)}
     for i, net in enumerate(nets.values()):
         randomize_batchnorm(net, seed + i)
-    hp = {**HPARAMS, "model": {"out_dim": out_dim}}
-    state = {**me_state(nets["encoder"], "partial_enc."), **me_state(nets["denoiser"], prefix)}
-    torch.save({"state_dict": state, "hyper_parameters": hp, "epoch": 0}, folder / "diff_net.ckpt")
-    torch.save({"state_dict": me_state(nets["refiner"], "model_refine."),
-                "hyper_parameters": {"train": {"up_factor": 6}, "data": {"resolution": 0.05}}}, folder / "refine_net.ckpt")
+    write_checkpoint(folder / "diff_net.ckpt", {"partial_enc.": nets["encoder"], prefix: nets["denoiser"]},
+                     {**HPARAMS, "model": {"out_dim": out_dim}})
+    write_checkpoint(folder / "refine_net.ckpt", {"model_refine.": nets["refiner"]},
+                     {"train": {"up_factor": 6}, "data": {"resolution": 0.05}})
     return nets

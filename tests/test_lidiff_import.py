@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from lidiff_helpers import HPARAMS, fabricate, me_state
+from lidiff_helpers import HPARAMS, fabricate
 
 from diffssc.models.lidiff import ME_TO_OURS, LidiffDenoiser, fold_batchnorm
 from diffssc_export.lidiff_checkpoint import read_checkpoint
