@@ -1,4 +1,4 @@
-"""Typed configuration of the DiffSSC models and their training (STYLE.md #3, #10).
+"""Typed configuration of the DiffSSC models and their training (docs/design.md, habits 3 and 10).
 
 One :class:`Config` holds every section; ``Config.to_dict()`` is plain JSON and
 ``Config.from_dict`` is its exact inverse (unknown keys raise :class:`InputError`). The config a

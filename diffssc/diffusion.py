@@ -4,7 +4,7 @@ All schedule and sampler math comes from the numpy runtime (`diffssc_runtime.sch
 `diffssc_runtime.samplers`): the tensors here are built FROM :class:`NoiseSchedule` tables and
 the reference sampler drives torch tensors through the SAME array-agnostic sampler classes.
 
-Variable names -> paper notation (paper/diffssc.tex):
+Variable names -> paper notation (docs/paper.md):
 
 ====================  =======================  ===============================================
 code                  paper                    meaning

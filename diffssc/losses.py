@@ -16,7 +16,7 @@ the batch pooled into one population; ``eps_s`` = all semantic channels (the rem
 points pooled likewise. Mean, population std (divide by n) and population skewness
 ``E[(e - mean)^3] / std^3`` of each pool.
 
-Variable names -> paper notation (paper/diffssc.tex, Eq. regularization):
+Variable names -> paper notation (docs/paper.md, Eq. (regularization)):
 
 =============  ===================================  ===========================================
 code           paper                                meaning

@@ -5,9 +5,9 @@ only gather, multiply, reduce and take prefix sums, so the exported ONNX graph i
 Gather / MatMul / ReduceSum / CumSum / Concat and runs in onnxruntime without custom ops and
 without any scatter. ``index_add`` / ``index_put(accumulate=True)`` are never used: they export
 to ScatterND(add), which onnxruntime sums wrongly with repeated indices on 2+ threads
-(DESIGN.md, measured pitfall).
+(docs/design.md, the measured pitfall).
 
-Functional code first (STYLE.md #4), thin modules after. Weights are stored as
+Functional code first (docs/design.md, habit 4), thin modules after. Weights are stored as
 ``[K, C_in, C_out]`` with offsets ordered as in ``diffssc_runtime.geometry``.
 """
 

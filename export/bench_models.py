@@ -62,7 +62,14 @@ def random_model(config: str, seed: int = 0, cache: Path | None = None, precisio
     from .precision import write_variants
 
     if config in LIDIFF_CONFIGS:
-        return _random_lidiff(config, seed, cache)
+        folder = _random_lidiff(config, seed, cache)
+        from diffssc_runtime.lidiff.manifest import read_lidiff_manifest
+
+        if precision != "fp32" and precision not in read_lidiff_manifest(folder).get("variants", {}):
+            from .precision import write_variants
+
+            write_variants(folder, [precision])
+        return folder
     cfg = load_config(config)
     key = hashlib.sha256(f"{cfg.to_json()}\nseed={seed}\nformat={FORMAT_VERSION}\nsource={_source_digest()}".encode())
     key = key.hexdigest()[:12]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import shutil
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from diffssc_runtime.io_utils import atomic_write_bytes
 from diffssc_runtime.lidiff.inputs import LEVELS, denoiser_inputs, encoder_inputs, lidiff_levels, match_names
 from diffssc_runtime.lidiff.manifest import FORMAT, FORMAT_VERSION, GRAPH_LEADING
 from diffssc_runtime.lidiff.sampler import VPSolverConfig
+from diffssc_runtime.options import MAX_GUIDANCE
 from diffssc_runtime.pyramid import pyramid_names, pyramid_plans
 
 from .lidiff_checkpoint import LAYOUTS, REFINE_PREFIX, check_prefixes, detect_layout, load_state, read_checkpoint
@@ -45,6 +47,10 @@ DEFAULTS = {"resolution": 0.05, "num_points": 180000, "max_range": 50.0, "min_ra
             "t_steps": 1000, "beta_start": 3.5e-5, "beta_end": 0.007}
 LAYOUT_SAMPLING = {"lidiff": {"steps": 50, "guidance": 6.0}, "scorelidar": {"steps": 8, "guidance": 2.0}}
 RESOLUTION = 0.05
+#: Parts of every conv plan of the LiDiff graphs (``geometry.conv_plan``; fixed at export): one
+#: part's gathered pairs are alive at a time. With 1 part, ScoreLiDAR's setting (180k points,
+#: two guidance copies) passed 20 GB of memory on the benchmark scan.
+PLAN_PARTS = 8
 
 
 def encoder_input_names() -> list[str]:
@@ -62,7 +68,7 @@ def graph_spec(name: str, part_channels: int = 256) -> GraphSpec:
 
         def dummy(seed: int, n: int = 3000) -> dict[str, np.ndarray]:
             pts = random_cloud(seed, n).astype(np.float32)
-            tensors = pyramid_plans(lidiff_levels(pts, RESOLUTION), 1, 1).tensors
+            tensors = pyramid_plans(lidiff_levels(pts, RESOLUTION), 1, PLAN_PARTS).tensors
             return {"points": pts, **{k: tensors[k] for k in names}}
 
         return GraphSpec(name, list(axes), ["part_feats" if name == "encoder" else "offsets"], axes, dummy=dummy)
@@ -75,10 +81,11 @@ def graph_spec(name: str, part_channels: int = 256) -> GraphSpec:
         rng = np.random.default_rng(seed)
         part = random_cloud(seed, n // 3).astype(np.float32)
         x = (np.repeat(part, 3, axis=0) + rng.normal(0, 0.3, (3 * (n // 3), 3))).astype(np.float32)
-        cond, null = encoder_inputs(part, RESOLUTION), encoder_inputs(np.zeros((4, 3), np.float32), RESOLUTION)
+        cond = encoder_inputs(part, RESOLUTION, PLAN_PARTS)
+        null = encoder_inputs(np.zeros((4, 3), np.float32), RESOLUTION, PLAN_PARTS)
         feats = rng.normal(size=(cond.num_rows + null.num_rows, part_channels)).astype(np.float32)
         return {"x_t": np.concatenate([x, x]), "t": np.array([500], np.int64), "part_feats": feats,
-                **denoiser_inputs(x, [cond, null], RESOLUTION)}
+                **denoiser_inputs(x, [cond, null], RESOLUTION, PLAN_PARTS)}
 
     return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy_den)
 
@@ -114,6 +121,8 @@ def _settings(hp: dict, layout: str, steps: int | None, guidance: float | None, 
         beta_end=float(_get(hp, "diff", "beta_end", DEFAULTS["beta_end"])),
         steps=int(steps if steps is not None else s_default),
     )
+    if guidance is not None and not (math.isfinite(guidance) and 0.0 <= guidance <= MAX_GUIDANCE):
+        raise InputError(f"--guidance must be a finite number in [0, {MAX_GUIDANCE:g}], got {guidance}")
     w = guidance if guidance is not None else (
         sampling["guidance"] if layout == "scorelidar" else float(_get(hp, "train", "uncond_w", sampling["guidance"])))
     resolution = float(_get(hp, "data", "resolution", DEFAULTS["resolution"]))
@@ -147,9 +156,11 @@ def load_nets(diffusion: str | Path, refine: str | Path | None = None, layout: s
         rck = read_checkpoint(refine)
         check_prefixes(rck, (REFINE_PREFIX,), True)
         up = int(_get(rck.hparams, "train", "up_factor", 6))
-        refiner = LidiffRefiner(3, 3 * up).eval()
+        stem = rck.state.get(f"{REFINE_PREFIX}stem.0.kernel")
+        cr = float(stem.shape[-1]) / 32 if stem is not None and stem.ndim == 3 else 1.0  # MinkUNet's width ratio
+        refiner = LidiffRefiner(3, 3 * up, cr).eval()
         load_state(refiner, rck, REFINE_PREFIX, "refinement net (MinkUNet)")
-        settings["up_factor"] = up
+        settings["up_factor"], settings["refiner_cr"] = up, cr
     return ImportedNets(encoder, denoiser, refiner, settings)
 
 
@@ -217,7 +228,7 @@ def _write_folder(tmp: Path, nets: ImportedNets, diffusion: str | Path, refine: 
     specs = {name: graph_spec(name, lidiff_widths(nets.settings["out_dim"])[4]) for name in nets.graphs()}
     core = {
         "format": FORMAT, "format_version": FORMAT_VERSION, **nets.settings, "weights_sha256": weights.hexdigest(),
-        "widths": lidiff_widths(nets.settings["out_dim"]), "sources": sources,
+        "widths": lidiff_widths(nets.settings["out_dim"]), "sources": sources, "plan_parts": PLAN_PARTS,
         "graphs": {name: {"file": f"{name}.onnx", "weights": f"{name}.safetensors", "inputs": spec.inputs,
                           "outputs": spec.outputs} for name, spec in specs.items()},
         "semantics": "none: the LiDiff family completes geometry only; the input points are labelled by the "

@@ -245,8 +245,12 @@ def write_variants(model_dir: str | Path, precisions: list[str]) -> dict:
     """Write the ``precisions`` variants of every graph of ``model_dir`` beside its fp32 files and
     record them in ``manifest.json`` (each file via a temporary file and a rename, the manifest
     last). Returns the new manifest."""
+    from diffssc_runtime.lidiff.manifest import is_lidiff_model, read_lidiff_manifest
+
     model_dir = Path(model_dir)
-    manifest = read_manifest(model_dir)
+    lidiff = is_lidiff_model(model_dir)  # an imported LiDiff-family folder: its own graph list
+    manifest = read_lidiff_manifest(model_dir) if lidiff else read_manifest(model_dir)
+    graphs = tuple(manifest["graphs"]) if lidiff else GRAPHS
     unknown = [p for p in precisions if p not in VARIANT_PRECISIONS]
     if unknown:
         raise ModelError(f"--precision {unknown}: variants are {', '.join(VARIANT_PRECISIONS)} (fp32 is the export itself)")
@@ -254,7 +258,7 @@ def write_variants(model_dir: str | Path, precisions: list[str]) -> dict:
     files = dict(manifest["files"])
     for precision in precisions:
         entry = {}
-        for g in GRAPHS:
+        for g in graphs:
             src = model_dir / manifest["graphs"][g]["file"]
             check_recorded_sha256(src, manifest)
             name = variant_file(src.name, precision)

@@ -1,4 +1,4 @@
-"""One export spec per graph (STYLE.md #6): input/output names, symbolic axes, opset,
+"""One export spec per graph (docs/design.md, habit 6): input/output names, symbolic axes, opset,
 tolerance and a dummy-input builder."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""`diffssc verify MODEL_DIR --checkpoints DIR`: export-and-verify (STYLE.md #7).
+"""`diffssc verify MODEL_DIR --checkpoints DIR`: export-and-verify (docs/design.md, habit 7).
 
 1. Per graph: torch vs onnxruntime (2 threads) on random inputs (the spec's dummy builder) and
    on a real scan (the shared SemanticKITTI scan, else a synthetic one), max abs / rel diff per

@@ -1,8 +1,8 @@
 """SemanticKITTI and SSCBench-KITTI360 class maps, names and colours as vectorised lookup tables.
 
-Source (DESIGN.md "Data and evaluation facts"): semantic-kitti-api `config/semantic-kitti.yaml`
+Source (docs/design.md, "Data and evaluation facts"): semantic-kitti-api `config/semantic-kitti.yaml`
 (`labels`, `learning_map`, `learning_map_inv`, `color_map`). The yaml's colour map is BGR; the
-tables here are RGB and equal the paper's `\\definecolor` lines (paper/diffssc.tex, Fig. legend).
+tables here are RGB and equal the paper's `\\definecolor` lines (the paper's figure legends, docs/paper.md).
 
 Three maps from RAW SemanticKITTI ids (uint16, the low 16 bits of a `.label` value):
 
@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 NUM_CLASSES: int = 20
-"""Learning classes incl. 0 = unlabeled/empty (paper, DESIGN.md)."""
+"""Learning classes incl. 0 = unlabeled/empty (the paper; docs/design.md)."""
 
 UNLABELED: int = 0
 """Learning class 0: unlabeled points (ignored by the segmentation loss), empty voxels."""
@@ -128,7 +128,7 @@ def _raw_colors() -> np.ndarray:
 
 RAW_COLORS_RGB_LUT: np.ndarray = _raw_colors()  # [65536, 3]
 COLORS_RGB: np.ndarray = _readonly(RAW_COLORS_RGB_LUT[LEARNING_MAP_INV_LUT].copy())  # [20, 3]
-"""RGB colour per learning class (class 0 black); equals paper/diffssc.tex \\definecolor."""
+"""RGB colour per learning class (class 0 black); equals the paper's \\definecolor lines (docs/paper.md)."""
 
 
 def _semantic(raw: np.ndarray) -> np.ndarray:

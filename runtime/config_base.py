@@ -1,4 +1,4 @@
-"""One serialisation for every typed config (STYLE.md #3, #10): ``to_dict`` / ``from_dict``
+"""One serialisation for every typed config (docs/design.md, habits 3 and 10): ``to_dict`` / ``from_dict``
 over the dataclass fields, nested sections included, unknown keys rejected by name, scalar
 values checked against the field types (an int is accepted for a float)."""
 

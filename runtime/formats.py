@@ -1,6 +1,6 @@
 """SemanticKITTI / SSC / PLY / NPZ file formats and sequence-folder readers (numpy only).
 
-Facts (DESIGN.md "Data and evaluation facts"):
+Facts (docs/design.md, "Data and evaluation facts"):
 
 - velodyne `.bin`: float32 (x, y, z, remission), 16 bytes per point.
 - `.label`: uint32 per point, semantic = low 16 bits, instance = high 16 bits.
@@ -292,7 +292,7 @@ def write_poses(path: PathLike, poses: np.ndarray) -> None:
 
 
 def camera_to_lidar_poses(poses_cam: np.ndarray, tr: np.ndarray) -> np.ndarray:
-    """LiDAR-frame poses pose_lidar = inv(Tr) @ P @ Tr (DESIGN.md), [M, 4, 4] float64."""
+    """LiDAR-frame poses pose_lidar = inv(Tr) @ P @ Tr (docs/design.md), [M, 4, 4] float64."""
     tr = np.asarray(tr, dtype=np.float64)
     return np.linalg.inv(tr) @ np.asarray(poses_cam, dtype=np.float64) @ tr  # [M, 4, 4]
 

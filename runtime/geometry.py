@@ -1,7 +1,7 @@
 """Voxel geometry and kernel maps in numpy: the data-dependent half of the sparse core.
 
 Everything data-dependent (hashing, neighbour search, voxelization) happens here and enters
-the ONNX graphs as integer index tensors (DESIGN.md, "The export-friendly sparse core"). The
+the ONNX graphs as integer index tensors (docs/design.md, "The export-friendly sparse core"). The
 graphs then only Gather, MatMul, ReduceSum, Concat and CumSum (a ``ConvPlan``; no scatter).
 Training evaluates the same plan's segment sum with one ``index_add_`` (``slot_rows``).
 

@@ -1,6 +1,6 @@
 """SSC scores exactly as semantic-kitti-api `evaluate_completion.py`, plus Chamfer distance.
 
-Scoring (DESIGN.md "Data and evaluation facts"; semantic-kitti-api evaluate_completion.py and
+Scoring (docs/design.md, "Data and evaluation facts"; semantic-kitti-api evaluate_completion.py and
 auxiliary/np_ioueval.py):
 
 - Both grids are mapped raw -> SSC classes (`classes.ssc_map`: 0 empty, 1..19, 255 ignore).

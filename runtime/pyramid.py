@@ -6,7 +6,7 @@ two sides can never disagree about a kernel map. It runs in two parts: ``pyramid
 voxel sets of every level, cheap) and ``pyramid_plans`` (the kernel maps and conv plans), so
 that work needing only the voxel sets (the denoiser's nearest-condition queries) can run on
 another thread while the plans are built. Names follow the stride of each level
-(STYLE.md #5): ``subm_s4_*`` is the submanifold conv at stride 4, ``down_s4s8_*`` the stride-2
+(docs/design.md, habit 5): ``subm_s4_*`` is the submanifold conv at stride 4, ``down_s4s8_*`` the stride-2
 conv from stride 4 to 8 and ``up_s8s4_*`` the decoder's transposed conv back, planned from the
 transpose of the same kernel map. Each conv takes the five ``ConvPlan`` tensors
 (``gather``, ``chunks``, ``pairs``, ``blocks``, ``unperm``).

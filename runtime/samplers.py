@@ -12,7 +12,7 @@ with identity covariance. Samplers therefore know nothing about ``W`` or anchors
 ``q(x_t | x_0) = N(x_0, sigma_t^2 I)``; see docs/sampler_derivation.md (which also explains why
 the paper's VP reverse step, Eq. (denoising), does not apply to this process as is).
 
-Variable names -> notation (docs/sampler_derivation.md, paper/diffssc.tex):
+Variable names -> notation (docs/sampler_derivation.md, docs/paper.md):
 
 =======================  ===================  ===============================================
 code                     notation             meaning

@@ -9,7 +9,7 @@ is indexed by it. Table index ``t`` is the paper's step ``t + 1``: ``betas[t]`` 
 ``abar_{t+1} = prod_{i=1..t+1} alpha_i`` (Eq. diffusion). There is no table entry for the clean
 sample; samplers treat "one step past t = 0" as ``sigma = 0`` (diffusers' ``set_alpha_to_one``).
 
-Variable names -> paper notation (paper/diffssc.tex):
+Variable names -> paper notation (docs/paper.md):
 
 =====================  ===========================  ==========================================
 code                   paper                        meaning

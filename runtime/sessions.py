@@ -1,4 +1,4 @@
-"""onnxruntime sessions of an exported model folder and its manifest (STYLE.md #8).
+"""onnxruntime sessions of an exported model folder and its manifest (docs/design.md, habit 8).
 
 A model folder holds ``segmenter.onnx``, ``condition.onnx``, ``denoiser.onnx``,
 ``refiner.onnx`` and ``manifest.json``; the same manifest is embedded in every ONNX file's
@@ -144,18 +144,19 @@ def variant_file(fp32_file: str, precision: str) -> str:
     return fp32_file if precision == "fp32" else f"{Path(fp32_file).stem}.{precision}.onnx"
 
 
-def graph_files(manifest: dict[str, Any], model_dir: Path, precision: str) -> dict[str, str]:
-    """The file of every graph at ``precision`` (a ``PRECISIONS`` name, ``SessionOptions``
-    checks it); refuses a precision the folder has no variant of."""
+def graph_files(manifest: dict[str, Any], model_dir: Path, precision: str,
+                graphs: tuple[str, ...] = GRAPHS) -> dict[str, str]:
+    """The file of every graph of ``graphs`` at ``precision`` (a ``PRECISIONS`` name,
+    ``SessionOptions`` checks it); refuses a precision the folder has no variant of."""
     if precision == "fp32":
-        return {g: manifest["graphs"][g]["file"] for g in GRAPHS}
+        return {g: manifest["graphs"][g]["file"] for g in graphs}
     variants = manifest.get("variants", {})
     entry = variants.get(precision) if isinstance(variants, dict) else None
-    if not isinstance(entry, dict) or any(not isinstance(entry.get(g), str) for g in GRAPHS):
+    if not isinstance(entry, dict) or any(not isinstance(entry.get(g), str) for g in graphs):
         have = ", ".join(["fp32", *sorted(variants)]) if isinstance(variants, dict) else "fp32"
         raise ModelError(f"{model_dir} has no {precision} variant (it has: {have}); write it with "
                          f"`diffssc export --model {model_dir} --precision {precision}`")
-    return {g: entry[g] for g in GRAPHS}
+    return {g: entry[g] for g in graphs}
 
 
 def file_sha256(path: Path) -> str:

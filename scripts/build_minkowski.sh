@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
-# Build a CPU-only MinkowskiEngine 0.5.4 wheel against the torch of a venv,
-# cache it in build/minkowski/ and install it into that venv.
+# Build a CPU-only MinkowskiEngine 0.5.4 wheel against the torch of a venv, cache it in
+# build/minkowski/TORCH_VERSION/ (ignored) and in the machine's cache
+# (${DIFFSSC_CACHE:-~/.cache/diffssc}/minkowski/TORCH_VERSION/, so a fresh clone on the same
+# machine reuses it), and install it into that venv. MinkowskiEngine is only the reference of
+# the LiDiff import's parity tests (tests/test_lidiff_minkowski.py); nothing else needs it.
 #
 # Usage: scripts/build_minkowski.sh [VENV]   (default: .venv)
 set -euo pipefail
@@ -9,11 +12,13 @@ ME_VERSION=0.5.4
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="$(cd "${1:-$ROOT/.venv}" && pwd)"
 PY="$VENV/bin/python"
-CACHE="$ROOT/build/minkowski"
+TORCH_VERSION="$("$VENV/bin/python" -c "import torch; print(torch.__version__)" 2>/dev/null || true)"
+[[ -n "$TORCH_VERSION" ]] || { echo "torch is not installed in $VENV" >&2; exit 1; }
+# The extension links against this torch's C++ ABI: one wheel per torch version.
+CACHE="$ROOT/build/minkowski/$TORCH_VERSION"
+MACHINE_CACHE="${DIFFSSC_CACHE:-$HOME/.cache/diffssc}/minkowski/$TORCH_VERSION"
 # setup.py runs `pip uninstall MinkowskiEngine` itself: make that the venv's pip.
 export PATH="$VENV/bin:$PATH"
-
-"$PY" -c "import torch" || { echo "torch is not installed in $VENV" >&2; exit 1; }
 
 # System packages: compiler toolchain and OpenBLAS (libopenblas0 is a run-time dependency).
 missing=()
@@ -30,6 +35,13 @@ fi
 # New setuptools lower-cases the wheel name (minkowskiengine-*.whl).
 shopt -s nocaseglob nullglob
 wheels=("$CACHE"/MinkowskiEngine-*.whl)
+if ! ((${#wheels[@]})); then
+    cached=("$MACHINE_CACHE"/MinkowskiEngine-*.whl)
+    if ((${#cached[@]})); then
+        mkdir -p "$CACHE" && cp "${cached[0]}" "$CACHE/"
+        wheels=("$CACHE"/MinkowskiEngine-*.whl)
+    fi
+fi
 
 if ((${#wheels[@]})); then
     echo "Using cached wheel ${wheels[0]}"
@@ -71,6 +83,7 @@ else
     mkdir -p "$CACHE"
     PYTHONPATH="$WORK/wheeltool" "$PY" -m wheel pack -d "$CACHE" "$WORK"/unpacked/*/
     wheels=("$CACHE"/MinkowskiEngine-*.whl)
+    mkdir -p "$MACHINE_CACHE" && cp "${wheels[0]}" "$MACHINE_CACHE/"
 fi
 
 "$PY" -m pip install --no-deps --force-reinstall "${wheels[0]}"

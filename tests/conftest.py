@@ -1,7 +1,7 @@
 """Shared test fixtures.
 
-Real SemanticKITTI data lives outside the repository (non-commercial licence) in
-`../shared/data`. Tests that need it use the `kitti_full` / `kitti_sample` fixtures: they
+Real SemanticKITTI data lives outside the repository (non-commercial licence), in
+`$DIFFSSC_SHARED_DATA` (default: `shared/data` beside the checkout). Tests that need it use the `kitti_full` / `kitti_sample` fixtures: they
 skip locally when the data is absent but FAIL when CI=true, so CI cannot silently skip them.
 """
 

@@ -31,10 +31,12 @@ def randomize_batchnorm(net: nn.Module, seed: int) -> nn.Module:
     return net.eval()
 
 
-def fabricate(folder: Path, out_dim: int = 24, seed: int = 0, prefix: str = "model.") -> dict:
-    """``diff_net.ckpt`` and ``refine_net.ckpt`` in ``folder``; returns the source nets."""
+def fabricate(folder: Path, out_dim: int = 24, seed: int = 0, prefix: str = "model.", cr: float = 0.25) -> dict:
+    """``diff_net.ckpt`` and ``refine_net.ckpt`` in ``folder`` (small widths: ``out_dim``, the
+    refiner's ``cr``); returns the source nets."""
     torch.manual_seed(seed)
-    nets = {"encoder": LidiffEncoder(3, out_dim), "denoiser": LidiffDenoiser(3, out_dim), "refiner": LidiffRefiner(3, 18)}
+    nets = {"encoder": LidiffEncoder(3, out_dim), "denoiser": LidiffDenoiser(3, out_dim),
+            "refiner": LidiffRefiner(3, 18, cr)}
     for i, net in enumerate(nets.values()):
         randomize_batchnorm(net, seed + i)
     write_checkpoint(folder / "diff_net.ckpt", {"partial_enc.": nets["encoder"], prefix: nets["denoiser"]},

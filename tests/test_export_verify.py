@@ -16,7 +16,7 @@ from diffssc_export.verify import VerifyError, verify_model
 from diffssc_runtime.sessions import FORMAT_VERSION, GRAPHS, MANIFEST_KEY
 
 
-#: The one ONNX opset the project specifies (DESIGN.md: torch.onnx.export with opset 20).
+#: The one ONNX opset the project specifies (docs/design.md: torch.onnx.export with opset 20).
 SPECIFIED_OPSET = 20
 
 

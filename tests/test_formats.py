@@ -213,7 +213,7 @@ def test_voxelize_majority_and_tie_break() -> None:
     np.testing.assert_array_equal(grid, grid2)  # order-independent
 
 
-PAPER_RGB = {  # paper/diffssc.tex \definecolor lines
+PAPER_RGB = {  # the paper's \definecolor lines (docs/paper.md)
     "car": (100, 150, 245), "bicycle": (100, 230, 245), "motorcycle": (30, 60, 150),
     "truck": (80, 30, 180), "other-vehicle": (0, 0, 255), "person": (255, 30, 30),
     "bicyclist": (255, 40, 200), "motorcyclist": (150, 30, 90), "road": (255, 0, 255),

@@ -226,3 +226,95 @@ def test_batchnorm_folds_into_the_convs() -> None:
         out = folded(torch.from_numpy(x), torch.tensor([400]), feats, feed)
     assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
     torch.testing.assert_close(out, ref, atol=1e-5 * float(ref.abs().max()), rtol=0)
+
+
+# -- the imported folder, torch-free completion ---------------------------------------------------
+
+REPO = Path(__file__).resolve().parents[1]
+SHIPPED = REPO / "models" / "diffssc-synth-cpu"
+
+
+@pytest.fixture(scope="module")
+def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small-width fabricated LiDiff import (out_dim 24, refiner cr 0.25) through the CLI."""
+    from diffssc.cli import main
+
+    base = tmp_path_factory.mktemp("lidiff_small")
+    fabricate(base)
+    rc = main(["import", "lidiff", "--diffusion", str(base / "diff_net.ckpt"), "--refine", str(base / "refine_net.ckpt"),
+               "--out", str(base / "model"), "--segmenter", str(SHIPPED)])
+    assert rc == 0
+    return base / "model"
+
+
+def test_import_cli_refuses_a_bad_key_and_leaves_no_folder(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from diffssc.cli import main
+
+    bad = _edit(tmp_path, lambda s: s.pop("partial_enc.stage3.0.net.1.bn.weight"))
+    rc = main(["import", "lidiff", "--diffusion", str(bad), "--out", str(tmp_path / "m"), "--segmenter", "none"])
+    assert rc == 2
+    assert "partial_enc.stage3.0.net.1.bn.weight" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.*"))
+
+
+def test_imported_folder_records_settings_and_sources(small_model: Path) -> None:
+    import json
+
+    m = json.loads((small_model / "manifest.json").read_text())
+    assert m["format"] == "diffssc-lidiff" and set(m["graphs"]) == {"encoder", "denoiser", "refiner"}
+    assert m["solver"]["steps"] == 50 and m["solver"]["algorithm"] == "sde-dpmsolver++" and m["guidance"] == 6.0
+    assert m["segmenter"]["source"] == SHIPPED.name and (small_model / "segmenter" / "segmenter.onnx").is_file()
+    assert len(m["sources"]["diffusion"]["sha256"]) == 64
+    from diffssc.cli import main
+
+    assert main(["info", str(small_model)]) == 0
+
+
+def test_complete_runs_torch_free_on_a_real_scan(small_model: Path, kitti_full: Path, tmp_path: Path) -> None:
+    scan = kitti_full / "sequences" / "00" / "velodyne" / "000000.bin"
+    script = (
+        "import sys; sys.modules['torch'] = None\n"
+        "from diffssc.cli import main\n"
+        f"sys.exit(main(['complete', {str(scan)!r}, '--model', {str(small_model)!r}, '--out', {str(tmp_path)!r},"
+        " '--points', '4000', '--steps', '2', '--no-png']))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    res = np.load(tmp_path / "sequences" / "00" / "predictions" / "000000.npz")
+    assert res["points"].shape[1] == 3 and res["points"].shape[0] % 6 == 0  # 6 refined points per point
+    assert res["points"].shape[0] > 6 * 2000
+    assert len(np.unique(res["labels"])) > 3  # classes of the copied segmenter, by nearest input point
+    assert "dpmsolver++ sde-dpmsolver++" in str(res["settings"])
+
+
+@pytest.mark.parametrize("flags,match", [
+    (["--sampler", "ddim"], "samples with its DPM-Solver"),
+    (["--stages", "no-diffusion"], "refines the diffusion output only"),
+    (["--no-carve"], "--no-carve has no effect"),
+])
+def test_options_an_imported_model_does_not_have_are_refused(small_model: Path, tmp_path: Path, flags: list,
+                                                             match: str, capsys: pytest.CaptureFixture) -> None:
+    from diffssc.cli import main
+
+    scan = tmp_path / "s.bin"
+    np.random.default_rng(0).uniform(-20, 20, (5000, 4)).astype(np.float32).tofile(scan)
+    assert main(["complete", str(scan), "--model", str(small_model), "--out", str(tmp_path / "o"), *flags]) == 2
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "o" / "sequences").exists()
+
+
+def test_int8_variant_of_an_imported_model(small_model: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from diffssc_export.precision import write_variants
+    from diffssc_runtime.lidiff.pipeline import LidiffPipeline
+
+    model = tmp_path / "model"
+    shutil.copytree(small_model, model)
+    write_variants(model, ["int8"])
+    fp32, int8 = LidiffPipeline.from_dir(model), LidiffPipeline.from_dir(model, precision="int8")
+    assert int8.sessions["denoiser"].path.name == "denoiser.int8.onnx"
+    part = np.random.default_rng(0).uniform(-8, 8, (3000, 3)).astype(np.float32)
+    a, b = fp32.encode(part)[1], int8.encode(part)[1]
+    rel = np.sqrt(((a - b) ** 2).mean() / (a ** 2).mean())
+    assert 0 < rel < 0.05, rel

@@ -8,6 +8,7 @@ max abs error <= 1e-4 of the output's RMS, nearest-voxel matching and slicing in
 
 Runs where MinkowskiEngine imports (``scripts/build_minkowski.sh``, run by ``.ci/run``);
 skipped with the reason elsewhere, and failed instead when ``DIFFSSC_REQUIRE_MINKOWSKI=1``.
+Slow (about 95 s on 2 cores): ``make test-slow``.
 """
 
 from __future__ import annotations
@@ -32,11 +33,13 @@ from lidiff_helpers import HPARAMS, randomize_batchnorm
 from minkowski_reference import MEDenoiser, MEEncoder, MERefiner, tensor_field
 
 from diffssc.models.denoiser import maps_to_torch
-from diffssc_export.lidiff_export import import_lidiff, load_nets
+from diffssc_export.lidiff_export import PLAN_PARTS, import_lidiff, load_nets
 from diffssc_runtime.formats import read_scan
 from diffssc_runtime.lidiff.inputs import STRIDES, denoiser_inputs, encoder_inputs, lidiff_levels
 from diffssc_runtime.lidiff.pipeline import LidiffPipeline, farthest_point_sample
 from diffssc_runtime.pyramid import pyramid_plans
+
+pytestmark = pytest.mark.slow
 
 OUT_DIM = 96  # the published width
 PARTIAL = 1500  # farthest points per scan (LiDiff: 18 000), repeated 10 times
@@ -107,7 +110,7 @@ def test_encoder_per_stage_and_onnx(imported: dict) -> None:
     for k, x_init in enumerate(imported["scans"]):
         got, ref = {}, {}
         hs = _hooks(ours, ENC_STAGES, got) + _hooks(me, ENC_STAGES, ref)
-        enc = encoder_inputs(x_init, 0.05)
+        enc = encoder_inputs(x_init, 0.05, PLAN_PARTS)
         with torch.no_grad():
             ours(torch.from_numpy(x_init), maps_to_torch(enc.pyramid.tensors))
             me(tensor_field(x_init))
@@ -126,7 +129,8 @@ def test_denoiser_per_stage_whole_net_and_onnx_with_guidance(imported: dict) -> 
     rng = np.random.default_rng(0)
     for k, (x_init, (t, scale)) in enumerate(zip(imported["scans"], CASES)):
         x = (x_init + scale * rng.standard_normal(x_init.shape)).astype(np.float32)
-        cond, null = encoder_inputs(x_init, 0.05), encoder_inputs(np.zeros((1, 3), np.float32), 0.05)
+        cond = encoder_inputs(x_init, 0.05, PLAN_PARTS)
+        null = encoder_inputs(np.zeros((1, 3), np.float32), 0.05, PLAN_PARTS)
         with torch.no_grad():
             part_c = imported["me"]["encoder"](tensor_field(x_init))
             part_u = imported["me"]["encoder"](tensor_field(np.zeros_like(x_init)))
@@ -138,7 +142,7 @@ def test_denoiser_per_stage_whole_net_and_onnx_with_guidance(imported: dict) -> 
             x_sparse = field.sparse()  # once for both conditions, as LiDiff's classfree_forward
             tt = torch.tensor([t])
             ref_c = me(field, x_sparse, part_c, tt).numpy()
-            feed = denoiser_inputs(x, [cond], 0.05)
+            feed = denoiser_inputs(x, [cond], 0.05, PLAN_PARTS)
             ours_c = ours(torch.from_numpy(x), tt, torch.from_numpy(feats_c), maps_to_torch(feed)).numpy()
             for h in hs:
                 h.remove()
@@ -148,7 +152,7 @@ def test_denoiser_per_stage_whole_net_and_onnx_with_guidance(imported: dict) -> 
             a, b = _match(lv.coords[STRIDES.index(s)] * s, got[name].numpy(), ref[name])
             _check(a, b, f"scan{k}/denoiser/{name}", report)
         _check(ours_c, ref_c, f"scan{k}/denoiser/torch", report)
-        both = denoiser_inputs(x, [cond, null], 0.05)
+        both = denoiser_inputs(x, [cond, null], 0.05, PLAN_PARTS)
         eps = pipe.sessions["denoiser"].run({"x_t": np.concatenate([x, x]), "t": np.array([t], np.int64),
                                              "part_feats": np.concatenate([feats_c, feats_u]), **both})["eps"]
         n = x.shape[0]
@@ -164,7 +168,7 @@ def test_refiner_whole_net_and_onnx(imported: dict) -> None:
         x = np.unique(x_init, axis=0)  # refinement runs on the (cropped) diffusion output: distinct points
         with torch.no_grad():
             ref = me(tensor_field(x)).numpy()
-            tensors = pyramid_plans(lidiff_levels(x, 0.05), 1, 1).tensors
+            tensors = pyramid_plans(lidiff_levels(x, 0.05), 1, PLAN_PARTS).tensors
             got = ours(torch.from_numpy(x), maps_to_torch(tensors)).numpy()
         _check(got, ref, f"scan{k}/refiner/torch", report)
         names = pipe.sessions["refiner"].input_names

@@ -1,4 +1,4 @@
-"""Real SemanticKITTI sample data (../shared/data): counts, poses and registration.
+"""Real SemanticKITTI sample data (``$DIFFSSC_SHARED_DATA``, tests/conftest.py): counts, poses and registration.
 
 These use the `kitti_full` / `kitti_sample` fixtures, which FAIL (not skip) under CI=true when the
 data is missing. The data is never copied into the repository.

@@ -1,5 +1,5 @@
 """The DiffSSC denoiser eps_theta(Y_t, X, t) (paper Fig. 3, Sec. Denoiser Architecture) and
-the adapter that lets the torch reference sampler call it (STYLE.md #1).
+the adapter that lets the torch reference sampler call it (docs/design.md, habit 1).
 
 Input ``y_t [N, 3 + C]`` absolute (xyz metres, semantic logits) -> per-point features -> voxel
 mean at stride 1 -> MinkUNet (:class:`diffssc.sparse.SparseUNet`) with a
@@ -182,7 +182,7 @@ class DenoiserAdapter:
     Holds the prebuilt condition features and their :class:`ConditionIndex`; every call rebuilds
     the pyramid and ``cond_idx`` from the current points (they move). With guidance weight
     ``w != 1`` the cond and uncond passes run as ONE batch of two copies sharing one kernel-map
-    build (DESIGN.md), combined as ``eps_u + w (eps_c - eps_u)`` (LiDiff).
+    build (docs/design.md), combined as ``eps_u + w (eps_c - eps_u)`` (LiDiff).
 
     Args:
         denoiser: the torch module.  cond_rows: ``[S, M_c + 1, H]`` (``DiffusionModel.encode``).

@@ -264,10 +264,10 @@ class LidiffDenoiser(_Trunk):
 
 class LidiffRefiner(_Trunk):
     """``MinkUNet`` of LiDiff's refinement: points ``[N, 3]`` -> ``tanh`` offsets ``[N, 3 k]``
-    (k = ``up_factor`` points per input point, 6 in LiDiff)."""
+    (k = ``up_factor`` points per input point, 6 in LiDiff; widths ``cr`` x the base, 1 in LiDiff)."""
 
-    def __init__(self, in_channels: int = 3, out_channels: int = 18) -> None:
-        cs = lidiff_widths(None)
+    def __init__(self, in_channels: int = 3, out_channels: int = 18, cr: float = 1.0) -> None:
+        cs = lidiff_widths(None, cr)
         super().__init__(in_channels, cs)
         self.last = nn.Sequential(nn.Linear(cs[8], 20), nn.LeakyReLU(0.1), nn.Linear(20, out_channels), nn.Tanh())
 

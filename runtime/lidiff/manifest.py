@@ -13,7 +13,7 @@ FORMAT_VERSION = 1
 #: Positional (non-index) inputs of each graph: the rest are the pyramid and match tensors.
 GRAPH_LEADING = {"encoder": 1, "denoiser": 3, "refiner": 1}
 REQUIRED = ("layout", "solver", "guidance", "resolution", "num_points", "max_range", "min_range", "widths", "graphs",
-            "files", "weights_sha256")
+            "files", "weights_sha256", "plan_parts")
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "GRAPH_LEADING", "is_lidiff_model", "read_lidiff_manifest"]
 

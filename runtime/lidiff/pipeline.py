@@ -33,7 +33,7 @@ from ..pipeline import Completion
 from ..pyramid import build_pyramid, pyramid_plans
 from ..samplers import seeded_noise
 from ..scans import check_distinct, check_scan_array
-from ..sessions import GraphSession, SessionOptions
+from ..sessions import GraphSession, SessionOptions, graph_files
 from .inputs import EncoderIndex, denoiser_inputs, encoder_inputs, lidiff_levels
 from .manifest import read_lidiff_manifest
 from .sampler import VPDPMSolver, VPSolverConfig
@@ -96,20 +96,21 @@ class LidiffPipeline:
         self.manifest, self.sessions, self.segmenter, self.precision = manifest, sessions, segmenter, precision
         self.resolution = float(manifest["resolution"])
         self.part_channels = int(manifest["widths"][4])
+        self.parts = int(manifest["plan_parts"])  # of every conv plan, as exported
 
     @classmethod
     def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
                  load_gate: bool = True, precision: str = "fp32", cpu_arena: str = "shared",
                  io_binding: bool | None = None) -> "LidiffPipeline":
-        """Load the folder's graphs (sha256 and embedded manifest checked); ``load_gate`` is
-        accepted for the interface (these models have no support gate)."""
+        """Load the folder's graphs at ``precision`` (fp32, or a variant written by ``diffssc
+        export --model DIR --precision int8``; sha256 and embedded manifest checked);
+        ``load_gate`` is accepted for the interface (these models have no support gate)."""
         del load_gate
-        if precision != "fp32":
-            raise InputError(f"--precision {precision}: imported LiDiff models have fp32 graphs only")
         model_dir = Path(model_dir)
         manifest = read_lidiff_manifest(model_dir)
         options = SessionOptions(threads, provider, cpu_arena, precision, io_binding)
-        sessions = {name: GraphSession(model_dir / g["file"], manifest, options) for name, g in manifest["graphs"].items()}
+        files = graph_files(manifest, model_dir, precision, tuple(manifest["graphs"]))
+        sessions = {name: GraphSession(model_dir / f, manifest, options) for name, f in files.items()}
         seg = None
         if manifest.get("segmenter"):
             from ..sessions import read_manifest
@@ -175,7 +176,7 @@ class LidiffPipeline:
 
     def encode(self, points: np.ndarray) -> tuple[EncoderIndex, np.ndarray]:
         """The encoder graph over a condition cloud: its index and output rows ``[M_16, cs4]``."""
-        enc = encoder_inputs(points, self.resolution)
+        enc = encoder_inputs(points, self.resolution, self.parts)
         names = self.sessions["encoder"].input_names
         feed = {"points": points.astype(np.float32), **{n: enc.pyramid.tensors[n] for n in names if n != "points"}}
         return enc, self.sessions["encoder"].run(feed)["part_feats"]
@@ -194,7 +195,7 @@ class LidiffPipeline:
         x = x0 + start(x0.shape)
         total = len(solver.timesteps)
         for i, t in enumerate(solver.timesteps):
-            feed = denoiser_inputs(x, encoders, self.resolution)
+            feed = denoiser_inputs(x, encoders, self.resolution, self.parts)
             xt = np.tile(x.astype(np.float32), (len(conds), 1))  # [copies N*, 3]
             eps = self.sessions["denoiser"].run({"x_t": xt, "t": np.array([t], np.int64), "part_feats": feats,
                                                  **feed})["eps"].astype(np.float64)
@@ -216,7 +217,7 @@ class LidiffPipeline:
     def refine(self, points: np.ndarray) -> np.ndarray:
         """The refinement graph: ``k`` points per point ``[M k, 3]``."""
         names = self.sessions["refiner"].input_names
-        tensors = pyramid_plans(lidiff_levels(points, self.resolution), 1, 1).tensors
+        tensors = pyramid_plans(lidiff_levels(points, self.resolution), 1, self.parts).tensors
         offsets = self.sessions["refiner"].run({"points": points, **{n: tensors[n] for n in names if n != "points"}})
         k = int(self.manifest.get("up_factor", 6))
         return (points[:, None, :] + offsets["offsets"].reshape(-1, k, 3)).reshape(-1, 3).astype(np.float32)
