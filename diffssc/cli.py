@@ -178,6 +178,9 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     li.add_argument("--segmenter", default=None, metavar="MODEL_DIR",
                     help="diffssc model whose segmenter labels the input points (default: the shipped model; "
                          "'none': output unlabeled)")
+    li.add_argument("--plan-parts", type=int, default=8, metavar="N",
+                    help="parts of every conv plan (default 8: 180k points with guidance in 7 GB; 1: 8x smaller "
+                         "graphs that load in seconds, for small clouds)")
     li.add_argument("--overwrite", action="store_true", help="replace an existing MODEL_DIR")
     li.set_defaults(target="import lidiff")
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from diffssc_runtime.config_base import ConfigSection, merge_config, to_plain
+from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, merge_config, to_plain
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.formats import V_SPHERE_RADIUS
 from diffssc_runtime.geometry import MAX_PARTS
@@ -89,8 +89,7 @@ class UNetConfig(_Section):
 
     def __post_init__(self) -> None:
         _check_widths("UNetConfig", self.enc, self.dec)
-        if isinstance(self.plan_parts, bool) or not isinstance(self.plan_parts, int) \
-                or not 1 <= self.plan_parts <= MAX_PARTS:
+        if not is_integer(self.plan_parts) or not 1 <= self.plan_parts <= MAX_PARTS:
             raise InputError(f"UNetConfig: plan_parts must be an integer in [1, {MAX_PARTS}], got {self.plan_parts!r}")
 
     @property
@@ -319,7 +318,7 @@ class DistillConfig(_Section):
     teacher_guidance: float = 1.0
 
     def __post_init__(self) -> None:
-        if isinstance(self.teacher_guidance, bool) or not isinstance(self.teacher_guidance, (int, float)):
+        if not is_number(self.teacher_guidance):
             raise InputError(f"distill.teacher_guidance must be a number, got {self.teacher_guidance!r}")
 
 

@@ -222,7 +222,7 @@ def diffusion_example(item: dict[str, Any], rng: np.random.Generator, config: Co
     y = np.concatenate(
         [item["gt_points"][gt_idx], labels_to_logits(item["gt_labels"][gt_idx], c, lm.smoothing, lm.center)], axis=1
     ).astype(np.float32)  # [N*, 3 + C]
-    t_draw = int(rng.integers(0, diffusion.num_train_timesteps))
+    t_draw = int(rng.integers(0, diffusion.num_timesteps))
     t = t_draw if t is None else int(t)
     eps = rng.standard_normal(y.shape).astype(np.float32)  # [N*, 3 + C]
     drop = bool(rng.random() < config.guidance.drop_prob)

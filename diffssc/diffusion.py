@@ -106,7 +106,7 @@ class LocalAnisotropicDiffusion:
     def __init__(self, config: DiffusionConfig | None = None) -> None:
         self.config: DiffusionConfig = config if config is not None else DiffusionConfig()
         self.schedule: NoiseSchedule = NoiseSchedule(self.config.schedule)
-        self.num_train_timesteps: int = self.schedule.num_train_timesteps
+        self.num_timesteps: int = self.schedule.num_timesteps
         self.w_diag: np.ndarray = make_w_diag(self.config.num_classes, self.config.sigma_p, self.config.sigma_s)  # [3 + C]
 
     def make_sampler(self, config: SamplerConfig | dict[str, Any]) -> Sampler:

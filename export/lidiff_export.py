@@ -19,6 +19,7 @@ import hashlib
 import json
 import math
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,7 @@ import torch
 from torch import nn
 
 from diffssc.models.lidiff import LidiffDenoiser, LidiffEncoder, LidiffRefiner, fold_batchnorm, lidiff_widths
+from diffssc_runtime.config_base import is_integer
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io_utils import atomic_write_bytes
 from diffssc_runtime.lidiff.inputs import LEVELS, denoiser_inputs, encoder_inputs, lidiff_levels, match_names
@@ -39,7 +41,7 @@ from .lidiff_checkpoint import LAYOUTS, REFINE_PREFIX, check_prefixes, detect_la
 from .onnx_export import export_onnx
 from .specs import GraphSpec, pyramid_axes, random_cloud
 
-__all__ = ["ImportedNets", "graph_spec", "import_lidiff", "import_main", "load_nets", "random_import"]
+__all__ = ["ImportOptions", "ImportedNets", "graph_spec", "import_lidiff", "import_main", "load_nets", "random_import"]
 
 #: Published defaults where a checkpoint's hyper-parameters are silent (LiDiff's config.yaml and
 #: its completion pipeline; ScoreLiDAR's pipeline: 8 steps, guidance 2).
@@ -47,9 +49,11 @@ DEFAULTS = {"resolution": 0.05, "num_points": 180000, "max_range": 50.0, "min_ra
             "t_steps": 1000, "beta_start": 3.5e-5, "beta_end": 0.007}
 LAYOUT_SAMPLING = {"lidiff": {"steps": 50, "guidance": 6.0}, "scorelidar": {"steps": 8, "guidance": 2.0}}
 RESOLUTION = 0.05
-#: Parts of every conv plan of the LiDiff graphs (``geometry.conv_plan``; fixed at export): one
-#: part's gathered pairs are alive at a time. With 1 part, ScoreLiDAR's setting (180k points,
-#: two guidance copies) passed 20 GB of memory on the benchmark scan.
+#: Parts of every conv plan of the LiDiff graphs (``geometry.conv_plan``; fixed at export), the
+#: default of ``--plan-parts``: one part's gathered pairs are alive at a time. With 1 part,
+#: ScoreLiDAR's setting (180k points, two guidance copies) passed 20 GB of memory on the
+#: benchmark scan, with 8 it peaks at 7 GB; a graph then holds 8x the nodes (about 100k for the
+#: denoiser, 25 s to load a session) (docs/benchmarks.md).
 PLAN_PARTS = 8
 
 
@@ -58,9 +62,9 @@ def encoder_input_names() -> list[str]:
     return [n for n in pyramid_names(LEVELS) if not n.startswith("up_")]
 
 
-def graph_spec(name: str, part_channels: int = 256) -> GraphSpec:
+def graph_spec(name: str, part_channels: int = 256, parts: int = PLAN_PARTS) -> GraphSpec:
     """The export spec of one LiDiff graph (names, symbolic axes, dummy inputs at 0.05 m;
-    ``part_channels``: the encoder's output width, ``cs4``)."""
+    ``part_channels``: the encoder's output width, ``cs4``; ``parts``: of every conv plan)."""
     axes_all = pyramid_axes(LEVELS)
     if name in ("encoder", "refiner"):
         names = encoder_input_names() if name == "encoder" else pyramid_names(LEVELS)
@@ -68,7 +72,7 @@ def graph_spec(name: str, part_channels: int = 256) -> GraphSpec:
 
         def dummy(seed: int, n: int = 3000) -> dict[str, np.ndarray]:
             pts = random_cloud(seed, n).astype(np.float32)
-            tensors = pyramid_plans(lidiff_levels(pts, RESOLUTION), 1, PLAN_PARTS).tensors
+            tensors = pyramid_plans(lidiff_levels(pts, RESOLUTION), 1, parts).tensors
             return {"points": pts, **{k: tensors[k] for k in names}}
 
         return GraphSpec(name, list(axes), ["part_feats" if name == "encoder" else "offsets"], axes, dummy=dummy)
@@ -81,11 +85,11 @@ def graph_spec(name: str, part_channels: int = 256) -> GraphSpec:
         rng = np.random.default_rng(seed)
         part = random_cloud(seed, n // 3).astype(np.float32)
         x = (np.repeat(part, 3, axis=0) + rng.normal(0, 0.3, (3 * (n // 3), 3))).astype(np.float32)
-        cond = encoder_inputs(part, RESOLUTION, PLAN_PARTS)
-        null = encoder_inputs(np.zeros((4, 3), np.float32), RESOLUTION, PLAN_PARTS)
+        cond = encoder_inputs(part, RESOLUTION, parts)
+        null = encoder_inputs(np.zeros((4, 3), np.float32), RESOLUTION, parts)
         feats = rng.normal(size=(cond.num_rows + null.num_rows, part_channels)).astype(np.float32)
         return {"x_t": np.concatenate([x, x]), "t": np.array([500], np.int64), "part_feats": feats,
-                **denoiser_inputs(x, [cond, null], RESOLUTION, PLAN_PARTS)}
+                **denoiser_inputs(x, [cond, null], RESOLUTION, parts)}
 
     return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy_den)
 
@@ -164,23 +168,47 @@ def load_nets(diffusion: str | Path, refine: str | Path | None = None, layout: s
     return ImportedNets(encoder, denoiser, refiner, settings)
 
 
+@dataclass(frozen=True)
+class ImportOptions:
+    """How ``import_lidiff`` reads and exports (the ``diffssc import lidiff`` flags).
+
+    Attributes:
+        layout: ``auto``, ``lidiff`` or ``scorelidar`` (the state-dict prefixes, ``LAYOUTS``).
+        steps, guidance: the folder's default solver steps and guidance weight (None: the
+            checkpoint's hyper-parameters).
+        segmenter: the diffssc model whose segmenter graph is copied to label the input (None:
+            the shipped model when found; ``"none"``: no segmenter).
+        plan_parts: parts of every conv plan (``PLAN_PARTS``).
+    """
+
+    layout: str = "auto"
+    steps: int | None = None
+    guidance: float | None = None
+    segmenter: str | Path | None = None
+    plan_parts: int = PLAN_PARTS
+
+    def __post_init__(self) -> None:
+        from diffssc_runtime.geometry import MAX_PARTS
+
+        if not is_integer(self.plan_parts) or not 1 <= self.plan_parts <= MAX_PARTS:
+            raise InputError(f"--plan-parts must be an integer in [1, {MAX_PARTS}], got {self.plan_parts!r}")
+
+
 def import_lidiff(diffusion: str | Path, out_dir: str | Path, refine: str | Path | None = None,
-                  layout: str = "auto", steps: int | None = None, guidance: float | None = None,
-                  overwrite: bool = False, segmenter: str | Path | None = None) -> Path:
+                  options: ImportOptions | None = None, overwrite: bool = False) -> Path:
     """Import the checkpoints into the model folder ``out_dir`` (written in a temporary folder
-    beside it and renamed into place: no partial model folder is ever left). ``segmenter``: the
-    diffssc model whose segmenter graph is copied to label the input (None: the shipped model
-    when found; ``"none"``: no segmenter)."""
+    beside it and renamed into place: no partial model folder is ever left)."""
+    opts = options or ImportOptions()
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise InputError(f"{out_dir} exists; pass --overwrite to replace it")
-    nets = load_nets(diffusion, refine, layout, steps, guidance)
-    seg_source = _segmenter_source(segmenter)
+    nets = load_nets(diffusion, refine, opts.layout, opts.steps, opts.guidance)
+    seg_source = _segmenter_source(opts.segmenter)
     tmp = out_dir.with_name(f".{out_dir.name}.import-tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        _write_folder(tmp, nets, diffusion, refine, seg_source)
+        _write_folder(tmp, nets, (diffusion, refine), seg_source, opts.plan_parts)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -210,13 +238,14 @@ def _segmenter_source(segmenter: str | Path | None) -> Path | None:
     return folder
 
 
-def _write_folder(tmp: Path, nets: ImportedNets, diffusion: str | Path, refine: str | Path | None,
-                  seg_source: Path | None) -> None:
+def _write_folder(tmp: Path, nets: ImportedNets, checkpoints: tuple[str | Path, str | Path | None],
+                  seg_source: Path | None, parts: int) -> None:
     """Weights, graphs (each embedding the manifest), the segmenter copy and the manifest."""
     from safetensors.torch import save_file
 
     from diffssc_runtime.sessions import MANIFEST_KEY, file_sha256
 
+    diffusion, refine = checkpoints
     weights = hashlib.sha256()
     for name, module in nets.graphs().items():
         save_file({k: v.contiguous() for k, v in module.state_dict().items()}, str(tmp / f"{name}.safetensors"))
@@ -225,10 +254,10 @@ def _write_folder(tmp: Path, nets: ImportedNets, diffusion: str | Path, refine: 
     sources = {"diffusion": {"file": Path(diffusion).name, "sha256": file_sha256(Path(diffusion))}}
     if refine is not None:
         sources["refine"] = {"file": Path(refine).name, "sha256": file_sha256(Path(refine))}
-    specs = {name: graph_spec(name, lidiff_widths(nets.settings["out_dim"])[4]) for name in nets.graphs()}
+    specs = {name: graph_spec(name, lidiff_widths(nets.settings["out_dim"])[4], parts) for name in nets.graphs()}
     core = {
         "format": FORMAT, "format_version": FORMAT_VERSION, **nets.settings, "weights_sha256": weights.hexdigest(),
-        "widths": lidiff_widths(nets.settings["out_dim"]), "sources": sources, "plan_parts": PLAN_PARTS,
+        "widths": lidiff_widths(nets.settings["out_dim"]), "sources": sources, "plan_parts": parts,
         "graphs": {name: {"file": f"{name}.onnx", "weights": f"{name}.safetensors", "inputs": spec.inputs,
                           "outputs": spec.outputs} for name, spec in specs.items()},
         "semantics": "none: the LiDiff family completes geometry only; the input points are labelled by the "
@@ -275,13 +304,13 @@ def random_import(layout: str, out_dir: str | Path, seed: int = 0) -> Path:
                                                               den_prefix: LidiffDenoiser(3, DEFAULTS["out_dim"])}, hp)
         ref = write_checkpoint(Path(tmp) / "refine_net.ckpt", {REFINE_PREFIX: LidiffRefiner(3, 18)},
                                {"train": {"up_factor": 6}})
-        return import_lidiff(diff, out_dir, ref, layout, segmenter="none", overwrite=True)
+        return import_lidiff(diff, out_dir, ref, ImportOptions(layout, segmenter="none"), overwrite=True)
 
 
 def import_main(args: argparse.Namespace) -> int:
     """`diffssc import lidiff`."""
-    out = import_lidiff(args.diffusion, args.out, args.refine, args.layout, args.steps, args.guidance, args.overwrite,
-                        args.segmenter)
+    opts = ImportOptions(args.layout, args.steps, args.guidance, args.segmenter, args.plan_parts)
+    out = import_lidiff(args.diffusion, args.out, args.refine, opts, args.overwrite)
     manifest = json.loads((out / "manifest.json").read_text())
     solver = manifest["solver"]
     print(f"imported {manifest['layout']} ({', '.join(manifest['graphs'])}) into {out}: "

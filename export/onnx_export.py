@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from diffssc.config import NETS
 from diffssc_runtime.io_utils import atomic_path
 
 from .checkpoint_set import check_config_set
@@ -83,9 +84,6 @@ def export_onnx(
         onnx.save_model(model, str(tmp), save_as_external_data=False)
         onnx.checker.check_model(str(tmp), full_check=True)
     return path
-
-
-NETS = ("segmenter", "diffusion", "refiner")
 
 
 def load_trained(checkpoints: str | Path, borrowed: dict[str, Path] | None = None) -> dict[str, tuple[nn.Module, object]]:

@@ -247,10 +247,11 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     raises ``VerifyError`` listing all failures, else returns the report."""
     from diffssc_runtime.pipeline import Pipeline
 
+    from diffssc.config import NETS
     from diffssc_runtime.benchmarks import reference_scan
 
     from .checkpoint_set import check_export_configs, source_mismatch
-    from .onnx_export import NETS, graph_modules, load_trained, weights_sha256
+    from .onnx_export import graph_modules, load_trained, weights_sha256
     from .specs import graph_specs
 
     torch.set_num_threads(threads)

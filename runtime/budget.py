@@ -61,11 +61,12 @@ def scan_budget(manifest: dict[str, Any], num_points: int, repeats: int, copies:
     return anchor_budget(int(num_points) * int(repeats), widest_layer(manifest), copies, k, int(manifest["num_classes"]))
 
 
-def anchor_budget(anchor: int, widest: int, copies: int, k: int, classes: int) -> ScanBudget:
+def anchor_budget(anchor: int, widest: int, copies: int, k: int, classes: int,
+                  channel_bytes: int = POINT_CHANNEL_BYTES) -> ScanBudget:
     """The cost of a completion over ``anchor`` points with a denoiser whose widest layer has
-    ``widest`` channels, ``copies`` copies per pass, ``k`` refined points per point and
-    ``classes`` classes in the outputs."""
-    per_point = POINT_BYTES + POINT_CHANNEL_BYTES * widest * copies
+    ``widest`` channels (``channel_bytes`` per point and channel), ``copies`` copies per pass,
+    ``k`` refined points per point and ``classes`` classes in the outputs."""
+    per_point = POINT_BYTES + channel_bytes * widest * copies
     out_points = INPUT_POINTS_BOUND + anchor * k
     return ScanBudget(anchor, BASE_BYTES + anchor * per_point, VOLUME_BYTES + out_points * (OUTPUT_POINT_BYTES + 2 * classes))
 

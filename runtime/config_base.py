@@ -13,6 +13,16 @@ import numpy as np
 from .errors import InputError
 
 
+def is_integer(value: Any) -> bool:
+    """An integer setting's check: a Python or numpy int, not a bool (``True`` is an int)."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def is_number(value: Any) -> bool:
+    """A real number setting's check: an int or float (numpy's too), not a bool."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
 def to_plain(value: Any) -> Any:
     """JSON-ready value: nested sections -> dicts, sequences -> lists, numpy scalars -> Python."""
     if hasattr(value, "to_dict"):

@@ -66,9 +66,10 @@ def _check_extent(points: np.ndarray, voxel_size: float) -> None:
         )
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False)
 class ConditionIndex:
-    """The condition encoder's pyramid and the nearest-voxel index over its output rows.
+    """The condition encoder's pyramid and the nearest-voxel index over its output rows
+    (mutable: each :func:`denoiser_inputs` call updates its ``memo``; compared by identity).
 
     Attributes:
         pyramid: index tensors of the condition encoder (row ``i`` of its output = voxel ``i``
@@ -87,7 +88,7 @@ class ConditionIndex:
     pyramid: Pyramid
     index: NearestIndex
     num_rows: int
-    memo: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, compare=False, repr=False)
+    memo: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
 
     def voxel_rows(self, stride: int, keys: np.ndarray) -> np.ndarray:
         """The memo's answers ``[M]`` int64 (-1 where not known) for the voxels of ascending

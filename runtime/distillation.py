@@ -86,7 +86,7 @@ def student_grid(teacher: Sampler, student_steps: int) -> StudentGrid:
     idx = np.arange(0, n + 1, k, dtype=np.int64)  # [S + 1]
     ts = teacher.timesteps[idx[:-1]]  # [S]
     cfg = teacher.config
-    own = make_timesteps(teacher.schedule.num_train_timesteps, s, cfg.timestep_spacing, cfg.steps_offset)
+    own = make_timesteps(teacher.schedule.num_timesteps, s, cfg.timestep_spacing, cfg.steps_offset)
     if not np.array_equal(own, ts):
         raise InputError(f"a {s}-step {cfg.timestep_spacing} sampler picks timesteps {own.tolist()}, not the "
                          f"teacher's every-{k}th {ts.tolist()}; choose a step count whose grid nests in the "

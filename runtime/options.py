@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from .config_base import ConfigSection
+from .config_base import ConfigSection, is_integer, is_number
 from .errors import InputError
 from .samplers import SAMPLER_NAMES
 
@@ -27,7 +27,7 @@ MAX_GUIDANCE = 100.0
 def _check_int(value: Any, flag: str, low: int, allow_none: bool = True) -> None:
     if value is None and allow_none:
         return
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+    if not is_integer(value) or value < low:
         raise InputError(f"{flag} must be an integer >= {low}, got {value!r}")
 
 
@@ -75,8 +75,7 @@ class CompletionOptions(ConfigSection):
         _check_choice(self.sampler, "--sampler", SAMPLER_NAMES, allow_none=True)
         if self.guidance is not None:
             g = self.guidance
-            if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) \
-                    or not 0.0 <= g <= MAX_GUIDANCE:
+            if not is_number(g) or not math.isfinite(g) or not 0.0 <= g <= MAX_GUIDANCE:
                 raise InputError(f"--guidance must be a finite number in [0, {MAX_GUIDANCE:g}] "
                                  f"(1 = no guidance), got {g!r}")
         _check_int(self.seed, "--seed", 0, allow_none=False)

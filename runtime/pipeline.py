@@ -142,7 +142,7 @@ class Pipeline:
                 f"scan has {rows.size} points within {r:g} m; subsampling to {MAX_INPUT_POINTS} "
                 "(diffssc_runtime.pipeline.MAX_INPUT_POINTS)", stacklevel=2,
             )
-            rows = rows[np.sort(np.random.default_rng(seed).choice(rows.size, MAX_INPUT_POINTS, replace=False))]
+            rows = rows[subsample_indices(rows.size, MAX_INPUT_POINTS, seed)]
         out = np.zeros((rows.size, 4), np.float32)  # [N', 4]; a scan without remission gets 0
         out[:, : min(scan.shape[1], 4)] = scan[rows, :4]
         return out, rows
@@ -222,7 +222,7 @@ class Pipeline:
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
         cond_rows, cond = self.encode_condition(cond_x)  # [S, M_c + 1, H]
         cnd = {"cond_x": cond_x, **cond.pyramid.tensors}
-        t = self.schedule.num_train_timesteps // 2
+        t = self.schedule.num_timesteps // 2
         noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]
         y_t = self.schedule.add_noise(anchor, t, noise, self.w_diag).astype(np.float32)  # [N*, 3 + C]
         den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_rows": cond_rows,

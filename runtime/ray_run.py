@@ -18,6 +18,7 @@ import warnings
 from dataclasses import dataclass
 from typing import Any, Iterator
 
+from .config_base import is_integer
 from .dataset_run import RunSpec, ScanOutcome, ScanWorker
 from .errors import DiffsscError, InputError
 from .scans import ScanItem
@@ -37,7 +38,7 @@ class RayOptions:
 
     def __post_init__(self) -> None:
         a = self.actors
-        if a is not None and (isinstance(a, bool) or not isinstance(a, int) or a < 1):
+        if a is not None and (not is_integer(a) or a < 1):
             raise InputError(f"--actors must be an integer >= 1, got {a!r}")
 
 

@@ -41,7 +41,7 @@ from typing import Any, Callable, Generic, Sequence, TypeVar
 
 import numpy as np
 
-from .config_base import ConfigSection
+from .config_base import ConfigSection, is_integer
 from .errors import InputError
 from .schedules import NoiseSchedule
 
@@ -61,6 +61,9 @@ __all__ = [
     "sample_loop",
     "ResidualAdapter",
     "make_w_diag",
+    "residual_sample",
+    "classifier_free_guidance",
+    "seeded_noise",
 ]
 
 TIMESTEP_SPACINGS: tuple[str, ...] = ("leading", "trailing", "linspace")
@@ -120,14 +123,12 @@ class SamplerConfig(ConfigSection):
             raise InputError(f"eta must be a float in [0, 1], got {self.eta!r}")
         if self.solver_order not in (1, 2):
             raise InputError(f"solver_order must be 1 or 2, got {self.solver_order!r}")
-        if isinstance(self.steps_offset, bool) or not isinstance(self.steps_offset, int) or (
-            self.steps_offset < 0
-        ):
+        if not is_integer(self.steps_offset) or self.steps_offset < 0:
             raise InputError(f"steps_offset must be an integer >= 0, got {self.steps_offset!r}")
 
 
 def _check_steps(steps: Any, num_train_timesteps: int | None) -> int:
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)):
+    if not is_integer(steps):
         raise InputError(f"sampler steps must be an integer, got {steps!r}")
     upper = "T" if num_train_timesteps is None else str(num_train_timesteps)
     if steps < 1 or (num_train_timesteps is not None and steps > num_train_timesteps):
@@ -224,7 +225,7 @@ class Sampler:
     def set_timesteps(self, steps: int) -> None:
         """Choose ``steps`` descending timesteps (spacing from the config) and reset state."""
         ts = make_timesteps(
-            self.schedule.num_train_timesteps,
+            self.schedule.num_timesteps,
             steps,
             self.config.timestep_spacing,
             self.config.steps_offset,
@@ -410,7 +411,7 @@ def make_sampler(schedule: NoiseSchedule, config: SamplerConfig | dict[str, Any]
     """
     if isinstance(config, dict):
         config = SamplerConfig.from_dict(config)
-    _check_steps(config.steps, schedule.num_train_timesteps)
+    _check_steps(config.steps, schedule.num_timesteps)
     return _SAMPLERS[config.name](schedule, config)
 
 

@@ -59,7 +59,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config_base import ConfigSection
+from .config_base import ConfigSection, is_integer
 from .errors import InputError
 
 __all__ = ["SCHEDULE_NAMES", "ScheduleConfig", "NoiseSchedule", "make_betas"]
@@ -130,9 +130,7 @@ class ScheduleConfig(ConfigSection):
             raise InputError(
                 f"unknown noise schedule {self.name!r}; choose one of {', '.join(SCHEDULE_NAMES)}"
             )
-        if isinstance(self.num_train_timesteps, bool) or not isinstance(
-            self.num_train_timesteps, (int, np.integer)
-        ) or self.num_train_timesteps < 1:
+        if not is_integer(self.num_train_timesteps) or self.num_train_timesteps < 1:
             raise InputError(
                 f"num_train_timesteps must be an integer >= 1, got {self.num_train_timesteps!r}"
             )
@@ -140,9 +138,7 @@ class ScheduleConfig(ConfigSection):
             value = getattr(self, key)
             if not (isinstance(value, (int, float)) and 0.0 < float(value) < 1.0):
                 raise InputError(f"{key} must be a float in (0, 1), got {value!r}")
-        if isinstance(self.truncation, bool) or not isinstance(self.truncation, (int, np.integer)) or not (
-            0 <= self.truncation <= self.num_train_timesteps
-        ):
+        if not is_integer(self.truncation) or not 0 <= self.truncation <= self.num_train_timesteps:
             raise InputError(
                 f"schedule truncation must be an integer in [0, num_train_timesteps = "
                 f"{self.num_train_timesteps}] (0 = no truncation), got {self.truncation!r}"
@@ -158,7 +154,8 @@ def make_betas(config: ScheduleConfig) -> np.ndarray:
 class NoiseSchedule:
     """Beta / alpha / abar / sigma tables of one schedule, built once in ``__init__``.
 
-    ``num_train_timesteps`` is the table length K (= T unless the config truncates).
+    ``num_timesteps`` is the table length K (= T unless the config truncates; the config's
+    ``num_train_timesteps`` is T).
 
     Attributes (all float64 numpy arrays of shape [K], read-only):
         betas: ``beta_{t+1}``; alphas: ``1 - beta``; alphas_cumprod: ``abar_{t+1}``;
@@ -168,7 +165,7 @@ class NoiseSchedule:
 
     def __init__(self, config: ScheduleConfig | None = None) -> None:
         self.config: ScheduleConfig = config if config is not None else ScheduleConfig()
-        self.num_train_timesteps: int = self.config.num_timesteps
+        self.num_timesteps: int = self.config.num_timesteps
         betas = make_betas(self.config)  # [T]
         alphas = 1.0 - betas  # [T]
         alphas_cumprod = np.cumprod(alphas)  # [T]
@@ -183,8 +180,8 @@ class NoiseSchedule:
     def sigma(self, t: int) -> float:
         """``sqrt(1 - abar_t)`` at integer timestep ``t`` in ``[0, T-1]`` as a Python float."""
         t = int(t)
-        if not 0 <= t < self.num_train_timesteps:
-            raise InputError(f"timestep {t} out of range [0, {self.num_train_timesteps - 1}]")
+        if not 0 <= t < self.num_timesteps:
+            raise InputError(f"timestep {t} out of range [0, {self.num_timesteps - 1}]")
         return float(self.sigmas[t])
 
     def add_noise(self, y: Any, t: Any, eps: Any, w_diag: Any) -> Any:
@@ -203,8 +200,8 @@ class NoiseSchedule:
             sigma: Any = self.sigma(int(t))
         else:
             t_arr = np.asarray(t, dtype=np.int64)
-            if t_arr.min() < 0 or t_arr.max() >= self.num_train_timesteps:
-                raise InputError(f"timesteps out of range [0, {self.num_train_timesteps - 1}]")
+            if t_arr.min() < 0 or t_arr.max() >= self.num_timesteps:
+                raise InputError(f"timesteps out of range [0, {self.num_timesteps - 1}]")
             sigma = self.sigmas[t_arr][..., None]  # [..., 1]
         return y + sigma * (w_diag * eps)  # [..., 3 + C]
 

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .config_base import is_integer
 from .errors import InputError, ModelError
 
 #: 2: conv plans in parts (``{conv}_spans``, ``blocks`` ``[B, K + 1]``, ``graphs.*.plan_parts``);
@@ -114,7 +115,7 @@ class SessionOptions:
     def __post_init__(self) -> None:
         cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         t = self.threads
-        if t is not None and (isinstance(t, bool) or not isinstance(t, int) or not 1 <= t <= cpus):
+        if t is not None and (not is_integer(t) or not 1 <= t <= cpus):
             raise InputError(f"--threads must be an integer between 1 and {cpus} (the CPUs this process may use; "
                              f"more threads than CPUs only slow onnxruntime down), got {t!r}")
         if self.precision not in PRECISIONS:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .classes import CLASS_NAMES
-from .config_base import ConfigSection
+from .config_base import ConfigSection, is_number
 from .errors import InputError
 from .io_utils import atomic_write_bytes
 
@@ -63,8 +63,7 @@ class SupportGateConfig(ConfigSection):
         if unknown:
             raise InputError(f"SupportGateConfig.radii: unknown classes {unknown}; known: {list(CLASS_NAMES[1:])}")
         for name, r in self.radii.items():
-            if r is not None and (isinstance(r, bool) or not isinstance(r, (int, float))
-                                  or not math.isfinite(r) or r < 0):
+            if r is not None and (not is_number(r) or not math.isfinite(r) or r < 0):
                 raise InputError(f"SupportGateConfig.radii[{name!r}] must be >= 0 metres or null "
                                  f"(unlimited), got {r!r}")
 

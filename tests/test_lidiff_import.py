@@ -1,6 +1,7 @@
 """LiDiff-family import: the sampler against diffusers, the nearest partial-encoder voxel, the
-safe checkpoint reader and its key table, BatchNorm folding (fast; the MinkowskiEngine and ONNX
-parity is in test_lidiff_minkowski.py)."""
+safe checkpoint reader and its key table, BatchNorm folding; slow: an imported folder through
+the CLI, its torch-free completion of a real scan, refused options, int8 (the MinkowskiEngine
+and ONNX parity is in test_lidiff_minkowski.py)."""
 
 from __future__ import annotations
 
@@ -242,7 +243,7 @@ def small_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     base = tmp_path_factory.mktemp("lidiff_small")
     fabricate(base)
     rc = main(["import", "lidiff", "--diffusion", str(base / "diff_net.ckpt"), "--refine", str(base / "refine_net.ckpt"),
-               "--out", str(base / "model"), "--segmenter", str(SHIPPED)])
+               "--out", str(base / "model"), "--segmenter", str(SHIPPED), "--plan-parts", "1"])
     assert rc == 0
     return base / "model"
 
@@ -257,6 +258,7 @@ def test_import_cli_refuses_a_bad_key_and_leaves_no_folder(tmp_path: Path, capsy
     assert not (tmp_path / "m").exists() and not list(tmp_path.glob(".m.*"))
 
 
+@pytest.mark.slow  # the small_model fixture exports three graphs (40 s)
 def test_imported_folder_records_settings_and_sources(small_model: Path) -> None:
     import json
 
@@ -270,6 +272,7 @@ def test_imported_folder_records_settings_and_sources(small_model: Path) -> None
     assert main(["info", str(small_model)]) == 0
 
 
+@pytest.mark.slow  # the small_model fixture exports three graphs (40 s)
 def test_complete_runs_torch_free_on_a_real_scan(small_model: Path, kitti_full: Path, tmp_path: Path) -> None:
     scan = kitti_full / "sequences" / "00" / "velodyne" / "000000.bin"
     script = (
@@ -282,11 +285,12 @@ def test_complete_runs_torch_free_on_a_real_scan(small_model: Path, kitti_full: 
     assert out.returncode == 0, out.stderr
     res = np.load(tmp_path / "sequences" / "00" / "predictions" / "000000.npz")
     assert res["points"].shape[1] == 3 and res["points"].shape[0] % 6 == 0  # 6 refined points per point
-    assert res["points"].shape[0] > 6 * 2000
+    assert 0 < res["points"].shape[0] <= 6 * 4000  # LiDiff's crop keeps a part of the 4000 sampled points
     assert len(np.unique(res["labels"])) > 3  # classes of the copied segmenter, by nearest input point
     assert "dpmsolver++ sde-dpmsolver++" in str(res["settings"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flags,match", [
     (["--sampler", "ddim"], "samples with its DPM-Solver"),
     (["--stages", "no-diffusion"], "refines the diffusion output only"),
@@ -303,6 +307,7 @@ def test_options_an_imported_model_does_not_have_are_refused(small_model: Path, 
     assert not (tmp_path / "o" / "sequences").exists()
 
 
+@pytest.mark.slow  # the small_model fixture exports three graphs (40 s)
 def test_int8_variant_of_an_imported_model(small_model: Path, tmp_path: Path) -> None:
     import shutil
 
@@ -318,3 +323,16 @@ def test_int8_variant_of_an_imported_model(small_model: Path, tmp_path: Path) ->
     a, b = fp32.encode(part)[1], int8.encode(part)[1]
     rel = np.sqrt(((a - b) ** 2).mean() / (a ** 2).mean())
     assert 0 < rel < 0.05, rel
+
+
+def test_farthest_point_sampling_equals_the_naive_algorithm() -> None:
+    from diffssc_runtime.lidiff.pipeline import farthest_point_sample
+
+    pts = np.random.default_rng(3).uniform(-10, 10, (700, 3))
+    dist, rows, row = np.full(700, np.inf), [], 0
+    for _ in range(90):  # the textbook loop: from row 0, always the point farthest from the chosen ones
+        rows.append(row)
+        dist = np.minimum(dist, ((pts - pts[row]) ** 2).sum(1))
+        row = int(np.argmax(dist))
+    np.testing.assert_array_equal(farthest_point_sample(pts, 90), rows)
+    np.testing.assert_array_equal(farthest_point_sample(pts[:50], 90), np.arange(50))

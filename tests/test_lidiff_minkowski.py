@@ -33,7 +33,7 @@ from lidiff_helpers import HPARAMS, randomize_batchnorm
 from minkowski_reference import MEDenoiser, MEEncoder, MERefiner, tensor_field
 
 from diffssc.models.denoiser import maps_to_torch
-from diffssc_export.lidiff_export import PLAN_PARTS, import_lidiff, load_nets
+from diffssc_export.lidiff_export import ImportOptions, import_lidiff, load_nets
 from diffssc_runtime.formats import read_scan
 from diffssc_runtime.lidiff.inputs import STRIDES, denoiser_inputs, encoder_inputs, lidiff_levels
 from diffssc_runtime.lidiff.pipeline import LidiffPipeline, farthest_point_sample
@@ -44,6 +44,7 @@ pytestmark = pytest.mark.slow
 OUT_DIM = 96  # the published width
 PARTIAL = 1500  # farthest points per scan (LiDiff: 18 000), repeated 10 times
 TOL = 1e-4  # of the output's RMS
+PARTS = 2  # conv plan parts of the graphs: multi-part plans, graphs a quarter of the default's size
 #: per real scan: the timestep and the noise around the repeated scan
 CASES = ((999, 1.0), (500, 0.3), (20, 0.02))
 
@@ -96,7 +97,7 @@ def imported(tmp_path_factory: pytest.TempPathFactory, kitti_full: Path) -> dict
     torch.save({"state_dict": {f"model_refine.{k}": v for k, v in me["refiner"].state_dict().items()},
                 "hyper_parameters": {"train": {"up_factor": 6}}}, base / "refine_net.ckpt")
     nets = load_nets(base / "diff_net.ckpt", base / "refine_net.ckpt")
-    model = import_lidiff(base / "diff_net.ckpt", base / "model", base / "refine_net.ckpt", segmenter="none")
+    model = import_lidiff(base / "diff_net.ckpt", base / "model", base / "refine_net.ckpt", ImportOptions(segmenter="none", plan_parts=PARTS))
     scans = []
     for f in sorted((kitti_full / "sequences" / "00" / "velodyne").glob("*.bin")):
         pipe = LidiffPipeline.from_dir(model)
@@ -110,7 +111,7 @@ def test_encoder_per_stage_and_onnx(imported: dict) -> None:
     for k, x_init in enumerate(imported["scans"]):
         got, ref = {}, {}
         hs = _hooks(ours, ENC_STAGES, got) + _hooks(me, ENC_STAGES, ref)
-        enc = encoder_inputs(x_init, 0.05, PLAN_PARTS)
+        enc = encoder_inputs(x_init, 0.05, PARTS)
         with torch.no_grad():
             ours(torch.from_numpy(x_init), maps_to_torch(enc.pyramid.tensors))
             me(tensor_field(x_init))
@@ -129,8 +130,8 @@ def test_denoiser_per_stage_whole_net_and_onnx_with_guidance(imported: dict) -> 
     rng = np.random.default_rng(0)
     for k, (x_init, (t, scale)) in enumerate(zip(imported["scans"], CASES)):
         x = (x_init + scale * rng.standard_normal(x_init.shape)).astype(np.float32)
-        cond = encoder_inputs(x_init, 0.05, PLAN_PARTS)
-        null = encoder_inputs(np.zeros((1, 3), np.float32), 0.05, PLAN_PARTS)
+        cond = encoder_inputs(x_init, 0.05, PARTS)
+        null = encoder_inputs(np.zeros((1, 3), np.float32), 0.05, PARTS)
         with torch.no_grad():
             part_c = imported["me"]["encoder"](tensor_field(x_init))
             part_u = imported["me"]["encoder"](tensor_field(np.zeros_like(x_init)))
@@ -142,7 +143,7 @@ def test_denoiser_per_stage_whole_net_and_onnx_with_guidance(imported: dict) -> 
             x_sparse = field.sparse()  # once for both conditions, as LiDiff's classfree_forward
             tt = torch.tensor([t])
             ref_c = me(field, x_sparse, part_c, tt).numpy()
-            feed = denoiser_inputs(x, [cond], 0.05, PLAN_PARTS)
+            feed = denoiser_inputs(x, [cond], 0.05, PARTS)
             ours_c = ours(torch.from_numpy(x), tt, torch.from_numpy(feats_c), maps_to_torch(feed)).numpy()
             for h in hs:
                 h.remove()
@@ -152,7 +153,7 @@ def test_denoiser_per_stage_whole_net_and_onnx_with_guidance(imported: dict) -> 
             a, b = _match(lv.coords[STRIDES.index(s)] * s, got[name].numpy(), ref[name])
             _check(a, b, f"scan{k}/denoiser/{name}", report)
         _check(ours_c, ref_c, f"scan{k}/denoiser/torch", report)
-        both = denoiser_inputs(x, [cond, null], 0.05, PLAN_PARTS)
+        both = denoiser_inputs(x, [cond, null], 0.05, PARTS)
         eps = pipe.sessions["denoiser"].run({"x_t": np.concatenate([x, x]), "t": np.array([t], np.int64),
                                              "part_feats": np.concatenate([feats_c, feats_u]), **both})["eps"]
         n = x.shape[0]
@@ -168,7 +169,7 @@ def test_refiner_whole_net_and_onnx(imported: dict) -> None:
         x = np.unique(x_init, axis=0)  # refinement runs on the (cropped) diffusion output: distinct points
         with torch.no_grad():
             ref = me(tensor_field(x)).numpy()
-            tensors = pyramid_plans(lidiff_levels(x, 0.05), 1, PLAN_PARTS).tensors
+            tensors = pyramid_plans(lidiff_levels(x, 0.05), 1, PARTS).tensors
             got = ours(torch.from_numpy(x), maps_to_torch(tensors)).numpy()
         _check(got, ref, f"scan{k}/refiner/torch", report)
         names = pipe.sessions["refiner"].input_names

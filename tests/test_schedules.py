@@ -116,7 +116,7 @@ def test_config_round_trip(name: str) -> None:
         "name": name, "num_train_timesteps": 50, "beta_start": 1e-4, "beta_end": 0.02}
     assert ScheduleConfig.from_dict(d) == cfg
     s = NoiseSchedule.from_dict(d)
-    assert s.config == cfg and s.num_train_timesteps == 50 and s.to_dict() == d
+    assert s.config == cfg and s.num_timesteps == 50 and s.to_dict() == d
 
 
 def test_bad_config() -> None:
@@ -137,7 +137,7 @@ def test_truncation_keeps_the_first_k_steps(name: str) -> None:
     """Truncated diffusion: the K-step table IS the first K rows of the T-step table."""
     full = NoiseSchedule(ScheduleConfig(name))
     cut = NoiseSchedule(ScheduleConfig(name, truncation=50))
-    assert cut.num_train_timesteps == 50 and cut.config.num_timesteps == 50
+    assert cut.num_timesteps == 50 and cut.config.num_timesteps == 50
     for a, b in ((cut.betas, full.betas), (cut.alphas_cumprod, full.alphas_cumprod), (cut.sigmas, full.sigmas)):
         assert a.shape == (50,)
         np.testing.assert_array_equal(a, b[:50])

@@ -42,6 +42,9 @@ __all__ = ["LidiffPipeline", "farthest_point_sample"]
 
 #: Points repeated per sampled partial point (LiDiff: ``scan.repeat(10, 1)``).
 REPEATS = 10
+#: Peak memory per anchor point and channel of the widest layer (256) per copy: the benchmark's
+#: 6.9-7.0 GB at 180k points and two copies (docs/benchmarks.md), over ``budget.BASE_BYTES``.
+LIDIFF_CHANNEL_BYTES = 71
 #: Options with no meaning for LiDiff's pipeline: refused when set away from their defaults.
 _FIXED = {"merge_input": "--generated-only", "carve": "--no-carve", "semantics": "--semantics", "gate": "--no-gate"}
 
@@ -156,7 +159,9 @@ class LidiffPipeline:
         """The estimated cost of one completion; refuses bad options before any work."""
         _, w, anchor, _ = self._check(opts)
         k = int(self.manifest.get("up_factor", 1)) if opts.stages == "full" else 1
-        return check_memory(anchor_budget(anchor, self.part_channels, 1 if w == 1.0 else 2, k, classes.NUM_CLASSES))
+        copies = 1 if w == 1.0 else 2
+        return check_memory(anchor_budget(anchor, self.part_channels, copies, k, classes.NUM_CLASSES,
+                                          LIDIFF_CHANNEL_BYTES))
 
     # -- stages ------------------------------------------------------------------------------
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..config_base import is_integer
 from ..errors import InputError
 
 __all__ = ["VPSolverConfig", "VPDPMSolver", "linspace_timesteps"]
@@ -34,7 +35,7 @@ ALGORITHMS = ("sde-dpmsolver++", "dpmsolver++")
 def linspace_timesteps(num_train_timesteps: int, steps: int) -> np.ndarray:
     """diffusers' DPM-Solver ``linspace`` spacing: ``round(linspace(0, T - 1, S + 1))``
     reversed, without the final 0 (S = 50 of T = 1000: 999, 979, ..., 20)."""
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= num_train_timesteps:
+    if not is_integer(steps) or not 1 <= steps <= num_train_timesteps:
         raise InputError(f"steps must be an integer in [1, T = {num_train_timesteps}], got {steps!r}")
     ts = np.linspace(0, num_train_timesteps - 1, steps + 1).round()[::-1][:-1]
     return ts.astype(np.int64)
