@@ -282,7 +282,7 @@ def _copy(module: nn.Module) -> nn.Module:
     return copy.deepcopy(module).eval()
 
 
-def random_import(layout: str, out_dir: str | Path, seed: int = 0) -> Path:
+def random_import(layout: str, out_dir: str | Path, seed: int = 0, plan_parts: int = PLAN_PARTS) -> Path:
     """An imported model of ``layout`` (``lidiff``: 50 steps, guidance 6; ``scorelidar``: 8 steps,
     guidance 2) at the published widths with seeded random weights (speed and memory do not
     depend on the weights): the checkpoints are written as LiDiff's training writes them and
@@ -304,7 +304,8 @@ def random_import(layout: str, out_dir: str | Path, seed: int = 0) -> Path:
                                                               den_prefix: LidiffDenoiser(3, DEFAULTS["out_dim"])}, hp)
         ref = write_checkpoint(Path(tmp) / "refine_net.ckpt", {REFINE_PREFIX: LidiffRefiner(3, 18)},
                                {"train": {"up_factor": 6}})
-        return import_lidiff(diff, out_dir, ref, ImportOptions(layout, segmenter="none"), overwrite=True)
+        return import_lidiff(diff, out_dir, ref, ImportOptions(layout, segmenter="none", plan_parts=plan_parts),
+                             overwrite=True)
 
 
 def import_main(args: argparse.Namespace) -> int:
