@@ -12,6 +12,9 @@ import importlib
 import sys
 from typing import Callable, Sequence
 
+from diffssc_runtime.lidiff.manifest import LAYOUTS as LIDIFF_LAYOUTS
+from diffssc_runtime.options import SEMANTICS, STAGES
+
 # command -> (module, function, extra that provides its dependencies or None)
 _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "data synth": ("diffssc_commands.data", "synth_main", None),
@@ -85,6 +88,13 @@ def _add_session_flags(parser: argparse.ArgumentParser) -> None:
                              "(one per session) or off (least memory, slower; docs/benchmarks.md)")
 
 
+def volume_names() -> list[str]:
+    """The runtime's SSC volume names (``diffssc_runtime.formats.VOLUMES``)."""
+    from diffssc_runtime.formats import VOLUMES
+
+    return list(VOLUMES)
+
+
 def sampler_names() -> tuple[str, ...]:
     """The runtime's sampler names (imported when the parser is built)."""
     from diffssc_runtime.samplers import SAMPLER_NAMES
@@ -112,7 +122,7 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     g = dsub.add_parser("gt", help="ground truth by aggregating labelled sweeps (paper: panoramic settings)")
     g.add_argument("--root", required=True, help="dataset root holding sequences/SS")
     g.add_argument("--sequence", required=True, help="sequence id, e.g. 00")
-    g.add_argument("--volume", choices=["pano", "kitti", "both"], default="both")
+    g.add_argument("--volume", choices=[*volume_names(), "both"], default="both")
     g.add_argument("--every", type=int, default=5, help="write SSC voxel files for every Nth frame")
     g.set_defaults(target="data gt")
     c = dsub.add_parser("compare", help="statistics of a synthetic set against a real one (table + plot)")
@@ -169,7 +179,7 @@ def _add_import(sub: argparse._SubParsersAction) -> None:
     li.add_argument("--diffusion", required=True, metavar="CKPT", help="diff_net.ckpt (LiDiff, or ScoreLiDAR's student)")
     li.add_argument("--refine", default=None, metavar="CKPT", help="refine_net.ckpt (LiDiff's refinement MinkUNet)")
     li.add_argument("--out", required=True, metavar="MODEL_DIR", help="model folder to write")
-    li.add_argument("--layout", choices=["auto", "lidiff", "scorelidar"], default="auto",
+    li.add_argument("--layout", choices=["auto", *LIDIFF_LAYOUTS], default="auto",
                     help="state-dict layout (auto: scorelidar when generator.* keys are present)")
     li.add_argument("--steps", type=int, default=None, help="DPM-Solver++ steps (default: the checkpoint's s_steps; 8 "
                                                              "for ScoreLiDAR)")
@@ -208,7 +218,7 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
     c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (per Ray actor with --ray)")
     c.add_argument("--labels", default=None, help="external per-point labels/logits instead of the segmenter")
-    c.add_argument("--stages", choices=["full", "no-diffusion", "no-refine", "input"], default="full",
+    c.add_argument("--stages", choices=list(STAGES), default="full",
                    help="ablations: no-diffusion = segmentation + refinement (paper B), no-refine = "
                         "diffusion without refinement (C), input = the segmented input scan only")
     c.add_argument("--generated-only", action="store_true",
@@ -217,7 +227,7 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--no-carve", action="store_true",
                    help="keep generated points that lie in space the scan saw as free "
                         "(default: visibility carving drops them)")
-    c.add_argument("--semantics", choices=["diffusion", "nearest-observed"], default="diffusion",
+    c.add_argument("--semantics", choices=list(SEMANTICS), default="diffusion",
                    help="class of a generated point: its sampled semantic channels (default) or the "
                         "segmenter class of the closest observed point")
     c.add_argument("--no-png", action="store_true",
@@ -252,7 +262,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     ev = sub.add_parser("evaluate", help="SSC IoU, precision, recall, per-class IoU, mIoU, Chamfer")
     ev.add_argument("--pred", required=True)
     ev.add_argument("--gt", required=True)
-    ev.add_argument("--volume", choices=["pano", "kitti"], default="kitti")
+    ev.add_argument("--volume", choices=volume_names(), default="kitti")
     ev.add_argument("--json", action="store_true")
     ev.set_defaults(target="evaluate")
     es = sub.add_parser("evaluate-segmenter", help="point accuracy and per-class IoU of the model's segmenter on "
@@ -271,8 +281,9 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("model_dir")
     cal.add_argument("--data", required=True, help="dataset root with sequences/SS/velodyne and voxels_pano/")
     cal.add_argument("--sequences", nargs="+", required=True, help="calibration (training) sequences, e.g. 00 01")
-    cal.add_argument("--volume", choices=["pano", "kitti"], default="pano")
-    cal.add_argument("--stages", choices=["full", "no-diffusion", "no-refine"], default="full")
+    cal.add_argument("--volume", choices=volume_names(), default="pano")
+    # the input stage generates no point for a gate to judge
+    cal.add_argument("--stages", choices=[st for st in STAGES if st != "input"], default="full")
     cal.add_argument("--steps", type=int, default=None)
     cal.add_argument("--sampler", choices=list(sampler_names()), default=None)
     cal.add_argument("--seed", type=int, default=0)

@@ -29,6 +29,7 @@ from torch import nn
 
 from diffssc.models.lidiff import ME_TO_OURS
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.lidiff.manifest import LAYOUTS as LAYOUT_NAMES
 
 __all__ = ["LAYOUTS", "REFINE_PREFIX", "LidiffCheckpoint", "load_state", "read_checkpoint", "detect_layout",
            "minkowski_state", "write_checkpoint"]
@@ -38,6 +39,7 @@ LAYOUTS: dict[str, tuple[str, str, bool]] = {
     "lidiff": ("partial_enc.", "model.", True),
     "scorelidar": ("partial_enc.", "generator.", False),
 }
+assert tuple(LAYOUTS) == LAYOUT_NAMES
 REFINE_PREFIX = "model_refine."
 #: Where Lightning versions define ``AttributeDict``.
 _ATTRIBUTE_DICTS = (

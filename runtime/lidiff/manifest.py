@@ -9,13 +9,15 @@ from typing import Any
 from ..errors import ModelError
 
 FORMAT = "diffssc-lidiff"
+#: State-dict layouts ``diffssc import lidiff`` reads (``diffssc_export.lidiff_checkpoint.LAYOUTS``).
+LAYOUTS = ("lidiff", "scorelidar")
 FORMAT_VERSION = 1
 #: Positional (non-index) inputs of each graph: the rest are the pyramid and match tensors.
 GRAPH_LEADING = {"encoder": 1, "denoiser": 3, "refiner": 1}
 REQUIRED = ("layout", "solver", "guidance", "resolution", "num_points", "max_range", "min_range", "widths", "graphs",
             "files", "weights_sha256", "plan_parts")
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "GRAPH_LEADING", "is_lidiff_model", "read_lidiff_manifest"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "LAYOUTS", "GRAPH_LEADING", "is_lidiff_model", "read_lidiff_manifest"]
 
 
 def is_lidiff_model(model_dir: str | Path) -> bool:
