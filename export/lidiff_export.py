@@ -15,6 +15,7 @@ The schedule, solver steps and guidance weight come from the checkpoint's hyper-
 from __future__ import annotations
 
 import argparse
+import copy
 import hashlib
 import json
 import math
@@ -266,7 +267,7 @@ def _write_folder(tmp: Path, nets: ImportedNets, checkpoints: tuple[str | Path, 
     }
     meta = {MANIFEST_KEY: json.dumps(core, sort_keys=True)}
     for name, module in nets.graphs().items():
-        export_onnx(fold_batchnorm(_copy(module)), specs[name], specs[name].dummy(0), tmp / f"{name}.onnx",
+        export_onnx(fold_batchnorm(copy.deepcopy(module).eval()), specs[name], specs[name].dummy(0), tmp / f"{name}.onnx",
                     metadata=meta, leading=GRAPH_LEADING[name])
     if seg_source is not None:
         (tmp / "segmenter").mkdir()
@@ -274,12 +275,6 @@ def _write_folder(tmp: Path, nets: ImportedNets, checkpoints: tuple[str | Path, 
             shutil.copy2(seg_source / f, tmp / "segmenter" / f)
     files = {f.name: file_sha256(f) for f in sorted(tmp.iterdir()) if f.is_file()}
     atomic_write_bytes(tmp / "manifest.json", (json.dumps({**core, "files": files}, indent=2, sort_keys=True) + "\n").encode())
-
-
-def _copy(module: nn.Module) -> nn.Module:
-    import copy
-
-    return copy.deepcopy(module).eval()
 
 
 def random_import(layout: str, out_dir: str | Path, seed: int = 0, plan_parts: int = PLAN_PARTS) -> Path:

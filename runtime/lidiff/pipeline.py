@@ -182,9 +182,13 @@ class LidiffPipeline:
     def encode(self, points: np.ndarray) -> tuple[EncoderIndex, np.ndarray]:
         """The encoder graph over a condition cloud: its index and output rows ``[M_16, cs4]``."""
         enc = encoder_inputs(points, self.resolution, self.parts)
-        names = self.sessions["encoder"].input_names
-        feed = {"points": points.astype(np.float32), **{n: enc.pyramid.tensors[n] for n in names if n != "points"}}
-        return enc, self.sessions["encoder"].run(feed)["part_feats"]
+        return enc, self._run_on_points("encoder", points, enc.pyramid.tensors)["part_feats"]
+
+    def _run_on_points(self, graph: str, points: np.ndarray, tensors: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Run ``graph`` (encoder or refiner) on ``points`` and the pyramid tensors it takes."""
+        session = self.sessions[graph]
+        feed = {n: tensors[n] for n in session.input_names if n != "points"}
+        return session.run({"points": points.astype(np.float32), **feed})
 
     def denoise(self, x_init: np.ndarray, solver: VPDPMSolver, w: float, seed: int,
                 progress: Callable[[int, int], None] | None = None) -> np.ndarray:
@@ -221,11 +225,10 @@ class LidiffPipeline:
 
     def refine(self, points: np.ndarray) -> np.ndarray:
         """The refinement graph: ``k`` points per point ``[M k, 3]``."""
-        names = self.sessions["refiner"].input_names
         tensors = pyramid_plans(lidiff_levels(points, self.resolution), 1, self.parts).tensors
-        offsets = self.sessions["refiner"].run({"points": points, **{n: tensors[n] for n in names if n != "points"}})
+        offsets = self._run_on_points("refiner", points, tensors)["offsets"]
         k = int(self.manifest.get("up_factor", 6))
-        return (points[:, None, :] + offsets["offsets"].reshape(-1, k, 3)).reshape(-1, 3).astype(np.float32)
+        return (points[:, None, :] + offsets.reshape(-1, k, 3)).reshape(-1, 3).astype(np.float32)
 
     def label(self, scan: np.ndarray, rows: np.ndarray, external: np.ndarray | None, n_raw: int) -> np.ndarray:
         """Class probabilities ``[N', C]`` of the prepared input points: external labels or
