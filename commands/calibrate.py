@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from diffssc_runtime.calibrate import calibrate
-from diffssc_runtime.io_utils import check_writable_dir
+from diffssc_runtime.io.files import check_writable_dir
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
 from diffssc_runtime.support_gate import GATE_FILE, write_gate

@@ -7,7 +7,7 @@ import argparse
 import json
 
 from diffssc_runtime.lidiff.manifest import is_lidiff_model, read_lidiff_manifest
-from diffssc_runtime.sessions import read_manifest
+from diffssc_runtime.model.manifest import read_manifest
 
 
 def info_main(args: argparse.Namespace) -> int:

@@ -30,7 +30,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.io_utils import atomic_write_bytes
+from diffssc_runtime.io.files import atomic_write_bytes
 
 from .config import Config
 

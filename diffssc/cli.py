@@ -68,15 +68,16 @@ def _nonneg_int(text: str) -> int:
 
 
 def provider_names() -> tuple[str, ...]:
-    """The runtime's ``--provider`` names (``diffssc_runtime.sessions.PROVIDERS``)."""
-    from diffssc_runtime.sessions import PROVIDERS
+    """The runtime's ``--provider`` names (``diffssc_runtime.model.sessions.PROVIDERS``)."""
+    from diffssc_runtime.model.sessions import PROVIDERS
 
     return tuple(PROVIDERS)
 
 
 def _add_session_flags(parser: argparse.ArgumentParser) -> None:
     """``--provider``, ``--precision`` and ``--cpu-arena``: how a command's onnxruntime sessions run."""
-    from diffssc_runtime.sessions import CPU_ARENAS, PRECISIONS
+    from diffssc_runtime.model.manifest import PRECISIONS
+    from diffssc_runtime.model.sessions import CPU_ARENAS
 
     parser.add_argument("--provider", choices=list(provider_names()), default="cpu",
                         help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
@@ -89,15 +90,15 @@ def _add_session_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def volume_names() -> list[str]:
-    """The runtime's SSC volume names (``diffssc_runtime.formats.VOLUMES``)."""
-    from diffssc_runtime.formats import VOLUMES
+    """The runtime's SSC volume names (``diffssc_runtime.io.ssc.VOLUMES``)."""
+    from diffssc_runtime.io.ssc import VOLUMES
 
     return list(VOLUMES)
 
 
 def sampler_names() -> tuple[str, ...]:
     """The runtime's sampler names (imported when the parser is built)."""
-    from diffssc_runtime.samplers import SAMPLER_NAMES
+    from diffssc_runtime.sampling.samplers import SAMPLER_NAMES
 
     return SAMPLER_NAMES
 
@@ -154,7 +155,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
     """`diffssc export`."""
-    from diffssc_runtime.sessions import VARIANT_PRECISIONS
+    from diffssc_runtime.model.manifest import VARIANT_PRECISIONS
 
     e = sub.add_parser("export", help="export the four ONNX graphs + manifest (and int8 / fp16 variants)")
     src = e.add_mutually_exclusive_group(required=True)

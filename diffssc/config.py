@@ -25,9 +25,9 @@ from typing import Any, Callable
 
 from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, merge_config, to_plain
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.formats import V_SPHERE_RADIUS
-from diffssc_runtime.geometry import MAX_PARTS
-from diffssc_runtime.samplers import SamplerConfig
+from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
+from diffssc_runtime.sparse.plan import MAX_PARTS
+from diffssc_runtime.sampling.samplers import SamplerConfig
 
 from .augment import AugmentConfig
 from .diffusion import DiffusionConfig
@@ -76,7 +76,7 @@ class UNetConfig(_Section):
     """Widths of a :class:`diffssc.sparse.SparseUNet`: ``levels = len(enc)``.
 
     ``plan_parts``: the parts of every conv plan in the exported graph
-    (``diffssc_runtime.geometry.conv_plan``): a conv multiplies and reduces one part of its
+    (``diffssc_runtime.sparse.plan.conv_plan``): a conv multiplies and reduces one part of its
     output rows at a time, so its intermediate buffers stay near ``PART_PAIRS`` pairs up to
     ``plan_parts x PART_PAIRS`` pairs. Only the graph's structure depends on it (the weights and
     the outputs do not): 1 for small clouds, 8 at the paper's 180k points, 16 there with

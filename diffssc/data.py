@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from diffssc_runtime import classes, formats
+from diffssc_runtime.io import classes, kitti, npz, ssc
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.pyramid import build_pyramid
+from diffssc_runtime.sparse.pyramid import build_pyramid
 from diffssc_runtime.logits import labels_to_logits, softmax
 from diffssc_runtime.upsample import subsample, subsample_indices
 
@@ -69,13 +69,13 @@ class KittiFrames(torch.utils.data.Dataset):
     cropped to V_sphere, and ``name`` ("SS/FFFFFF"). Loaded frames are cached in the instance.
     """
 
-    def __init__(self, root: str | Path, sequences: list[str], max_range: float = formats.V_SPHERE_RADIUS, require_gt: bool = True,
+    def __init__(self, root: str | Path, sequences: list[str], max_range: float = ssc.V_SPHERE_RADIUS, require_gt: bool = True,
                  cache: bool = True) -> None:
         self.root, self.max_range, self.require_gt = Path(root), float(max_range), require_gt
         self.frames: list[FrameRef] = []
         for seq in sequences:
-            seq_dir = formats.sequence_dir(self.root, seq)
-            for frame in formats.list_frames(seq_dir):
+            seq_dir = kitti.sequence_dir(self.root, seq)
+            for frame in kitti.list_frames(seq_dir):
                 if require_gt and not (seq_dir / "gt_points" / f"{frame}.npz").is_file():
                     continue
                 self.frames.append(FrameRef(seq_dir, frame))
@@ -91,20 +91,20 @@ class KittiFrames(torch.utils.data.Dataset):
         if self._cache is not None and i in self._cache:
             return self._cache[i]
         ref = self.frames[i]
-        scan = formats.read_scan(ref.seq_dir / "velodyne" / f"{ref.frame}.bin")  # [N, 4]
+        scan = kitti.read_scan(ref.seq_dir / "velodyne" / f"{ref.frame}.bin")  # [N, 4]
         label_path = ref.seq_dir / "labels" / f"{ref.frame}.label"
         if label_path.is_file():
-            sem, _ = formats.split_label(formats.read_label(label_path, scan.shape[0]))
+            sem, _ = kitti.split_label(kitti.read_label(label_path, scan.shape[0]))
             labels = classes.learning_map(sem).astype(np.int64)  # [N]
         else:
             labels = np.zeros(scan.shape[0], np.int64)
-        keep = formats.in_v_sphere(scan, self.max_range)
+        keep = ssc.in_v_sphere(scan, self.max_range)
         item: dict[str, Any] = {"name": ref.name, "scan": scan[keep].astype(np.float32), "labels": labels[keep]}
         gt_path = ref.seq_dir / "gt_points" / f"{ref.frame}.npz"
         if gt_path.is_file():
-            gt = formats.read_npz(gt_path, required=("points", "labels"))
+            gt = npz.read_npz(gt_path, required=("points", "labels"))
             pts = np.asarray(gt["points"], np.float32)[:, :3]
-            keep_gt = formats.in_v_sphere(pts, self.max_range)
+            keep_gt = ssc.in_v_sphere(pts, self.max_range)
             item["gt_points"] = pts[keep_gt]
             item["gt_labels"] = np.asarray(gt["labels"], np.int64)[keep_gt]
         elif self.require_gt:
@@ -234,8 +234,8 @@ def diffusion_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
                     diffusion: LocalAnisotropicDiffusion, t: int | None = None) -> dict[str, Any]:
     """Batched diffusion examples with every index input (``cond_maps``: condition encoder,
     ``maps``: denoiser incl. ``cond_idx_s*`` / ``batch_s*``), built by
-    ``diffssc_runtime.denoiser_inputs`` exactly as at inference."""
-    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    ``diffssc_runtime.sparse.denoiser_inputs`` exactly as at inference."""
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 
     ex = [diffusion_example(it, rng, config, diffusion, t) for it, rng in zip(items, rngs)]
     cond_x = np.concatenate([e["cond_x"] for e in ex])

@@ -1,7 +1,7 @@
 """Torch side of DiffSSC's local anisotropic diffusion (configs, forward process, reference sampler).
 
-All schedule and sampler math comes from the numpy runtime (`diffssc_runtime.schedules`,
-`diffssc_runtime.samplers`): the tensors here are built FROM :class:`NoiseSchedule` tables and
+All schedule and sampler math comes from the numpy runtime (`diffssc_runtime.sampling.schedules`,
+`diffssc_runtime.sampling.samplers`): the tensors here are built FROM :class:`NoiseSchedule` tables and
 the reference sampler drives torch tensors through the SAME array-agnostic sampler classes.
 
 Variable names -> paper notation (docs/paper.md):
@@ -36,15 +36,9 @@ import torch
 
 from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.samplers import (
-    Sampler,
-    SamplerConfig,
-    make_sampler,
-    make_w_diag,
-    residual_sample,
-    seeded_noise,
-)
-from diffssc_runtime.schedules import NoiseSchedule, ScheduleConfig
+from diffssc_runtime.sampling.loop import make_w_diag, residual_sample, seeded_noise
+from diffssc_runtime.sampling.samplers import Sampler, SamplerConfig, make_sampler
+from diffssc_runtime.sampling.schedules import NoiseSchedule, ScheduleConfig
 
 __all__ = [
     "LogitMapConfig",
@@ -130,7 +124,7 @@ def reference_sample(
             model with its condition bound); returns the unit noise.
         anchor: residual origin [..., 3 + C] (upsampled partial scan with its logits).
         z: unit Gaussian start noise, shape of ``anchor``: ``y_T = anchor + sigma_max W z``.
-        sampler: from :func:`diffssc_runtime.samplers.make_sampler` (reset here).
+        sampler: from :func:`diffssc_runtime.sampling.samplers.make_sampler` (reset here).
         w_diag: diagonal of W [3 + C].
         noise_fn: ``noise_fn(step_index, shape) -> tensor`` for stochastic samplers.
 

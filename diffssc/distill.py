@@ -3,7 +3,7 @@
 ``diffssc train distill --config FILE --data DIR --out RUN`` (``diffssc.tasks.DistillTask``)
 trains a student that reaches, in ``S`` DDIM steps, where the teacher's deterministic sampler
 reaches in ``N = k S`` (docs/sampler_derivation.md, Sec. 7; the target math is
-``diffssc_runtime.distillation``, shared with the tests). One training example is one cropped
+``diffssc_runtime.sampling.distillation``, shared with the tests). One training example is one cropped
 scene as a completion sees it:
 
 - the condition (the cropped partial scan with GT-noisy logits, as the teacher was trained) and
@@ -20,18 +20,18 @@ exactly, and the first one is the deploy start itself.
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
-from diffssc_runtime.distillation import StudentGrid, student_grid, student_targets, teacher_states
+from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
+from diffssc_runtime.sampling.distillation import StudentGrid, student_grid, student_targets, teacher_states
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.logits import labels_to_logits
-from diffssc_runtime.samplers import ResidualAdapter, Sampler, initial_sample
+from diffssc_runtime.sampling.loop import ResidualAdapter, initial_sample
+from diffssc_runtime.sampling.samplers import Sampler
 from diffssc_runtime.upsample import subsample_indices
 
 from .checkpoint import find_checkpoint, load_checkpoint

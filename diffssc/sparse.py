@@ -1,6 +1,6 @@
 """Sparse convolution in plain PyTorch over precomputed index tensors (export-friendly).
 
-The index tensors come from ``diffssc_runtime.pyramid.build_pyramid`` (numpy); these modules
+The index tensors come from ``diffssc_runtime.sparse.pyramid.build_pyramid`` (numpy); these modules
 only gather, multiply, reduce and take prefix sums, so the exported ONNX graph is made of
 Gather / MatMul / ReduceSum / CumSum / Concat and runs in onnxruntime without custom ops and
 without any scatter. ``index_add`` / ``index_put(accumulate=True)`` are never used: they export
@@ -8,7 +8,7 @@ to ScatterND(add), which onnxruntime sums wrongly with repeated indices on 2+ th
 (docs/design.md, the measured pitfall).
 
 Functional code first (docs/design.md, habit 4), thin modules after. Weights are stored as
-``[K, C_in, C_out]`` with offsets ordered as in ``diffssc_runtime.geometry``.
+``[K, C_in, C_out]`` with offsets ordered as in ``diffssc_runtime.sparse``.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from diffssc_runtime.geometry import ConvPlan
+from diffssc_runtime.sparse.plan import ConvPlan
 
 Maps = dict[str, Tensor]
 
@@ -46,7 +46,7 @@ def sparse_conv_eager(
     Part by part: gather -> one batched GEMM (a chunk of pairs per kernel offset) -> per
     pair-count block, gather the contributions and ReduceSum; then restore row order. No
     scatter at all, so the result is deterministic on any thread count; one part's products
-    are alive at a time (``diffssc_runtime.geometry.ConvPlan``).
+    are alive at a time (``diffssc_runtime.sparse.plan.ConvPlan``).
     """
     cin, cout = weight.shape[1], weight.shape[2]
     spans_at = _bounds(spans)
@@ -138,8 +138,8 @@ def conv_with_plan(x: Tensor, weight: Tensor, maps: Maps, prefix: str) -> Tensor
 def training_maps(maps: dict, levels: int) -> dict:
     """``maps`` (numpy plan tensors of a ``levels``-level pyramid) plus ``{conv}_slots`` for every
     conv, which switches :func:`conv_with_plan` to the training path."""
-    from diffssc_runtime.geometry import slot_rows
-    from diffssc_runtime.pyramid import conv_names
+    from diffssc_runtime.sparse.plan import slot_rows
+    from diffssc_runtime.sparse.pyramid import conv_names
 
     out = dict(maps)
     for prefix in conv_names(levels):
@@ -178,7 +178,7 @@ def _init_weight(k: int, cin: int, cout: int) -> nn.Parameter:
 class SparseConv3d(nn.Module):
     """A sparse conv with weight ``[K, C_in, C_out]`` evaluated over the plan ``key`` of the maps.
 
-    The key says which conv it is (``diffssc_runtime.pyramid.conv_names``): ``subm_sS`` the
+    The key says which conv it is (``diffssc_runtime.sparse.pyramid.conv_names``): ``subm_sS`` the
     3x3x3 submanifold conv at stride S (K = 27), ``down_sFsC`` the 2x2x2 stride-2 encoder conv
     (K = 8), ``up_sCsF`` the decoder's transposed conv (K = 8, planned from the transpose of the
     encoder's down map).

@@ -48,7 +48,7 @@ def _per_scan(x: Tensor, sizes: list[int]) -> list[Tensor]:
 def _ssc_scores(points: np.ndarray, labels: np.ndarray, item: dict[str, Any], root: Path) -> dict[str, float]:
     """Completion IoU / mIoU in V_kitti against the frame's SSC voxels (runtime/metrics.py) and
     the Chamfer distance to its GT points; {} when the frame has no voxel files."""
-    from diffssc_runtime import classes, formats
+    from diffssc_runtime.io import classes, ssc
 
     seq, frame = item["name"].split("/")
     vdir = root / "sequences" / seq / "voxels"
@@ -57,9 +57,9 @@ def _ssc_scores(points: np.ndarray, labels: np.ndarray, item: dict[str, Any], ro
     if "gt_points" in item:
         out["chamfer"] = float(metrics.chamfer_distance(points[:, :3], item["gt_points"]))
     if lab.is_file() and inv.is_file():
-        target = classes.ssc_map(formats.read_voxel_label(lab, formats.V_KITTI))
-        invalid = formats.read_voxel_bits(inv, formats.V_KITTI)
-        pred = metrics.voxelize_prediction(points[:, :3], labels, formats.V_KITTI)
+        target = classes.ssc_map(ssc.read_voxel_label(lab, ssc.V_KITTI))
+        invalid = ssc.read_voxel_bits(inv, ssc.V_KITTI)
+        pred = metrics.voxelize_prediction(points[:, :3], labels, ssc.V_KITTI)
         s = metrics.ssc_scores(metrics.confusion_matrix(pred, target, invalid, num_classes=len(classes.CLASS_NAMES)))
         out.update({"iou": s.iou, "miou": s.miou})
     return out

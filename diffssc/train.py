@@ -35,7 +35,7 @@ from torch import nn
 
 from diffssc_runtime.config_base import differences
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.io_utils import atomic_write_bytes, remove_stale_temporaries
+from diffssc_runtime.io.files import atomic_write_bytes, remove_stale_temporaries
 
 from .checkpoint import find_checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
 from .config import TRAIN_TASKS, Config, TrainConfig, load_config

@@ -21,7 +21,7 @@ import numpy as np
 
 from diffssc_runtime.benchmarks import BENCH_THREADS as THREADS
 from diffssc_runtime.benchmarks import median_ms, paired_ratio, reference_scan, round_robin_ms
-from diffssc_runtime.shipped import shipped_model
+from diffssc_runtime.model.shipped import shipped_model
 
 def _session(path: Path | bytes):
     import onnxruntime as ort
@@ -91,8 +91,10 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     from diffssc.sparse import SparseConv3d
     from diffssc_export.onnx_export import export_onnx
     from diffssc_export.specs import GraphSpec, pyramid_axes
-    from diffssc_runtime.geometry import ConvPlan, conv_plan, submanifold_map, voxelize
-    from diffssc_runtime.pyramid import SUBM_GROUP_OFFSETS
+    from diffssc_runtime.sparse.kernel_map import submanifold_map
+    from diffssc_runtime.sparse.plan import ConvPlan, conv_plan
+    from diffssc_runtime.sparse.voxelize import voxelize
+    from diffssc_runtime.sparse.pyramid import SUBM_GROUP_OFFSETS
 
     torch.set_num_threads(THREADS)
     scan, source = reference_scan()
@@ -211,7 +213,7 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     from diffssc.config import Config
     from diffssc.models.denoiser import maps_to_torch
     from diffssc.tasks import build_model
-    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
     from diffssc_runtime.pipeline import Pipeline
 
     from .bench_models import random_model

@@ -31,12 +31,12 @@ from torch import nn
 from diffssc.models.lidiff import LidiffDenoiser, LidiffEncoder, LidiffRefiner, fold_batchnorm, lidiff_widths
 from diffssc_runtime.config_base import is_integer
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.io_utils import atomic_write_bytes
+from diffssc_runtime.io.files import atomic_write_bytes
 from diffssc_runtime.lidiff.inputs import LEVELS, denoiser_inputs, encoder_inputs, lidiff_levels, match_names
 from diffssc_runtime.lidiff.manifest import FORMAT, FORMAT_VERSION, GRAPH_LEADING
 from diffssc_runtime.lidiff.sampler import VPSolverConfig
 from diffssc_runtime.options import MAX_GUIDANCE
-from diffssc_runtime.pyramid import pyramid_names, pyramid_plans
+from diffssc_runtime.sparse.pyramid import pyramid_names, pyramid_plans
 
 from .lidiff_checkpoint import LAYOUTS, REFINE_PREFIX, check_prefixes, detect_layout, load_state, read_checkpoint
 from .onnx_export import export_onnx
@@ -189,7 +189,7 @@ class ImportOptions:
     plan_parts: int = PLAN_PARTS
 
     def __post_init__(self) -> None:
-        from diffssc_runtime.geometry import MAX_PARTS
+        from diffssc_runtime.sparse.plan import MAX_PARTS
 
         if not is_integer(self.plan_parts) or not 1 <= self.plan_parts <= MAX_PARTS:
             raise InputError(f"--plan-parts must be an integer in [1, {MAX_PARTS}], got {self.plan_parts!r}")
@@ -222,7 +222,7 @@ def import_lidiff(diffusion: str | Path, out_dir: str | Path, refine: str | Path
 def _segmenter_source(segmenter: str | Path | None) -> Path | None:
     """The diffssc model folder whose segmenter labels the input (``none``: no segmenter;
     None: the shipped model when it is found)."""
-    from diffssc_runtime.shipped import shipped_model
+    from diffssc_runtime.model.shipped import shipped_model
 
     if segmenter == "none":
         return None
@@ -230,7 +230,7 @@ def _segmenter_source(segmenter: str | Path | None) -> Path | None:
         folder = Path(segmenter) if segmenter is not None else shipped_model()
     except InputError:
         return None
-    from diffssc_runtime.sessions import read_manifest
+    from diffssc_runtime.model.manifest import read_manifest
 
     manifest = read_manifest(folder)
     if not (folder / manifest["graphs"]["segmenter"]["file"]).is_file():
@@ -244,7 +244,7 @@ def _write_folder(tmp: Path, nets: ImportedNets, checkpoints: tuple[str | Path, 
     """Weights, graphs (each embedding the manifest), the segmenter copy and the manifest."""
     from safetensors.torch import save_file
 
-    from diffssc_runtime.sessions import MANIFEST_KEY, file_sha256
+    from diffssc_runtime.model.manifest import MANIFEST_KEY, file_sha256
 
     diffusion, refine = checkpoints
     weights = hashlib.sha256()

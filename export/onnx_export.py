@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from diffssc.config import NETS
-from diffssc_runtime.io_utils import atomic_path
+from diffssc_runtime.io.files import atomic_path
 
 from .checkpoint_set import check_config_set
 
@@ -135,12 +135,12 @@ def weights_sha256(modules: list[nn.Module]) -> str:
 
 
 def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict, sha: str) -> dict:
-    """The manifest (see ``diffssc_runtime.sessions``): everything the runtime needs to build
+    """The manifest (see ``diffssc_runtime.model.sessions``): everything the runtime needs to build
     the graph inputs and run the sampler, without torch."""
-    from diffssc_runtime import classes
-    from diffssc_runtime.geometry import CHUNK, MIN_CHUNK
-    from diffssc_runtime.pyramid import BATCH_STRIDE, level_strides
-    from diffssc_runtime.sessions import FORMAT_VERSION
+    from diffssc_runtime.io import classes
+    from diffssc_runtime.sparse.plan import CHUNK, MIN_CHUNK
+    from diffssc_runtime.sparse.pyramid import BATCH_STRIDE, level_strides
+    from diffssc_runtime.model.manifest import FORMAT_VERSION
 
     diff_cfg = graphs["denoiser"][1]
     seg_cfg, ref_cfg = graphs["segmenter"][1], graphs["refiner"][1]
@@ -202,8 +202,8 @@ def distilled_entry(config) -> dict | None:  # noqa: ANN001
     """What a student was distilled for (``config.distill``; None for a model that is not a
     student): its sampler, steps and timesteps, the teacher's sampler and guidance weight, and
     whether the guidance is folded in (one net pass per student step)."""
-    from diffssc_runtime.samplers import make_sampler
-    from diffssc_runtime.schedules import NoiseSchedule
+    from diffssc_runtime.sampling.samplers import make_sampler
+    from diffssc_runtime.sampling.schedules import NoiseSchedule
 
     dc = config.distill
     if not dc.teacher:
@@ -220,7 +220,7 @@ def student_base_entry(student_cfg, base: Path, out_dir: Path) -> dict:  # noqa:
     import os
 
     from diffssc_runtime.errors import ModelError
-    from diffssc_runtime.sessions import read_manifest
+    from diffssc_runtime.model.manifest import read_manifest
 
     base_manifest = read_manifest(base)
     theirs = base_manifest["configs"]["diffusion"]
@@ -276,7 +276,7 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     import tempfile
 
     from diffssc_runtime.errors import ModelError
-    from diffssc_runtime.sessions import MANIFEST_KEY, file_sha256
+    from diffssc_runtime.model.manifest import MANIFEST_KEY, file_sha256
 
     from .specs import graph_specs
 

@@ -8,9 +8,9 @@ from typing import Callable
 
 import numpy as np
 
-from diffssc_runtime.geometry import ConvPlan
+from diffssc_runtime.sparse.plan import ConvPlan
 from diffssc_runtime.logits import softmax
-from diffssc_runtime.pyramid import build_pyramid, conv_names
+from diffssc_runtime.sparse.pyramid import build_pyramid, conv_names
 
 OPSET = 20
 
@@ -81,7 +81,7 @@ def _cloud_with_semantics(seed: int, n: int, num_classes: int, extent: float = 8
 
 
 def _fusion_axes(levels: int) -> dict[str, dict[int, str]]:
-    from diffssc_runtime.denoiser_inputs import fusion_strides
+    from diffssc_runtime.sparse.denoiser_inputs import fusion_strides
 
     axes: dict[str, dict[int, str]] = {}
     for s in fusion_strides(levels):
@@ -108,7 +108,7 @@ def segmenter_spec(config) -> GraphSpec:  # noqa: ANN001 - diffssc.config.Config
 def condition_spec(config) -> GraphSpec:  # noqa: ANN001
     """``cond_x [N_c, 3 + C]`` + condition pyramid -> ``cond_rows [S, M_c + 1, H]`` (every fusion
     stage's condition MLP over the encoder's rows and the NULL row: ``DiffusionModel.encode``)."""
-    from diffssc_runtime.denoiser_inputs import condition_inputs
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs
 
     levels = config.condition.unet.levels
     voxel = config.denoiser.voxel_size
@@ -125,7 +125,7 @@ def condition_spec(config) -> GraphSpec:  # noqa: ANN001
 def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
     """``y_t [N, 3 + C]``, ``t [B]``, ``cond_rows [S, M_c + 1, H]`` + denoiser inputs -> ``eps``."""
     from diffssc.models.denoiser import stage_fusion_strides
-    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 
     den = config.denoiser
     levels = den.unet.levels

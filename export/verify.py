@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from diffssc_runtime.errors import DiffsscError
-from diffssc_runtime.samplers import SAMPLER_NAMES
+from diffssc_runtime.sampling.samplers import SAMPLER_NAMES
 
 LOOP_STEPS = (1, 10, 50)
 EPS_ATOL = 1e-4
@@ -156,7 +156,7 @@ def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInput
 def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float, float]:  # noqa: ANN001
     """The runtime loop, each step's ``y_t`` also given to torch: ``(y_0, max abs, outlier
     fraction, relative RMS)`` of the worst step."""
-    from diffssc_runtime.samplers import residual_sample, seeded_noise
+    from diffssc_runtime.sampling.loop import residual_sample, seeded_noise
 
     seen: list[tuple[np.ndarray, int, np.ndarray]] = []
     raw = pipe.raw_denoiser(inp.ort_rows, inp.cond)
@@ -233,7 +233,7 @@ def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: t
 
 def borrowed_checkpoints(model_dir: str | Path) -> dict[str, Path]:
     """The torch weights of the graphs a student runs from its base folder: ``{net: BASE/checkpoints}``."""
-    from diffssc_runtime.sessions import base_folder, read_manifest
+    from diffssc_runtime.model.manifest import base_folder, read_manifest
 
     manifest = read_manifest(model_dir)
     base = base_folder(manifest, model_dir)

@@ -1,4 +1,11 @@
-"""Torch-free DiffSSC runtime: geometry and kernel maps, schedules, samplers, formats,
-metrics, synthetic data and the onnxruntime pipeline. Depends on numpy + onnxruntime only."""
+"""Torch-free DiffSSC runtime (numpy + onnxruntime + scipy).
+
+Sub-packages: ``sparse`` (voxels, kernel maps, conv plans, pyramids, the denoiser's inputs),
+``io`` (SemanticKITTI, SSC, PLY and NPZ files, classes, atomic writes), ``model`` (the
+manifest, onnxruntime sessions, the shipped model), ``sampling`` (noise schedules, samplers,
+the reverse loop, distillation targets), ``lidiff`` (imported LiDiff-family models) and
+``synth`` (the synthetic world). The modules at the top are the completion pipeline, scoring
+and dataset runs.
+"""
 
 __version__ = "0.1.0"

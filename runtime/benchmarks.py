@@ -55,7 +55,7 @@ def reference_scan() -> tuple[np.ndarray, str]:
     root = os.environ.get("DIFFSSC_SHARED_DATA")
     path = (Path(root) if root else _BESIDE_CHECKOUT) / _SAMPLE
     if path.is_file():
-        from .formats import read_scan
+        from .io.kitti import read_scan
 
         return read_scan(path), str(path)
     from .synth.sequence import synthetic_scan

@@ -89,7 +89,7 @@ def available_memory() -> int | None:
 
 def check_memory(budget: ScanBudget, available: int | None = None) -> ScanBudget:
     """``budget``, refused when its estimated peak memory exceeds the memory available."""
-    from .disk import human_bytes
+    from .io.disk import human_bytes
 
     available = available_memory() if available is None else available
     if available is not None and budget.peak_bytes > available:

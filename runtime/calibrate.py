@@ -23,11 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import formats, metrics
-from .classes import NUM_CLASSES
+from . import metrics
+from .io import kitti, ssc
+from .io.classes import NUM_CLASSES
 from .errors import InputError
 from .evaluate import find_gt_frames, load_gt
-from .formats import Volume
+from .io.ssc import Volume
 from .options import CompletionOptions
 from .pipeline import Pipeline
 from .support_gate import SupportGateConfig
@@ -64,8 +65,8 @@ def gate_frame(observed: np.ndarray, observed_labels: np.ndarray, generated: np.
     """A :class:`GateFrame` from points ``[N, 3]`` / ``[M, 3]`` with classes and the frame's
     SSC target grid ``[X, Y, Z]`` (0 empty, 1..19, 255 ignore) and invalid mask."""
     dist = metrics.nearest_distances(generated, observed)  # [M]; inf when nothing was observed
-    obs_flat, obs_in = formats.volume_flat_indices(observed, volume)
-    gen_flat, gen_in = formats.volume_flat_indices(generated, volume)
+    obs_flat, obs_in = ssc.volume_flat_indices(observed, volume)
+    gen_flat, gen_in = ssc.volume_flat_indices(generated, volume)
     scored = metrics.eval_mask(target, invalid)  # [X, Y, Z]
     tflat = np.where(scored, np.asarray(target, np.int64), -1).reshape(-1)  # [V]
     touched = np.unique(np.concatenate([obs_flat, gen_flat]))  # [U]
@@ -81,7 +82,7 @@ def frame_confusion(f: GateFrame, radius: np.ndarray) -> np.ndarray:
     keep = f.gen_dist <= radius[f.gen_labels]  # [M]
     flat = np.concatenate([f.obs_flat, f.gen_flat[keep]])
     labels = np.concatenate([f.obs_labels, f.gen_labels[keep]])
-    vox, winner = formats.majority_vote(flat, labels, unlabeled=0)  # [U'], [U']
+    vox, winner = ssc.majority_vote(flat, labels, unlabeled=0)  # [U'], [U']
     target = f.touched_target[np.searchsorted(f.touched, vox)]  # [U']
     sel = (target >= 0) & (winner > 0)
     conf = np.zeros((NUM_CLASSES, NUM_CLASSES), np.int64)
@@ -118,13 +119,13 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
     """Complete the GT frames of ``sequences`` under ``data_root`` with ``options`` (stages,
     sampler, steps, seed; the gate always off: it is what is fitted) and fit the gate."""
     opts = replace(options or CompletionOptions(), gate=False)
-    volume = formats.get_volume(volume_name)
+    volume = ssc.get_volume(volume_name)
     root = Path(data_root)
     wanted = set(sequences)
     gt = [f for f in find_gt_frames(root, volume, "--data") if f.sequence in wanted]
     missing = sorted(wanted - {f.sequence for f in gt})
     if missing:
-        raise InputError(f"--data {root}: sequences {missing} have no {formats.VOXEL_DIRS[volume.name]}/ ground "
+        raise InputError(f"--data {root}: sequences {missing} have no {ssc.VOXEL_DIRS[volume.name]}/ ground "
                          f"truth (run `diffssc data gt --root {root} --sequence SS`)")
     t0 = time.perf_counter()
     frames: list[GateFrame] = []
@@ -133,7 +134,7 @@ def calibrate(pipe: Pipeline, data_root: str | Path, sequences: list[str], volum
         scan_path = root / "sequences" / f.sequence / "velodyne" / f"{f.frame}.bin"
         if not scan_path.is_file():
             raise InputError(f"{scan_path}: scan of ground-truth frame {f.sequence}/{f.frame} missing")
-        scan = formats.read_scan(scan_path)
+        scan = kitti.read_scan(scan_path)
         res = pipe.complete(scan, opts)
         n = len(res.input_points)  # the completed scene: observed points first, labelled as evaluate reads them
         target, invalid = load_gt(f, volume)

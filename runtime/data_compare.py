@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from .errors import DiffsscError
-from .io_utils import atomic_path, atomic_write_bytes
+from .io.files import atomic_path, atomic_write_bytes
 from .render import MISSING_MATPLOTLIB
 from .scan_statistics import ELEVATION_BINS, REMISSION_BINS
 

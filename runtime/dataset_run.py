@@ -20,10 +20,10 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from . import formats
-from .disk import DiskFullError, check_free_space
+from .io import kitti
+from .io.disk import DiskFullError, check_free_space
 from .errors import DiffsscError, InputError
-from .io_utils import remove_stale_temporaries
+from .io.files import remove_stale_temporaries
 from .journal import Journal, file_identity
 from .lidiff.manifest import FORMAT as LIDIFF_FORMAT, is_lidiff_model
 from .options import CompletionOptions
@@ -113,7 +113,7 @@ def run_header(pipe: Pipeline, spec: RunSpec) -> dict[str, Any]:
 def read_external_labels(path: Path) -> np.ndarray:
     """Per-point labels ``[N]`` or logits ``[N, C]`` of ``--labels`` (``.npy`` or ``.label``)."""
     if path.suffix != ".npy":
-        return formats.read_label(path)
+        return kitti.read_label(path)
     if not path.is_file():
         raise InputError(f"--labels {path}: file not found")
     try:

@@ -28,10 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import classes, formats, metrics
+from . import metrics
+from .io import classes, files, npz, ply, ssc
 from .errors import InputError
-from .classes import NUM_CLASSES
-from .formats import Volume
+from .io.classes import NUM_CLASSES
+from .io.ssc import Volume
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,8 @@ def find_gt_frames(gt_root: Path, volume: Volume, flag: str = "--gt") -> list[GT
     seq_root = gt_root / "sequences"
     if not seq_root.is_dir():
         raise InputError(f"{flag} {gt_root}: no sequences/ folder (expected a dataset root with "
-                         f"sequences/SS/{formats.VOXEL_DIRS[volume.name]}/FFFFFF.label)")
-    vdir = formats.VOXEL_DIRS[volume.name]
+                         f"sequences/SS/{ssc.VOXEL_DIRS[volume.name]}/FFFFFF.label)")
+    vdir = ssc.VOXEL_DIRS[volume.name]
     frames = [GTFrame(p.parent.parent.name, p.stem, p)
               for p in sorted(seq_root.glob(f"*/{vdir}/*.label"))]
     if not frames:
@@ -61,8 +62,8 @@ def find_gt_frames(gt_root: Path, volume: Volume, flag: str = "--gt") -> list[GT
 
 def load_gt(f: GTFrame, volume: Volume) -> tuple[np.ndarray, np.ndarray]:
     """(SSC target ``[X, Y, Z]`` 0 empty / 1..19 / 255 ignore, invalid mask ``[X, Y, Z]``) of a frame."""
-    target = classes.ssc_map(formats.read_voxel_label(f.label_path, volume))
-    return target, formats.read_voxel_bits(f.label_path.with_suffix(".invalid"), volume)
+    target = classes.ssc_map(ssc.read_voxel_label(f.label_path, volume))
+    return target, ssc.read_voxel_bits(f.label_path.with_suffix(".invalid"), volume)
 
 
 def find_prediction(pred_root: Path, f: GTFrame, volume: Volume, flat_ok: bool) -> Path | None:
@@ -82,22 +83,22 @@ def find_prediction(pred_root: Path, f: GTFrame, volume: Volume, flat_ok: bool) 
 def load_point_prediction(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(points [N, 3] float32, labels [N] int64 learning classes) from `.npz` or `.ply`."""
     if path.suffix == ".npz":
-        d = formats.read_npz(path, required=("points", "labels"))
+        d = npz.read_npz(path, required=("points", "labels"))
         pts, lab = np.asarray(d["points"], np.float32), np.asarray(d["labels"]).reshape(-1)
     else:
-        d = formats.read_ply(path)
+        d = ply.read_ply(path)
         if "label" not in d:
             raise InputError(f"{path}: PLY prediction needs a per-vertex 'label' property")
         pts, lab = d["points"], d["label"]
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) != len(lab):
         raise InputError(f"{path}: need points [N, 3] and labels [N], got {pts.shape} / {lab.shape}")
-    formats.check_finite(pts, path)
+    files.check_finite(pts, path)
     lab = lab.astype(np.int64)
     bad = (lab < 0) | (lab >= NUM_CLASSES)  # [N]
     if bad.any():
         raise InputError(f"{path}: {int(bad.sum())} labels outside the learning classes 0..{NUM_CLASSES - 1} "
                          f"(e.g. {int(lab[bad][0])}); predictions carry learning classes - map raw SemanticKITTI ids "
-                         "with learning_map (diffssc_runtime.classes.learning_map) first")
+                         "with learning_map (diffssc_runtime.io.classes.learning_map) first")
     return pts, lab
 
 
@@ -109,7 +110,7 @@ def _crop(points: np.ndarray, volume: Volume) -> np.ndarray:
 def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kitti"
              ) -> dict[str, object]:
     """Score predictions against ground truth; returns the JSON-ready result dict."""
-    volume = formats.get_volume(volume_name)
+    volume = ssc.get_volume(volume_name)
     pred_root, gt_root = Path(pred_root), Path(gt_root)
     if not pred_root.is_dir():
         raise InputError(f"--pred {pred_root}: not a folder")
@@ -126,13 +127,13 @@ def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kit
             continue
         target, invalid = load_gt(f, volume)
         if ppath.suffix == ".label":
-            pred = metrics.raw_to_ssc_prediction(formats.read_voxel_label(ppath, volume))
+            pred = metrics.raw_to_ssc_prediction(ssc.read_voxel_label(ppath, volume))
         else:
             pts, lab = load_point_prediction(ppath)
             pred = metrics.voxelize_prediction(pts, lab, volume)
             gt_pts_path = gt_root / "sequences" / f.sequence / "gt_points" / f"{f.frame}.npz"
             if gt_pts_path.is_file():
-                gt_pts = _crop(formats.read_npz(gt_pts_path, ("points",))["points"], volume)
+                gt_pts = _crop(npz.read_npz(gt_pts_path, ("points",))["points"], volume)
                 p_pts = _crop(pts, volume)
                 if len(gt_pts) and len(p_pts):
                     chamfers.append(metrics.chamfer_distance(p_pts, gt_pts))

@@ -35,12 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from . import classes, formats
+from .io import classes, kitti, npz, ssc
+from .io.poses import transform_points
 from .config_base import ConfigSection
 from .errors import InputError
-from .formats import V_KITTI, V_PANO, Volume
-from .geometry import grid_cells
-from .io_utils import atomic_write_bytes
+from .io.ssc import V_KITTI, V_PANO, Volume
+from .sparse.voxelize import grid_cells
+from .io.files import atomic_write_bytes
 
 
 @dataclass(frozen=True)
@@ -62,7 +63,7 @@ class GroundTruthConfig(ConfigSection):
 
     every: int = 5
     volumes: tuple[str, ...] = ("kitti", "pano")
-    sphere_radius: float = formats.V_SPHERE_RADIUS
+    sphere_radius: float = ssc.V_SPHERE_RADIUS
     map_voxel: float = 0.1
     ray_step: float = 0.1
     ray_stride: int = 8
@@ -75,7 +76,7 @@ class GroundTruthConfig(ConfigSection):
         if self.every < 1:
             raise InputError(f"--every must be >= 1, got {self.every}")
         for v in self.volumes:
-            formats.get_volume(v)
+            ssc.get_volume(v)
 
 
 @dataclass(frozen=True)
@@ -184,7 +185,7 @@ def _mark_free(free: FreeSpace, origin: np.ndarray, hits: np.ndarray, cfg: Groun
         ray_lo = ray_hi
 
 
-def aggregate(seq: formats.SequenceInfo, cfg: GroundTruthConfig) -> tuple[WorldMap, FreeSpace]:
+def aggregate(seq: kitti.SequenceInfo, cfg: GroundTruthConfig) -> tuple[WorldMap, FreeSpace]:
     """Load every labelled sweep of `seq`: the thinned static world map and the free space."""
     lo, hi = _free_space_bounds(seq.poses, cfg)
     shape = np.ceil((hi - lo) / cfg.free_voxel).astype(np.int64)
@@ -201,7 +202,7 @@ def aggregate(seq: formats.SequenceInfo, cfg: GroundTruthConfig) -> tuple[WorldM
             raise InputError(f"missing labels: {seq.label_path(frame)} (ground truth needs "
                              f"labels/FFFFFF.label for every scan)")
         sem, _ = seq.read_labels(frame, len(scan))
-        world = formats.transform_points(scan[:, :3], seq.poses[i])  # [N, 3]
+        world = transform_points(scan[:, :3], seq.poses[i])  # [N, 3]
         moving = classes.is_moving(sem)
         static_pts.append(world[~moving].astype(np.float32))
         static_raw.append(sem[~moving])
@@ -246,29 +247,29 @@ class FrameGroundTruth:
         raise InputError(f"unsupported volume {volume.name!r}")
 
 
-def frame_ground_truth(world: WorldMap, free: FreeSpace, seq: formats.SequenceInfo, index: int,
+def frame_ground_truth(world: WorldMap, free: FreeSpace, seq: kitti.SequenceInfo, index: int,
                        cfg: GroundTruthConfig) -> FrameGroundTruth:
     """Crop the world map into frame `index`'s V_pano and V_sphere (see module doc)."""
     pose = seq.poses[index]
     pos = pose[:3, 3].astype(np.float32)
     reach = max(cfg.sphere_radius, float(np.linalg.norm([51.2, 25.6, 4.4]))) + 0.5
     near = np.einsum("ij,ij->i", world.points - pos, world.points - pos) <= reach * reach  # [N]
-    map_local = formats.transform_points(world.points[near], np.linalg.inv(pose))  # [K, 3]
+    map_local = transform_points(world.points[near], np.linalg.inv(pose))  # [K, 3]
     map_raw = world.raw[near]
     # voxels: the map + the frame's own sweep, unthinned (so the GT holds every input voxel)
     scan = seq.read_scan(seq.frames[index])  # [S, 4]
     own_raw, _ = seq.read_labels(seq.frames[index], len(scan))
-    labels, occupied = formats.voxelize_labels(
+    labels, occupied = ssc.voxelize_labels(
         np.concatenate([map_local, scan[:, :3].astype(np.float64)]),
         np.concatenate([map_raw, own_raw]), V_PANO, unlabeled=0)
     observed_free = free.lookup_volume(pose, V_PANO)
     labelled = occupied & (labels != 0)
     invalid = ~labelled & (~observed_free | occupied)
-    _, in_occ = formats.voxelize_labels(scan[:, :3], np.zeros(len(scan), np.uint16), V_PANO, None)
+    _, in_occ = ssc.voxelize_labels(scan[:, :3], np.zeros(len(scan), np.uint16), V_PANO, None)
     # points: the thinned map + the frame's own moving points, within V_sphere
     pts = np.concatenate([map_local, world.moving_points[index].astype(np.float64)])  # [P, 3]
     raw = np.concatenate([map_raw, world.moving_raw[index]])
-    in_sphere = formats.in_v_sphere(pts, cfg.sphere_radius)  # [P]
+    in_sphere = ssc.in_v_sphere(pts, cfg.sphere_radius)  # [P]
     return FrameGroundTruth(labels, invalid, in_occ, pts[in_sphere].astype(np.float32),
                             raw[in_sphere])
 
@@ -276,14 +277,14 @@ def frame_ground_truth(world: WorldMap, free: FreeSpace, seq: formats.SequenceIn
 def write_frame(seq_dir: Path, frame: str, gt: FrameGroundTruth, cfg: GroundTruthConfig) -> None:
     """Write the SSC files of the configured volumes and the V_sphere points of one frame."""
     for name in cfg.volumes:
-        vol = formats.get_volume(name)
+        vol = ssc.get_volume(name)
         labels, invalid, occ = gt.crop(vol)
-        out = seq_dir / formats.VOXEL_DIRS[name]
-        formats.write_voxel_label(out / f"{frame}.label", labels)
-        formats.write_voxel_bits(out / f"{frame}.invalid", invalid)
-        formats.write_voxel_bits(out / f"{frame}.bin", occ)
+        out = seq_dir / ssc.VOXEL_DIRS[name]
+        ssc.write_voxel_label(out / f"{frame}.label", labels)
+        ssc.write_voxel_bits(out / f"{frame}.invalid", invalid)
+        ssc.write_voxel_bits(out / f"{frame}.bin", occ)
     if cfg.write_points:
-        formats.write_npz(seq_dir / "gt_points" / f"{frame}.npz", points=gt.points,
+        npz.write_npz(seq_dir / "gt_points" / f"{frame}.npz", points=gt.points,
                           labels=classes.learning_map(gt.raw), raw_labels=gt.raw)
 
 
@@ -293,7 +294,7 @@ def build_ground_truth(root: str | Path, sequence: str, cfg: GroundTruthConfig) 
     Everything is computed before the first file of a frame is written; each file is atomic.
     """
     t0 = time.perf_counter()
-    seq = formats.load_sequence(root, sequence)
+    seq = kitti.load_sequence(root, sequence)
     world, free = aggregate(seq, cfg)
     written = []
     for i, frame in enumerate(seq.frames):

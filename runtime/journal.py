@@ -30,9 +30,9 @@ from pathlib import Path
 from typing import Any
 
 from .config_base import differences
-from .disk import disk_full_error, is_disk_full
+from .io.disk import disk_full_error, is_disk_full
 from .errors import InputError
-from .io_utils import atomic_write_bytes
+from .io.files import atomic_write_bytes
 from .run_lock import RunLock, holder, is_locked
 
 FORMAT = 1

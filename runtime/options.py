@@ -14,7 +14,7 @@ from typing import Any
 
 from .config_base import ConfigSection, is_integer, is_number
 from .errors import InputError
-from .samplers import SAMPLER_NAMES
+from .sampling.samplers import SAMPLER_NAMES
 
 STAGES = ("full", "no-diffusion", "no-refine", "input")
 #: How generated points get their class (``CompletionOptions.semantics``).

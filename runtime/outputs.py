@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import classes, formats
+from .io import classes, npz, ply, ssc
 from .errors import DiffsscError
 from .metrics import voxelize_prediction
 from .pipeline import Completion
@@ -44,15 +44,15 @@ def output_paths(out: Path, seq: str, frame: str) -> dict[str, Path]:
 def write_outputs(result: Completion, paths: dict[str, Path], png: bool = True) -> list[str]:
     """Write one completion's NPZ, PLY, SSC voxel files and PNG (each atomically); returns the
     kinds written (the PNG is left out when matplotlib is missing)."""
-    formats.write_npz(
+    npz.write_npz(
         paths["npz"], points=result.points, labels=result.labels, probs=result.probs.astype(np.float16),
         input_points=result.input_points.astype(np.float32), input_labels=result.input_labels,
         settings=np.array(json.dumps(result.settings, sort_keys=True)),
     )
-    formats.write_ply(paths["ply"], result.points, classes.colors_rgb(result.labels), result.labels)
+    ply.write_ply(paths["ply"], result.points, classes.colors_rgb(result.labels), result.labels)
     for vol in ("kitti", "pano"):
-        grid = voxelize_prediction(result.points, result.labels, formats.get_volume(vol))  # [X, Y, Z]
-        formats.write_voxel_label(paths[vol], classes.to_raw(grid))
+        grid = voxelize_prediction(result.points, result.labels, ssc.get_volume(vol))  # [X, Y, Z]
+        ssc.write_voxel_label(paths[vol], classes.to_raw(grid))
     written = ["npz", "ply", "kitti", "pano"]
     if png:
         from .render import RenderOptions, render_completion

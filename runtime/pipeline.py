@@ -16,7 +16,7 @@
    observation for their class (:mod:`.support_gate`, calibrated by ``diffssc calibrate``);
    the observed scan is merged in.
 
-The sampler loop is ``diffssc_runtime.samplers.residual_sample``, the same function the torch
+The sampler loop is ``diffssc_runtime.sampling.loop.residual_sample``, the same function the torch
 reference runs.
 """
 
@@ -30,20 +30,20 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
+from .sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
 from .errors import InputError
-from .formats import V_SPHERE_RADIUS, in_v_sphere
-from .geometry import NearestIndex
+from .io.ssc import V_SPHERE_RADIUS, in_v_sphere
+from .sparse.neighbours import NearestIndex
 from .options import CompletionOptions
-from .pyramid import build_pyramid
+from .sparse.pyramid import build_pyramid
 from .refinement import propagate
 from .budget import ScanBudget, check_memory, scan_budget
-from .samplers import (SamplerConfig, classifier_free_guidance, make_sampler, make_w_diag, residual_sample,
-                       seeded_noise)
+from .sampling.loop import classifier_free_guidance, make_w_diag, residual_sample, seeded_noise
+from .sampling.samplers import SamplerConfig, make_sampler
 from .scans import check_distinct, check_scan_array
-from .schedules import NoiseSchedule, ScheduleConfig
-from .sessions import GraphSession, SessionOptions, load_sessions
-from .distillation import off_distillation
+from .sampling.schedules import NoiseSchedule, ScheduleConfig
+from .model.sessions import GraphSession, SessionOptions, load_sessions
+from .sampling.distillation import off_distillation
 from .stage_trace import StageTrace, timed
 from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
 from .logits import labels_to_logits, softmax

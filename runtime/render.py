@@ -9,7 +9,7 @@ importing this module needs numpy alone (and never torch). The figure is built w
 `matplotlib.figure.Figure` + the Agg canvas directly, so no pyplot / global backend state is
 touched. Output is deterministic: subsampling uses `numpy.random.default_rng(seed)` and the PNG
 carries no "Software" metadata (Agg writes no timestamp), so the same inputs give byte-identical
-files. Files are written atomically (`io_utils.atomic_path`): an error leaves no partial file.
+files. Files are written atomically (`io.files.atomic_path`): an error leaves no partial file.
 """
 
 from __future__ import annotations
@@ -21,9 +21,9 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from .classes import CLASS_NAMES, NUM_CLASSES, colors_rgb
+from .io.classes import CLASS_NAMES, NUM_CLASSES, colors_rgb
 from .errors import DiffsscError, InputError
-from .io_utils import atomic_path
+from .io.files import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from matplotlib.axes import Axes

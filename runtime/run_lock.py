@@ -16,7 +16,7 @@ import sys
 import time
 from pathlib import Path
 
-from .disk import disk_full_error, is_disk_full
+from .io.disk import disk_full_error, is_disk_full
 from .errors import InputError
 
 try:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from . import classes, formats
+from .io import classes, kitti
 
 RANGE_BINS = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 80.0])  # metres
 REMISSION_BINS = np.linspace(0.0, 1.0, 41)
@@ -173,6 +173,6 @@ def root_statistics(root: Path, max_scans: int = 0) -> ScanStatistics:
         raise InputError(f"{root}: no scans (sequences/SS/velodyne/*.bin)")
     stats = ScanStatistics()
     for scan_path, label_path in items:
-        scan = formats.read_scan(scan_path)
-        stats.add(scan, None if label_path is None else formats.read_label(label_path, len(scan)))
+        scan = kitti.read_scan(scan_path)
+        stats.add(scan, None if label_path is None else kitti.read_label(label_path, len(scan)))
     return stats

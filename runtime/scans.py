@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import formats
+from .io import files, kitti, npz, ply
 from .errors import InputError
 
 SCAN_SUFFIXES = (".bin", ".ply", ".npz")
@@ -27,18 +27,18 @@ def read_points(path: Path) -> np.ndarray:
         raise InputError(f"{path}: a symbolic link that does not resolve (-> {os.readlink(path)}: missing, "
                          "or a loop of links); point it at the scan or remove it")
     if path.suffix == ".bin":
-        return formats.read_scan(path)
+        return kitti.read_scan(path)
     if path.suffix == ".ply":
-        pts = formats.read_ply(path)["points"]
+        pts = ply.read_ply(path)["points"]
     elif path.suffix == ".npz":
-        pts = formats.read_npz(path, required=("points",))["points"]
+        pts = npz.read_npz(path, required=("points",))["points"]
         if pts.dtype.kind not in "fiu" or pts.ndim != 2 or pts.shape[1] not in (3, 4):
             raise InputError(f"{path}: 'points' must be a numeric [N, 3] or [N, 4] array (x, y, z[, remission]), "
                              f"got {pts.dtype} {pts.shape}; save it with np.savez(path, points=xyz.astype('float32'))")
         pts = pts.astype(np.float32)
     else:
         raise InputError(f"{path}: unsupported scan format (use .bin, .ply or .npz)")
-    formats.check_finite(pts[:, :3], path)
+    files.check_finite(pts[:, :3], path)
     return pts
 
 

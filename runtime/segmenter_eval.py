@@ -12,7 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from . import classes, formats, metrics
+from . import metrics
+from .io import classes, kitti
 from .errors import InputError
 from .scan_statistics import dataset_scans
 
@@ -32,8 +33,8 @@ def score_segmenter(pipe: Any, root: Path, max_scans: int = 0) -> dict[str, Any]
     total = np.zeros((c, c), np.int64)
     scans = []
     for scan_path, label_path in items:
-        scan = formats.read_scan(scan_path)
-        target = classes.learning_map(formats.read_label(label_path, len(scan))).astype(np.int64)  # [N]
+        scan = kitti.read_scan(scan_path)
+        target = classes.learning_map(kitti.read_label(label_path, len(scan))).astype(np.int64)  # [N]
         prepared, rows = pipe.prepare_scan(scan)
         pred = pipe.segment(prepared).argmax(axis=1).astype(np.int64)  # [N']
         conf = metrics.point_confusion(pred, target[rows], c)

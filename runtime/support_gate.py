@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from .classes import CLASS_NAMES
+from .io.classes import CLASS_NAMES
 from .config_base import ConfigSection, is_number
 from .errors import InputError
-from .io_utils import atomic_write_bytes
+from .io.files import atomic_write_bytes
 
 __all__ = ["SupportGateConfig", "GATE_FILE", "support_mask", "read_gate", "write_gate"]
 

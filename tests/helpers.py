@@ -47,11 +47,11 @@ def small_scan(seed: int = 0) -> np.ndarray:
 
 def scan_folder(root: Path, n: int, seq: str = "00") -> Path:
     """``root/sequences/SEQ/velodyne/`` with ``n`` small scans; returns ``root/sequences/SEQ``."""
-    from diffssc_runtime import formats
+    from diffssc_runtime.io import kitti
 
     folder = root / "sequences" / seq / "velodyne"
     for i in range(n):
-        formats.write_scan(folder / f"{i:06d}.bin", small_scan(i))
+        kitti.write_scan(folder / f"{i:06d}.bin", small_scan(i))
     return folder.parent
 
 

@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from diffssc.models.lidiff import lidiff_widths
-from diffssc_runtime.denoiser_inputs import TIE_BREAK
+from diffssc_runtime.sparse.denoiser_inputs import TIE_BREAK
 
 D = 3
 

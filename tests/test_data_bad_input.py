@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from diffssc.cli import main as cli_main
-from diffssc_runtime import formats
+from diffssc_runtime.io import kitti, ply, ssc
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 from diffssc_runtime.synth.lidar import LidarConfig
@@ -37,7 +37,7 @@ def test_bin_size_not_multiple_of_16(tmp_path: Path, tiny_root: Path, capsys: py
     p = tmp_path / "bad.bin"
     p.write_bytes(b"\0" * 20)
     with pytest.raises(InputError, match=r"bad\.bin.*multiple of 16"):
-        formats.read_scan(p)
+        kitti.read_scan(p)
     scan = tiny_root / "sequences" / "00" / "velodyne" / "000001.bin"
     scan.write_bytes(scan.read_bytes()[:-4])
     assert _gt(tiny_root) == 2
@@ -49,7 +49,7 @@ def test_label_point_count_mismatch(tiny_root: Path, capsys: pytest.CaptureFixtu
     lab = tiny_root / "sequences" / "00" / "labels" / "000002.label"
     lab.write_bytes(lab.read_bytes()[:-8])
     with pytest.raises(InputError, match=r"000002\.label.*labels but the scan has"):
-        formats.read_label(lab, num_points=len(formats.read_scan(lab.parent.parent / "velodyne" / "000002.bin")))
+        kitti.read_label(lab, num_points=len(kitti.read_scan(lab.parent.parent / "velodyne" / "000002.bin")))
     assert _gt(tiny_root) == 2
     assert "000002.label" in capsys.readouterr().err
     _no_outputs(tiny_root)
@@ -62,9 +62,9 @@ def test_nan_inf_coordinates(tmp_path: Path, bad: float) -> None:
     p = tmp_path / "000000.bin"
     p.write_bytes(scan.tobytes())
     with pytest.raises(InputError, match=r"000000\.bin: 2 of 10 points have NaN/Inf"):
-        formats.read_scan(p)
+        kitti.read_scan(p)
     with pytest.raises(InputError, match="NaN/Inf"):
-        formats.write_scan(tmp_path / "out.bin", scan)
+        kitti.write_scan(tmp_path / "out.bin", scan)
     assert not (tmp_path / "out.bin").exists()
 
 
@@ -72,7 +72,7 @@ def test_poses_scan_count_mismatch(tiny_root: Path, capsys: pytest.CaptureFixtur
     poses = tiny_root / "sequences" / "00" / "poses.txt"
     poses.write_text("".join(poses.read_text().splitlines(keepends=True)[:2]))
     with pytest.raises(InputError, match=r"poses\.txt: 2 poses but 3 scans"):
-        formats.load_sequence(tiny_root, "00")
+        kitti.load_sequence(tiny_root, "00")
     assert _gt(tiny_root) == 2
     assert "poses.txt" in capsys.readouterr().err
     _no_outputs(tiny_root)
@@ -82,17 +82,17 @@ def test_wrong_voxel_file_size(tmp_path: Path) -> None:
     p = tmp_path / "000000.label"
     p.write_bytes(b"\0" * (256 * 256 * 32 * 2 - 2))
     with pytest.raises(InputError, match=r"000000\.label.*must have 4194304 bytes"):
-        formats.read_voxel_label(p, formats.V_KITTI)
+        ssc.read_voxel_label(p, ssc.V_KITTI)
     q = tmp_path / "000000.invalid"
     q.write_bytes(b"\0" * (256 * 256 * 32 // 8))
     with pytest.raises(InputError, match=r"000000\.invalid.*'pano'"):
-        formats.read_voxel_bits(q, formats.V_PANO)  # a V_kitti file read as V_pano
+        ssc.read_voxel_bits(q, ssc.V_PANO)  # a V_kitti file read as V_pano
 
 
 def test_wrong_voxel_size_in_evaluate(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     gt = tmp_path / "gt" / "sequences" / "08" / "voxels"
-    formats.write_voxel_label(gt / "000000.label", np.zeros(formats.V_KITTI.shape, np.uint16))
-    formats.write_voxel_bits(gt / "000000.invalid", np.zeros(formats.V_KITTI.shape, bool))
+    ssc.write_voxel_label(gt / "000000.label", np.zeros(ssc.V_KITTI.shape, np.uint16))
+    ssc.write_voxel_bits(gt / "000000.invalid", np.zeros(ssc.V_KITTI.shape, bool))
     pred = tmp_path / "pred" / "sequences" / "08" / "predictions"
     pred.mkdir(parents=True)
     (pred / "000000.label").write_bytes(b"\0" * 100)
@@ -102,7 +102,7 @@ def test_wrong_voxel_size_in_evaluate(tmp_path: Path, capsys: pytest.CaptureFixt
 
 def test_missing_sequence_folder(tiny_root: Path, capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(InputError, match=r"sequence folder missing: .*sequences/05"):
-        formats.load_sequence(tiny_root, "05")
+        kitti.load_sequence(tiny_root, "05")
     assert cli_main(["data", "gt", "--root", str(tiny_root), "--sequence", "05"]) == 2
     err = capsys.readouterr().err
     assert "sequences/05" in err and "found sequences ['00']" in err
@@ -120,7 +120,7 @@ def test_synth_bad_arguments_exit_2(tmp_path: Path) -> None:
 
 def test_failed_write_leaves_no_partial_file(tmp_path: Path) -> None:
     """An error while a file is being written leaves neither the file nor a temp file."""
-    from diffssc_runtime.io_utils import atomic_path
+    from diffssc_runtime.io.files import atomic_path
 
     target = tmp_path / "x.bin"
     with pytest.raises(RuntimeError):
@@ -129,7 +129,7 @@ def test_failed_write_leaves_no_partial_file(tmp_path: Path) -> None:
             raise RuntimeError("boom")
     assert not target.exists() and not list(tmp_path.glob(".x.bin.*"))
     with pytest.raises(InputError):  # bad PLY input: validated before anything is written
-        formats.write_ply(tmp_path / "p.ply", np.full((3, 3), np.nan))
+        ply.write_ply(tmp_path / "p.ply", np.full((3, 3), np.nan))
     assert not list(tmp_path.iterdir())
 
 

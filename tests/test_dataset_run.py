@@ -20,7 +20,7 @@ from helpers import small_scan as _scan
 from helpers import temporaries as _temporaries
 
 from diffssc.cli import main
-from diffssc_runtime import formats
+from diffssc_runtime.io import kitti, npz
 
 
 def _args(model: Path, src: Path, out: Path, *extra: str) -> list[str]:
@@ -129,7 +129,7 @@ def test_bad_scan_among_good_ones_is_recorded_and_the_run_goes_on(reference, tmp
         assert (out / "sequences" / "00" / "predictions" / f"{frame}.npz").read_bytes() == ref
     assert not (out / "sequences" / "00" / "predictions" / "000001.npz").exists()
     assert [r["kind"] for r in _journal(out)[1:]] == ["done", "failed", "done", "done"]
-    formats.write_scan(bad, _scan(1))  # fixed: the rerun completes it alone
+    kitti.write_scan(bad, _scan(1))  # fixed: the rerun completes it alone
     assert main(_args(reference["model"], src, out)) == 0
     assert "completed 1 scan(s), skipped 3" in capsys.readouterr().out
     assert _outputs(out) == reference["files"]
@@ -158,8 +158,8 @@ def test_rerun_with_other_settings_is_refused_unless_overwrite(reference, tmp_pa
 def test_two_inputs_with_one_stem_are_refused(reference, tmp_path, capsys):
     """Defect 4."""
     folder = tmp_path / "scans"
-    formats.write_scan(folder / "x.bin", _scan(0))
-    formats.write_npz(folder / "x.npz", points=_scan(1))
+    kitti.write_scan(folder / "x.bin", _scan(0))
+    npz.write_npz(folder / "x.npz", points=_scan(1))
     assert main(_args(reference["model"], folder, tmp_path / "out")) == 2
     err = capsys.readouterr().err
     assert "x.bin" in err and "x.npz" in err and "more than once" in err
@@ -244,7 +244,7 @@ def test_bad_scan_files_are_named(reference, tmp_path, capsys, case):
     else:
         good[:, :3] += 500.0
         path = tmp_path / "s.bin"
-        formats.write_scan(path, good)
+        kitti.write_scan(path, good)
         needle = "V_sphere"
     _fails(_args(reference["model"], path, tmp_path / "out"), capsys, str(path), needle)
     assert not (tmp_path / "out" / "sequences").exists()

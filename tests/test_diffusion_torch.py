@@ -12,14 +12,9 @@ import torch
 
 from diffssc.diffusion import DiffusionConfig, LocalAnisotropicDiffusion, LogitMapConfig, reference_sample
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.samplers import (
-    ResidualAdapter,
-    SamplerConfig,
-    initial_sample,
-    make_sampler,
-    sample_loop,
-)
-from diffssc_runtime.schedules import SCHEDULE_NAMES, NoiseSchedule, ScheduleConfig
+from diffssc_runtime.sampling.loop import ResidualAdapter, initial_sample, sample_loop
+from diffssc_runtime.sampling.samplers import SamplerConfig, make_sampler
+from diffssc_runtime.sampling.schedules import NoiseSchedule, SCHEDULE_NAMES, ScheduleConfig
 
 C = 20
 

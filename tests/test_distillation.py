@@ -10,10 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from diffssc_runtime.distillation import eps_target, student_grid, student_step, student_targets, teacher_states
+from diffssc_runtime.sampling.distillation import (
+    eps_target, student_grid, student_step, student_targets, teacher_states,
+)
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.samplers import initial_sample, make_sampler, sample_loop
-from diffssc_runtime.schedules import NoiseSchedule, ScheduleConfig
+from diffssc_runtime.sampling.loop import initial_sample, sample_loop
+from diffssc_runtime.sampling.samplers import make_sampler
+from diffssc_runtime.sampling.schedules import NoiseSchedule, ScheduleConfig
 
 SCHEDULE = NoiseSchedule(ScheduleConfig(name="cosine", truncation=50))
 MU, S2 = 0.3, 0.05  # Gaussian data x_0 ~ N(MU, S2): E[eps | x_t] is exact
@@ -222,7 +225,7 @@ def test_student_folder_holds_its_own_graphs_and_runs_beside_the_teacher(student
     import warnings
 
     from diffssc_runtime.pipeline import CompletionOptions, Pipeline
-    from diffssc_runtime.sessions import read_manifest
+    from diffssc_runtime.model.manifest import read_manifest
     from helpers import small_scan
 
     m = read_manifest(student_model)
@@ -269,7 +272,7 @@ def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
     import warnings
 
     from diffssc_runtime.pipeline import CompletionOptions, Pipeline
-    from diffssc_runtime.sessions import read_manifest
+    from diffssc_runtime.model.manifest import read_manifest
     from helpers import small_scan
 
     repo = Path(__file__).resolve().parents[1]

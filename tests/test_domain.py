@@ -13,7 +13,7 @@ from helpers import small_scan
 
 from diffssc.augment import AugmentConfig, augment_scan, ring_ids
 from diffssc.cli import main
-from diffssc_runtime import classes
+from diffssc_runtime.io import classes
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.scan_statistics import ScanStatistics
 from diffssc_runtime.synth.lidar import REMISSION_LUT, LidarConfig, draw_remission
@@ -140,14 +140,14 @@ class _Oracle:
 
 
 def test_segmenter_scores_by_hand(tmp_path):
-    from diffssc_runtime import formats
+    from diffssc_runtime.io import kitti
     from diffssc_runtime.segmenter_eval import score_segmenter
 
     seq = tmp_path / "sequences" / "00"
     scan = np.zeros((4, 4), np.float32)
     scan[:, 0] = [0, 1, 2, 3]
-    formats.write_scan(seq / "velodyne" / "000000.bin", scan)
-    formats.write_label(seq / "labels" / "000000.label", np.array([40, 40, 10, 0], np.uint32))  # road road car unlabelled
+    kitti.write_scan(seq / "velodyne" / "000000.bin", scan)
+    kitti.write_label(seq / "labels" / "000000.label", np.array([40, 40, 10, 0], np.uint32))  # road road car unlabelled
     road, car = 9, 1
     r = score_segmenter(_Oracle(lambda s: np.array([road, car, car, road])), tmp_path)
     assert r["scans"][0]["accuracy"] == pytest.approx(100 * 2 / 3, abs=0.01)  # the unlabelled point is ignored

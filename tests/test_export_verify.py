@@ -13,7 +13,7 @@ from helpers import small_scan as _scan
 
 from diffssc.cli import main
 from diffssc_export.verify import VerifyError, verify_model
-from diffssc_runtime.sessions import FORMAT_VERSION, GRAPHS, MANIFEST_KEY
+from diffssc_runtime.model.manifest import FORMAT_VERSION, GRAPHS, MANIFEST_KEY
 
 
 #: The one ONNX opset the project specifies (docs/design.md: torch.onnx.export with opset 20).

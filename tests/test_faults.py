@@ -18,7 +18,7 @@ import pytest
 from helpers import journal_records, output_bytes, scan_folder, small_scan
 
 from diffssc.cli import main
-from diffssc_runtime import formats
+from diffssc_runtime.io import kitti
 from diffssc_runtime.journal import Journal
 from diffssc_runtime.run_lock import RunLock
 
@@ -148,7 +148,7 @@ def test_a_full_disk_on_a_journal_append_names_the_journal(tmp_path, monkeypatch
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(os, "fsync", full)
-    from diffssc_runtime.disk import DiskFullError
+    from diffssc_runtime.io.disk import DiskFullError
 
     with pytest.raises(DiskFullError, match="journal.jsonl: No space left on device"):
         journal.record_failed("00/000000", tmp_path / "x.bin", "bad")
@@ -245,7 +245,7 @@ def test_the_memory_estimate_covers_the_measured_peak():
     """docs/benchmarks.md "Peak memory against the anchor size": 674 / 914 / 1314 MB at 48k / 96k /
     192k anchor points."""
     from diffssc_runtime.budget import scan_budget
-    from diffssc_runtime.sessions import read_manifest
+    from diffssc_runtime.model.manifest import read_manifest
 
     manifest = read_manifest(Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu")
     for points, measured in ((12000, 674e6), (24000, 914e6), (48000, 1314e6)):
@@ -325,13 +325,13 @@ def _bad_corpus(folder: Path) -> dict[str, str]:
     """Bad scan files and the words their failure must name."""
     folder.mkdir(parents=True)
     good = small_scan(0)
-    formats.write_scan(folder / "000000.bin", good)
+    kitti.write_scan(folder / "000000.bin", good)
     full = folder / "full.npz"
     np.savez(full, points=good)
     (folder / "000001.npz").write_bytes(full.read_bytes()[: full.stat().st_size // 2])
     full.unlink()
-    formats.write_scan(folder / "000002.bin", np.zeros((5000, 4), np.float32))
-    formats.write_scan(folder / "000003.bin", np.tile(good[:1], (5000, 1)))
+    kitti.write_scan(folder / "000002.bin", np.zeros((5000, 4), np.float32))
+    kitti.write_scan(folder / "000003.bin", np.tile(good[:1], (5000, 1)))
     (folder / "000004.bin").symlink_to(folder / "missing.bin")
     (folder / "000005.bin").symlink_to(folder / "000005.bin")
     (folder / "000006.bin").write_bytes(b"\x01\x02\x03")

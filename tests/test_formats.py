@@ -8,8 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffssc_runtime import classes, formats
-from diffssc_runtime.formats import V_KITTI, V_PANO
+from diffssc_runtime.io import classes, kitti, npz, ply, ssc
+from diffssc_runtime.io.poses import (
+    camera_to_lidar_poses, lidar_to_camera_poses, read_poses, read_times, read_tr, write_calib, write_poses,
+    write_times,
+)
+from diffssc_runtime.io.ssc import V_KITTI, V_PANO
 
 
 def _rng() -> np.random.Generator:
@@ -33,14 +37,14 @@ def _api_unpack(compressed: np.ndarray) -> np.ndarray:
 def test_scan_roundtrip_byte_exact(tmp_path: Path) -> None:
     scan = _rng().normal(size=(1000, 4)).astype(np.float32)
     p = tmp_path / "000000.bin"
-    formats.write_scan(p, scan)
+    kitti.write_scan(p, scan)
     assert p.stat().st_size == 1000 * 16
-    back = formats.read_scan(p)
+    back = kitti.read_scan(p)
     assert back.dtype == np.float32 and back.shape == (1000, 4)
     assert back.tobytes() == scan.tobytes()
     # the semantic-kitti-api reader: np.fromfile(float32).reshape(-1, 4)
     np.testing.assert_array_equal(np.fromfile(p, dtype="<f4").reshape(-1, 4), scan)
-    formats.write_scan(tmp_path / "again.bin", back)
+    kitti.write_scan(tmp_path / "again.bin", back)
     assert (tmp_path / "again.bin").read_bytes() == p.read_bytes()
 
 
@@ -48,18 +52,18 @@ def test_label_roundtrip_and_bits(tmp_path: Path) -> None:
     sem = np.array([0, 10, 40, 252, 65535], np.uint16)
     inst = np.array([0, 1, 0, 7, 65535], np.uint16)
     p = tmp_path / "000000.label"
-    formats.write_label(p, sem, inst)
+    kitti.write_label(p, sem, inst)
     api = np.fromfile(p, dtype="<u4")  # the semantic-kitti-api reader: lower 16 bits semantic
     np.testing.assert_array_equal(api & 0xFFFF, sem)
     np.testing.assert_array_equal(api >> 16, inst)
     assert api[3] == 7 * 65536 + 252
-    raw = formats.read_label(p, num_points=5)
+    raw = kitti.read_label(p, num_points=5)
     assert raw.dtype == np.uint32
     np.testing.assert_array_equal(raw, api)
-    s2, i2 = formats.split_label(raw)
+    s2, i2 = kitti.split_label(raw)
     np.testing.assert_array_equal(s2, sem)
     np.testing.assert_array_equal(i2, inst)
-    formats.write_label(tmp_path / "b.label", s2, i2)
+    kitti.write_label(tmp_path / "b.label", s2, i2)
     assert (tmp_path / "b.label").read_bytes() == p.read_bytes()
 
 
@@ -67,20 +71,20 @@ def test_poses_calib_times_roundtrip(tmp_path: Path) -> None:
     rng = _rng()
     poses = np.tile(np.eye(4), (5, 1, 1))
     poses[:, :3, 3] = rng.normal(size=(5, 3))
-    formats.write_poses(tmp_path / "poses.txt", poses)
-    back = formats.read_poses(tmp_path / "poses.txt")
+    write_poses(tmp_path / "poses.txt", poses)
+    back = read_poses(tmp_path / "poses.txt")
     np.testing.assert_allclose(back, poses, atol=1e-9)
-    formats.write_poses(tmp_path / "poses2.txt", back)
+    write_poses(tmp_path / "poses2.txt", back)
     assert (tmp_path / "poses2.txt").read_bytes() == (tmp_path / "poses.txt").read_bytes()
     tr = np.eye(4)
     tr[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
     tr[:3, 3] = [0.1, -0.05, -0.3]
-    formats.write_calib(tmp_path / "calib.txt", {"P0": np.eye(4)[:3], "Tr": tr})
-    np.testing.assert_allclose(formats.read_tr(tmp_path / "calib.txt"), tr, atol=1e-12)
-    lidar = formats.camera_to_lidar_poses(formats.lidar_to_camera_poses(poses, tr), tr)
+    write_calib(tmp_path / "calib.txt", {"P0": np.eye(4)[:3], "Tr": tr})
+    np.testing.assert_allclose(read_tr(tmp_path / "calib.txt"), tr, atol=1e-12)
+    lidar = camera_to_lidar_poses(lidar_to_camera_poses(poses, tr), tr)
     np.testing.assert_allclose(lidar, poses, atol=1e-12)
-    formats.write_times(tmp_path / "times.txt", np.arange(5) * 0.1)
-    np.testing.assert_allclose(formats.read_times(tmp_path / "times.txt"), np.arange(5) * 0.1)
+    write_times(tmp_path / "times.txt", np.arange(5) * 0.1)
+    np.testing.assert_allclose(read_times(tmp_path / "times.txt"), np.arange(5) * 0.1)
 
 
 def test_poses_and_calib_follow_kitti_text_layout(tmp_path: Path) -> None:
@@ -88,40 +92,40 @@ def test_poses_and_calib_follow_kitti_text_layout(tmp_path: Path) -> None:
     the LiDAR pose ``inv(Tr) @ P @ Tr`` of semantic-kitti-api ``parse_poses``: a camera moving
     1 m forward (camera +z) is a LiDAR moving 1 m forward (LiDAR +x)."""
     (tmp_path / "poses.txt").write_text("1 0 0 0 0 1 0 0 0 0 1 0\n0 -1 0 1 1 0 0 2 0 0 1 3\n")
-    poses = formats.read_poses(tmp_path / "poses.txt")
+    poses = read_poses(tmp_path / "poses.txt")
     np.testing.assert_array_equal(poses[1], [[0, -1, 0, 1], [1, 0, 0, 2], [0, 0, 1, 3], [0, 0, 0, 1]])
     np.testing.assert_array_equal(poses[0], np.eye(4))
     # velodyne -> camera: x_cam = -y_velo, y_cam = -z_velo, z_cam = x_velo (KITTI's axes)
     (tmp_path / "calib.txt").write_text("P0: 1 0 0 0 0 1 0 0 0 0 1 0\nTr: 0 -1 0 0.1 0 0 -1 -0.05 1 0 0 -0.3\n")
-    tr = formats.read_tr(tmp_path / "calib.txt")
+    tr = read_tr(tmp_path / "calib.txt")
     np.testing.assert_array_equal(tr, [[0, -1, 0, 0.1], [0, 0, -1, -0.05], [1, 0, 0, -0.3], [0, 0, 0, 1]])
     forward_cam = np.eye(4)
     forward_cam[2, 3] = 1.0
-    lidar = formats.camera_to_lidar_poses(forward_cam[None], tr)[0]
+    lidar = camera_to_lidar_poses(forward_cam[None], tr)[0]
     np.testing.assert_allclose(lidar[:3, :3], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(lidar[:3, 3], [1.0, 0.0, 0.0], atol=1e-12)
-    np.testing.assert_allclose(formats.lidar_to_camera_poses(lidar[None], tr)[0], forward_cam, atol=1e-12)
+    np.testing.assert_allclose(lidar_to_camera_poses(lidar[None], tr)[0], forward_cam, atol=1e-12)
 
 
 @pytest.mark.parametrize("volume", [V_KITTI, V_PANO])
-def test_voxel_files_sizes_and_roundtrip(tmp_path: Path, volume: formats.Volume) -> None:
+def test_voxel_files_sizes_and_roundtrip(tmp_path: Path, volume: ssc.Volume) -> None:
     """Sizes, round-trips, and the semantic-kitti-api ``pack`` / ``unpack`` / uint16 readers."""
     rng = _rng()
     bits = rng.random(volume.shape) < 0.1
     labels = rng.integers(0, 260, volume.shape).astype(np.uint16)
-    formats.write_voxel_bits(tmp_path / "a.invalid", bits)
-    formats.write_voxel_label(tmp_path / "a.label", labels)
+    ssc.write_voxel_bits(tmp_path / "a.invalid", bits)
+    ssc.write_voxel_label(tmp_path / "a.label", labels)
     assert (tmp_path / "a.invalid").stat().st_size == volume.num_voxels // 8
     assert (tmp_path / "a.label").stat().st_size == volume.num_voxels * 2
-    np.testing.assert_array_equal(formats.read_voxel_bits(tmp_path / "a.invalid", volume), bits)
-    np.testing.assert_array_equal(formats.read_voxel_label(tmp_path / "a.label", volume), labels)
+    np.testing.assert_array_equal(ssc.read_voxel_bits(tmp_path / "a.invalid", volume), bits)
+    np.testing.assert_array_equal(ssc.read_voxel_label(tmp_path / "a.label", volume), labels)
     raw = np.fromfile(tmp_path / "a.invalid", dtype=np.uint8)
     np.testing.assert_array_equal(raw, _api_pack(bits))
     np.testing.assert_array_equal(_api_unpack(raw).reshape(volume.shape), bits)
     np.testing.assert_array_equal(np.fromfile(tmp_path / "a.label", dtype="<u2").reshape(volume.shape), labels)
     other = rng.integers(0, 256, volume.num_voxels // 8).astype(np.uint8)  # bytes the API wrote
     other.tofile(tmp_path / "b.invalid")
-    np.testing.assert_array_equal(formats.read_voxel_bits(tmp_path / "b.invalid", volume),
+    np.testing.assert_array_equal(ssc.read_voxel_bits(tmp_path / "b.invalid", volume),
                                   _api_unpack(other).reshape(volume.shape).astype(bool))
 
 
@@ -129,20 +133,20 @@ def test_voxel_bit_order_msb_first_z_fastest(tmp_path: Path) -> None:
     assert V_KITTI.num_voxels // 8 == 256 * 256 * 32 // 8 == 262144
     g = np.zeros(V_KITTI.shape, bool)
     g[0, 0, 0] = True
-    formats.write_voxel_bits(tmp_path / "a.bin", g)
+    ssc.write_voxel_bits(tmp_path / "a.bin", g)
     data = np.frombuffer((tmp_path / "a.bin").read_bytes(), np.uint8)
     assert data[0] == 0b1000_0000 and data[1:].sum() == 0
     g[:] = False
     g[0, 0, 1] = True  # z fastest: the next bit of byte 0
-    formats.write_voxel_bits(tmp_path / "b.bin", g)
+    ssc.write_voxel_bits(tmp_path / "b.bin", g)
     assert np.frombuffer((tmp_path / "b.bin").read_bytes(), np.uint8)[0] == 0b0100_0000
     g[:] = False
     g[0, 1, 0] = True  # y next: 32 voxels later = byte 4
-    formats.write_voxel_bits(tmp_path / "c.bin", g)
+    ssc.write_voxel_bits(tmp_path / "c.bin", g)
     assert np.frombuffer((tmp_path / "c.bin").read_bytes(), np.uint8)[4] == 0b1000_0000
     # identical to the semantic-kitti-api unpack (>> 7 & 1 first)
     packed = np.array([0b1010_0001], np.uint8)
-    np.testing.assert_array_equal(formats.unpack_bits(packed, (8,)).astype(int), [1, 0, 1, 0, 0, 0, 0, 1])
+    np.testing.assert_array_equal(ssc.unpack_bits(packed, (8,)).astype(int), [1, 0, 1, 0, 0, 0, 0, 1])
 
 
 @pytest.mark.parametrize("label_type", ["ushort", "uint"])
@@ -152,8 +156,8 @@ def test_ply_roundtrip(tmp_path: Path, label_type: str) -> None:
     cols = rng.integers(0, 256, (100, 3)).astype(np.uint8)
     labs = rng.integers(0, 20, 100)
     p = tmp_path / "a.ply"
-    formats.write_ply(p, pts, cols, labs, label_type=label_type)
-    d = formats.read_ply(p)
+    ply.write_ply(p, pts, cols, labs, label_type=label_type)
+    d = ply.read_ply(p)
     assert d["points"].tobytes() == pts.tobytes()
     np.testing.assert_array_equal(d["colors"], cols)
     np.testing.assert_array_equal(d["label"], labs)
@@ -170,20 +174,20 @@ def test_ply_roundtrip(tmp_path: Path, label_type: str) -> None:
     np.testing.assert_array_equal(rec["xyz"], pts)
     np.testing.assert_array_equal(rec["rgb"], cols)
     np.testing.assert_array_equal(rec["label"], labs)
-    formats.write_ply(tmp_path / "b.ply", d["points"], d["colors"], d["label"], label_type)
+    ply.write_ply(tmp_path / "b.ply", d["points"], d["colors"], d["label"], label_type)
     assert (tmp_path / "b.ply").read_bytes() == p.read_bytes()
-    formats.write_ply(tmp_path / "c.ply", pts)  # points only
-    assert formats.read_ply(tmp_path / "c.ply")["points"].shape == (100, 3)
+    ply.write_ply(tmp_path / "c.ply", pts)  # points only
+    assert ply.read_ply(tmp_path / "c.ply")["points"].shape == (100, 3)
 
 
 def test_npz_roundtrip(tmp_path: Path) -> None:
     pts = _rng().normal(size=(10, 3)).astype(np.float32)
-    formats.write_npz(tmp_path / "a.npz", points=pts, labels=np.arange(10, dtype=np.uint8))
-    d = formats.read_npz(tmp_path / "a.npz", required=("points", "labels"))
+    npz.write_npz(tmp_path / "a.npz", points=pts, labels=np.arange(10, dtype=np.uint8))
+    d = npz.read_npz(tmp_path / "a.npz", required=("points", "labels"))
     assert d["points"].tobytes() == pts.tobytes()
     with np.load(tmp_path / "a.npz") as z:  # numpy's own reader
         assert sorted(z.files) == ["labels", "points"] and z["points"].tobytes() == pts.tobytes()
-    formats.write_npz(tmp_path / "b.npz", **d)
+    npz.write_npz(tmp_path / "b.npz", **d)
     assert (tmp_path / "b.npz").read_bytes() == (tmp_path / "a.npz").read_bytes()
 
 
@@ -192,7 +196,7 @@ def test_volumes_match_design() -> None:
     assert V_PANO.origin == (-51.2, -25.6, -2.0) and V_PANO.shape == (512, 256, 32)
     np.testing.assert_allclose(V_KITTI.upper, (51.2, 25.6, 4.4))
     np.testing.assert_allclose(V_PANO.upper, (51.2, 25.6, 4.4))
-    assert formats.Volume.from_dict(V_PANO.to_dict()) == V_PANO
+    assert ssc.Volume.from_dict(V_PANO.to_dict()) == V_PANO
     ijk, inside = V_KITTI.voxel_indices(np.array([[0.1, -25.5, -1.9], [-0.1, 0, 0], [51.19, 25.59, 4.39]]))
     np.testing.assert_array_equal(ijk[0], [0, 0, 0])
     np.testing.assert_array_equal(inside, [True, False, True])
@@ -200,16 +204,16 @@ def test_volumes_match_design() -> None:
 
 
 def test_voxelize_majority_and_tie_break() -> None:
-    vol = formats.Volume("t", (0.0, 0.0, 0.0), (2, 2, 8), 1.0)
+    vol = ssc.Volume("t", (0.0, 0.0, 0.0), (2, 2, 8), 1.0)
     pts = np.array([[0.5, 0.5, 0.5]] * 3 + [[1.5, 0.5, 0.5]] * 2 + [[0.5, 1.5, 0.5]] * 3 + [[9, 9, 9]])
     lab = np.array([40, 10, 10, 50, 48, 0, 0, 70, 10])
-    grid, occ = formats.voxelize_labels(pts, lab, vol)
+    grid, occ = ssc.voxelize_labels(pts, lab, vol)
     assert grid[0, 0, 0] == 10  # majority
     assert grid[1, 0, 0] == 48  # tie -> smallest id
     assert grid[0, 1, 0] == 70  # unlabeled (0) votes last
     assert occ.sum() == 3 and grid.sum() == 10 + 48 + 70
     perm = np.random.default_rng(1).permutation(len(pts))
-    grid2, _ = formats.voxelize_labels(pts[perm], lab[perm], vol)
+    grid2, _ = ssc.voxelize_labels(pts[perm], lab[perm], vol)
     np.testing.assert_array_equal(grid, grid2)  # order-independent
 
 
@@ -248,11 +252,11 @@ def test_real_files_read_as_the_api_does(kitti_sample: Path) -> None:
     """The real 50-point SemanticKITTI sample: ``read_scan`` / ``split_label`` agree with the
     semantic-kitti-api readers and with the raw ids listed in the data's README."""
     d = kitti_sample / "sequences" / "00"
-    scan = formats.read_scan(d / "velodyne" / "000000.bin")
+    scan = kitti.read_scan(d / "velodyne" / "000000.bin")
     np.testing.assert_array_equal(scan, np.fromfile(d / "velodyne" / "000000.bin", dtype=np.float32).reshape(-1, 4))
     assert 0.0 <= scan[:, 3].min() and scan[:, 3].max() <= 1.0  # column 3 is the remission
     raw = np.fromfile(d / "labels" / "000000.label", dtype=np.uint32)
-    sem, inst = formats.split_label(formats.read_label(d / "labels" / "000000.label", len(scan)))
+    sem, inst = kitti.split_label(kitti.read_label(d / "labels" / "000000.label", len(scan)))
     np.testing.assert_array_equal(sem, raw & 0xFFFF)
     np.testing.assert_array_equal(inst, raw >> 16)
     ids, counts = np.unique(sem, return_counts=True)

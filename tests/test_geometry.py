@@ -10,25 +10,28 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from diffssc_runtime import geometry as g
+from diffssc_runtime.sparse import kernel_map, neighbours, voxelize
+from diffssc_runtime.sparse.keys import CENTER_3, MAX_ABS_COORD, OFFSETS_2, OFFSETS_3, decode_keys, encode_keys
+from diffssc_runtime.sparse import plan as conv_plans
+from diffssc_runtime.sparse.plan import ConvPlan, conv_plan, slot_rows
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.pyramid import build_pyramid, pyramid_names
+from diffssc_runtime.sparse.pyramid import build_pyramid, pyramid_names
 
 
 def brute_subm(coords: np.ndarray) -> np.ndarray:
     """[M, 27] neighbour rows (sentinel M) by dictionary lookup."""
     table = {tuple(c): i for i, c in enumerate(coords)}
     m = len(coords)
-    return np.array([[table.get(tuple(c + d), m) for d in g.OFFSETS_3] for c in coords], dtype=np.int64)
+    return np.array([[table.get(tuple(c + d), m) for d in OFFSETS_3] for c in coords], dtype=np.int64)
 
 
-def dense_from_map(kmap: g.KernelMap, offsets: list[int], k_total: int) -> np.ndarray:
+def dense_from_map(kmap: kernel_map.KernelMap, offsets: list[int], k_total: int) -> np.ndarray:
     nbr = np.full((kmap.num_out, k_total), kmap.num_in, dtype=np.int64)
     dense = kmap.dense_neighbors()
     for col, k in enumerate(offsets):
         nbr[:, k] = dense[:, col]
     if kmap.has_identity:
-        nbr[:, g.CENTER_3] = np.arange(kmap.num_out)
+        nbr[:, CENTER_3] = np.arange(kmap.num_out)
     return nbr
 
 
@@ -37,16 +40,16 @@ coord_lists = st.lists(
 )
 
 
-def _unique_sorted(points: list[tuple[int, int, int]]) -> g.Voxelization:
-    return g.voxelize_coords(np.array(points, dtype=np.int64).reshape(-1, 3))
+def _unique_sorted(points: list[tuple[int, int, int]]) -> voxelize.Voxelization:
+    return voxelize.voxelize_coords(np.array(points, dtype=np.int64).reshape(-1, 3))
 
 
 @settings(max_examples=60, deadline=None)
 @given(coord_lists)
 def test_submanifold_map_matches_brute_force(points):
     vox = _unique_sorted(points)  # duplicates in `points` collapse here
-    kmap = g.submanifold_map(vox.keys)
-    others = [k for k in range(27) if k != g.CENTER_3]
+    kmap = kernel_map.submanifold_map(vox.keys)
+    others = [k for k in range(27) if k != CENTER_3]
     np.testing.assert_array_equal(dense_from_map(kmap, others, 27), brute_subm(vox.coords))
     for k in range(kmap.num_offsets):  # output rows unique within an offset group
         o = kmap.out_idx[kmap.splits[k] : kmap.splits[k + 1]]
@@ -57,16 +60,16 @@ def test_submanifold_map_matches_brute_force(points):
 @given(coord_lists)
 def test_downsample_and_transposed_maps_match_brute_force(points):
     vox = _unique_sorted(points)
-    down = g.downsample(vox.coords)
+    down = kernel_map.downsample(vox.coords)
     parents = np.floor_divide(vox.coords, 2)
     expect_coarse = np.unique(parents, axis=0)
     # coarse set = unique parents, in key order
     assert {tuple(c) for c in down.coords} == {tuple(c) for c in expect_coarse}
-    np.testing.assert_array_equal(np.sort(g.encode_keys(down.coords)), g.encode_keys(down.coords))
+    np.testing.assert_array_equal(np.sort(encode_keys(down.coords)), encode_keys(down.coords))
     table = {tuple(c): i for i, c in enumerate(vox.coords)}
     nbr = down.kmap.dense_neighbors()  # [M_c, 8]
     for row, c in enumerate(down.coords):
-        for k, o in enumerate(g.OFFSETS_2):
+        for k, o in enumerate(OFFSETS_2):
             assert nbr[row, k] == table.get(tuple(2 * c + o), len(vox.coords))
     up = down.kmap.transposed().dense_neighbors()  # [M_f, 8]: exactly one parent per fine voxel
     assert ((up < down.coords.shape[0]).sum(axis=1) == 1).all()
@@ -75,7 +78,7 @@ def test_downsample_and_transposed_maps_match_brute_force(points):
         assert tuple(down.coords[up[f, k]]) == tuple(parents[f])
 
 
-def _run_plan(plan: g.ConvPlan, x: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _run_plan(plan: ConvPlan, x: np.ndarray, w: np.ndarray) -> np.ndarray:
     """A plan's steps 1-4 in numpy, part by part, exactly as the graphs run them."""
     cout, out = w.shape[2], []
     for b in range(plan.blocks.shape[0]):
@@ -91,14 +94,14 @@ def _run_plan(plan: g.ConvPlan, x: np.ndarray, w: np.ndarray) -> np.ndarray:
 @given(coord_lists, st.integers(1, 7), st.integers(1, 5), st.integers(1, 80))
 def test_conv_plan_reproduces_pair_sums(points, chunk, parts, part_pairs):
     vox = _unique_sorted(points)
-    kmap = g.submanifold_map(vox.keys)
-    others = [k for k in range(27) if k != g.CENTER_3]
-    with mock.patch.object(g, "PART_PAIRS", part_pairs):
-        plan = g.conv_plan(kmap, others, chunk=chunk, parts=parts)
+    kmap = kernel_map.submanifold_map(vox.keys)
+    others = [k for k in range(27) if k != CENTER_3]
+    with mock.patch.object(conv_plans, "PART_PAIRS", part_pairs):
+        plan = conv_plan(kmap, others, chunk=chunk, parts=parts)
     rng = np.random.default_rng(0)
     x = rng.normal(size=(vox.num_voxels, 2))
     w = rng.normal(size=(27, 2, 2))
-    expect = x @ w[g.CENTER_3]
+    expect = x @ w[CENTER_3]
     nbr = dense_from_map(kmap, others, 27)
     for k in others:
         ok = nbr[:, k] < vox.num_voxels
@@ -114,7 +117,7 @@ def test_conv_plan_reproduces_pair_sums(points, chunk, parts, part_pairs):
         assert (pairs_in[:used] > 0).all()
     assert plan.blocks[0, 0] == 0 and (plan.blocks[1:, 0] == plan.blocks[:-1, -1]).all()
     # training's segment sum over all parts' slots is the same conv
-    rows = g.slot_rows(plan)  # [S]
+    rows = slot_rows(plan)  # [S]
     contrib = np.einsum("scd,sde->sce", x[plan.gather], w[plan.chunk_offset]).reshape(-1, 2)
     seg = np.zeros((vox.num_voxels + 1, 2))
     np.add.at(seg, rows, contrib)
@@ -133,54 +136,54 @@ def test_conv_plan_in_parts_sums_in_the_same_order():
     """Parts change which GEMM a pair's product comes from, not the order a row sums its
     products in: the output of a plan in parts equals the one-part plan's bit for bit."""
     rng = np.random.default_rng(3)
-    keys = g.voxelize_coords(np.floor(rng.normal(size=(3000, 3)) * 4).astype(np.int64)).keys
-    kmap = g.submanifold_map(keys)
-    others = [k for k in range(27) if k != g.CENTER_3]
+    keys = voxelize.voxelize_coords(np.floor(rng.normal(size=(3000, 3)) * 4).astype(np.int64)).keys
+    kmap = kernel_map.submanifold_map(keys)
+    others = [k for k in range(27) if k != CENTER_3]
     x = rng.normal(size=(kmap.num_in, 5)).astype(np.float32)
     w = rng.normal(size=(27, 5, 3)).astype(np.float32)
-    one = _run_plan(g.conv_plan(kmap, others), x, w)
-    with mock.patch.object(g, "PART_PAIRS", 1000):
-        plan = g.conv_plan(kmap, others, parts=8)
+    one = _run_plan(conv_plan(kmap, others), x, w)
+    with mock.patch.object(conv_plans, "PART_PAIRS", 1000):
+        plan = conv_plan(kmap, others, parts=8)
     assert (np.diff(plan.spans) > 0).sum() > 1
     assert np.array_equal(_run_plan(plan, x, w), one)
     with pytest.raises(InputError, match="parts"):
-        g.conv_plan(kmap, others, parts=0)
+        conv_plan(kmap, others, parts=0)
 
 
 def test_adversarial_clouds():
     # single voxel: no neighbours, identity only
-    vox = g.voxelize(np.array([[0.01, 0.02, 0.03]] * 5), 0.1)
+    vox = voxelize.voxelize(np.array([[0.01, 0.02, 0.03]] * 5), 0.1)
     assert vox.num_voxels == 1 and vox.counts.tolist() == [5]
-    kmap = g.submanifold_map(vox.keys)
+    kmap = kernel_map.submanifold_map(vox.keys)
     assert kmap.in_idx.size == 0 and kmap.has_identity
     # negative and huge coordinates near the range limit
-    big = g.MAX_ABS_COORD - 1
+    big = MAX_ABS_COORD - 1
     coords = np.array([[-big, big, -big], [-big + 1, big, -big], [big, -big, big], [-1, -1, -1], [0, 0, 0]])
-    vox = g.voxelize_coords(coords)
-    np.testing.assert_array_equal(dense_from_map(g.submanifold_map(vox.keys), [k for k in range(27) if k != 13], 27),
+    vox = voxelize.voxelize_coords(coords)
+    np.testing.assert_array_equal(dense_from_map(kernel_map.submanifold_map(vox.keys), [k for k in range(27) if k != 13], 27),
                                   brute_subm(vox.coords))
-    np.testing.assert_array_equal(g.decode_keys(g.encode_keys(coords)), coords)
+    np.testing.assert_array_equal(decode_keys(encode_keys(coords)), coords)
 
 
 def test_bad_inputs_raise_clear_errors():
     with pytest.raises(InputError, match="empty"):
-        g.voxelize(np.zeros((0, 3)), 0.1)
+        voxelize.voxelize(np.zeros((0, 3)), 0.1)
     with pytest.raises(InputError, match="NaN/Inf"):
-        g.voxelize(np.array([[0.0, np.nan, 0.0]]), 0.1)
+        voxelize.voxelize(np.array([[0.0, np.nan, 0.0]]), 0.1)
     with pytest.raises(InputError, match="exceed"):
-        g.voxelize(np.array([[1e9, 0.0, 0.0]]), 0.05)
+        voxelize.voxelize(np.array([[1e9, 0.0, 0.0]]), 0.05)
     with pytest.raises(InputError, match="range"):
-        g.encode_keys(np.array([[g.MAX_ABS_COORD + 10, 0, 0]]))
+        encode_keys(np.array([[MAX_ABS_COORD + 10, 0, 0]]))
     with pytest.raises(InputError, match="non-empty"):
-        g.NearestIndex(np.zeros((0, 3)))
+        neighbours.NearestIndex(np.zeros((0, 3)))
 
 
 def test_voxelization_is_deterministic_and_order_independent():
     rng = np.random.default_rng(3)
     pts = rng.uniform(-5, 5, size=(2000, 3))
-    a = g.voxelize(pts, 0.5)
+    a = voxelize.voxelize(pts, 0.5)
     perm = rng.permutation(len(pts))
-    b = g.voxelize(pts[perm], 0.5)
+    b = voxelize.voxelize(pts[perm], 0.5)
     np.testing.assert_array_equal(a.coords, b.coords)
     np.testing.assert_array_equal(a.point_to_voxel[perm], b.point_to_voxel)
     # CSR groups exactly the points of each voxel, stably
@@ -194,7 +197,7 @@ def test_voxelization_is_deterministic_and_order_independent():
 def test_nearest_index_matches_brute_force(q_points, t_points):
     q = _unique_sorted(q_points).coords.astype(np.float64)
     t = _unique_sorted(t_points).coords.astype(np.float64)
-    idx, dist = g.NearestIndex(t).query(q)
+    idx, dist = neighbours.NearestIndex(t).query(q)
     d_brute = np.sqrt(((q[:, None, :] - t[None, :, :]) ** 2).sum(-1)).min(axis=1)
     d_got = np.sqrt(((q - t[idx]) ** 2).sum(-1))
     np.testing.assert_allclose(d_got, d_brute)  # ties may pick any of the equidistant voxels
@@ -207,9 +210,9 @@ def test_query_queue_answers_as_one_query():
     from concurrent.futures import ThreadPoolExecutor
 
     rng = np.random.default_rng(5)
-    index = g.NearestIndex(rng.normal(size=(300, 3)))
+    index = neighbours.NearestIndex(rng.normal(size=(300, 3)))
     first, second = rng.normal(size=(1000, 3)), rng.normal(size=(77, 3))
-    queue = g.QueryQueue(index, chunk=13)
+    queue = neighbours.QueryQueue(index, chunk=13)
     rows_a = queue.add(first)
     with ThreadPoolExecutor(3) as pool:
         helpers = [pool.submit(queue.drain) for _ in range(3)]
@@ -225,7 +228,7 @@ def test_query_queue_answers_as_one_query():
 def test_denoiser_inputs_bad_points_raise_while_queries_run():
     """Non-finite points are refused by the voxelization while the helper threads answer the
     point queries: the error comes out and no helper is left waiting."""
-    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 
     rng = np.random.default_rng(6)
     cond = condition_inputs(rng.uniform(-3, 3, (200, 3)), 0.2, 3, workers=3)
@@ -243,10 +246,10 @@ def test_condition_alignment_is_the_exact_nearest_voxel(seed, chunk, monkeypatch
     clouds, where the condition's memo answers the voxels active at the step before (some
     stay, some move, a third of the cloud jumps) and the KD-tree the rest (in one chunk, or in
     chunks of 50 shared by the threads)."""
-    from diffssc_runtime.denoiser_inputs import TIE_BREAK, condition_inputs, denoiser_inputs, fusion_strides
+    from diffssc_runtime.sparse.denoiser_inputs import TIE_BREAK, condition_inputs, denoiser_inputs, fusion_strides
 
     if chunk is not None:
-        monkeypatch.setattr(g, "QUERY_CHUNK", chunk)
+        monkeypatch.setattr(neighbours, "QUERY_CHUNK", chunk)
     rng = np.random.default_rng(seed)
     vs, levels = 0.2, 3
     cond_pts = rng.uniform(-3, 3, (400, 3))
@@ -274,7 +277,7 @@ def test_condition_alignment_is_the_exact_nearest_voxel(seed, chunk, monkeypatch
 def test_condition_memo_changes_no_input():
     """A condition index that has seen other clouds (copies, batches, another cloud) gives every
     denoiser input exactly as a fresh one."""
-    from diffssc_runtime.denoiser_inputs import condition_inputs, denoiser_inputs
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 
     rng = np.random.default_rng(3)
     vs, levels = 0.2, 4
@@ -294,7 +297,7 @@ def test_condition_memo_changes_no_input():
 
 def test_grid_cells_floor_and_bounds():
     pts = np.array([[0.0, 0.0, 0.0], [0.19, -0.01, 0.5], [1.1, 0.0, 0.0], [-0.1, 0.3, 0.3]])
-    ijk, inside = g.grid_cells(pts, np.array([-0.2, -0.2, 0.0]), 0.2, (6, 3, 3))
+    ijk, inside = voxelize.grid_cells(pts, np.array([-0.2, -0.2, 0.0]), 0.2, (6, 3, 3))
     np.testing.assert_array_equal(ijk, [[1, 1, 0], [1, 0, 2], [6, 1, 0], [0, 2, 1]])
     np.testing.assert_array_equal(inside, [True, True, False, True])  # x index 6 is past the end
 
@@ -318,20 +321,20 @@ def test_offsets_tables() -> None:
     """The offset tables against their documented layout, and the pairs of a submanifold map
     against a brute-force search that does not use the tables."""
     deltas = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
-    assert {tuple(o) for o in g.OFFSETS_3.tolist()} == set(deltas) and len(g.OFFSETS_3) == 27
+    assert {tuple(o) for o in OFFSETS_3.tolist()} == set(deltas) and len(OFFSETS_3) == 27
     for dx, dy, dz in deltas:  # documented index k = 9 (dx+1) + 3 (dy+1) + (dz+1)
-        assert tuple(g.OFFSETS_3[9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)]) == (dx, dy, dz)
-    assert g.CENTER_3 == 13 and not g.OFFSETS_3[g.CENTER_3].any()
-    np.testing.assert_array_equal(g.OFFSETS_3[::-1], -g.OFFSETS_3)  # offset 26 - k is -offset k
+        assert tuple(OFFSETS_3[9 * (dx + 1) + 3 * (dy + 1) + (dz + 1)]) == (dx, dy, dz)
+    assert CENTER_3 == 13 and not OFFSETS_3[CENTER_3].any()
+    np.testing.assert_array_equal(OFFSETS_3[::-1], -OFFSETS_3)  # offset 26 - k is -offset k
     for ox, oy, oz in itertools.product((0, 1), repeat=3):  # documented k = 4 ox + 2 oy + oz
-        assert tuple(g.OFFSETS_2[4 * ox + 2 * oy + oz]) == (ox, oy, oz)
-    assert len(g.OFFSETS_2) == 8 and g.OFFSETS_2.dtype == g.OFFSETS_3.dtype == np.int64
+        assert tuple(OFFSETS_2[4 * ox + 2 * oy + oz]) == (ox, oy, oz)
+    assert len(OFFSETS_2) == 8 and OFFSETS_2.dtype == OFFSETS_3.dtype == np.int64
     rng = np.random.default_rng(7)
     for _ in range(3):
-        vox = g.voxelize_coords(rng.integers(-3, 4, size=(60, 3)))
-        kmap = g.submanifold_map(vox.keys)
+        vox = voxelize.voxelize_coords(rng.integers(-3, 4, size=(60, 3)))
+        kmap = kernel_map.submanifold_map(vox.keys)
         pairs: dict[tuple[int, ...], set[tuple[int, int]]] = {}  # offset -> {(out, in)}
-        others = [k for k in range(27) if k != g.CENTER_3]
+        others = [k for k in range(27) if k != CENTER_3]
         for group, k in enumerate(others):
             a, b = kmap.splits[group], kmap.splits[group + 1]
             pairs[deltas[k]] = set(zip(kmap.out_idx[a:b].tolist(), kmap.in_idx[a:b].tolist()))

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from diffssc.cli import main as cli_main
-from diffssc_runtime import classes, formats
-from diffssc_runtime.formats import V_KITTI, V_PANO
+from diffssc_runtime.io import classes, kitti, npz, ssc
+from diffssc_runtime.io.ssc import V_KITTI, V_PANO
 from diffssc_commands.data import synth_main
 
 
@@ -39,21 +39,21 @@ def test_layout_and_sizes(gt_root: Path) -> None:
 
 def test_kitti_is_front_half_of_pano(gt_root: Path) -> None:
     seq = gt_root / "sequences" / "00"
-    for ext, reader in (("label", formats.read_voxel_label), ("invalid", formats.read_voxel_bits)):
+    for ext, reader in (("label", ssc.read_voxel_label), ("invalid", ssc.read_voxel_bits)):
         k = reader(seq / "voxels" / f"000005.{ext}", V_KITTI)
         p = reader(seq / "voxels_pano" / f"000005.{ext}", V_PANO)
         np.testing.assert_array_equal(k, p[256:])
 
 
 def test_moving_objects_do_not_smear(gt_root: Path) -> None:
-    sinfo = formats.load_sequence(gt_root, "00")
+    sinfo = kitti.load_sequence(gt_root, "00")
     for f in ("000000", "000005"):
-        lab = formats.read_voxel_label(sinfo.path / "voxels_pano" / f"{f}.label", V_PANO)
+        lab = ssc.read_voxel_label(sinfo.path / "voxels_pano" / f"{f}.label", V_PANO)
         scan = sinfo.read_scan(f)
         sem, _ = sinfo.read_labels(f, len(scan))
         own = scan[classes.is_moving(sem), :3]
         assert len(own) > 50  # the car driving ahead is in view
-        _, own_occ = formats.voxelize_labels(own, np.ones(len(own)), V_PANO, None)
+        _, own_occ = ssc.voxelize_labels(own, np.ones(len(own)), V_PANO, None)
         gt_moving = classes.is_moving(lab)
         assert gt_moving.sum() > 10
         assert np.all(own_occ[gt_moving])  # moving labels only where this frame saw them
@@ -61,8 +61,8 @@ def test_moving_objects_do_not_smear(gt_root: Path) -> None:
 
 def test_free_space_and_invalid(gt_root: Path) -> None:
     seq = gt_root / "sequences" / "00"
-    lab = formats.read_voxel_label(seq / "voxels" / "000000.label", V_KITTI)
-    inv = formats.read_voxel_bits(seq / "voxels" / "000000.invalid", V_KITTI)
+    lab = ssc.read_voxel_label(seq / "voxels" / "000000.label", V_KITTI)
+    inv = ssc.read_voxel_bits(seq / "voxels" / "000000.invalid", V_KITTI)
     assert not inv[lab > 0].any()  # labelled voxels are always scored
     assert 0.05 < inv.mean() < 0.99
     # the air 5-10 m ahead of the sensor, 0.5-1.5 m above the road, was observed free
@@ -75,7 +75,7 @@ def test_free_space_and_invalid(gt_root: Path) -> None:
 
 
 def test_sphere_points(gt_root: Path) -> None:
-    d = formats.read_npz(gt_root / "sequences" / "00" / "gt_points" / "000000.npz",
+    d = npz.read_npz(gt_root / "sequences" / "00" / "gt_points" / "000000.npz",
                          required=("points", "labels", "raw_labels"))
     pts = d["points"]
     assert pts.dtype == np.float32 and pts.shape[1] == 3 and len(pts) > 10000

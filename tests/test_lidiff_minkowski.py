@@ -34,10 +34,10 @@ from minkowski_reference import MEDenoiser, MEEncoder, MERefiner, tensor_field
 
 from diffssc.models.denoiser import maps_to_torch
 from diffssc_export.lidiff_export import ImportOptions, import_lidiff, load_nets
-from diffssc_runtime.formats import read_scan
+from diffssc_runtime.io.kitti import read_scan
 from diffssc_runtime.lidiff.inputs import STRIDES, denoiser_inputs, encoder_inputs, lidiff_levels
 from diffssc_runtime.lidiff.pipeline import LidiffPipeline, farthest_point_sample
-from diffssc_runtime.pyramid import pyramid_plans
+from diffssc_runtime.sparse.pyramid import pyramid_plans
 
 pytestmark = pytest.mark.slow
 

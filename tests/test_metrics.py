@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from diffssc_runtime import metrics
-from diffssc_runtime.formats import Volume
+from diffssc_runtime.io.ssc import Volume
 
 
 def test_known_iou_miou() -> None:
@@ -85,13 +85,13 @@ def test_chamfer_exact_against_brute_force() -> None:
 
 
 def _write_gt(root, labels_raw, invalid, points=None):
-    from diffssc_runtime import formats
+    from diffssc_runtime.io import npz, ssc
 
     vdir = root / "sequences" / "08" / "voxels"
-    formats.write_voxel_label(vdir / "000000.label", labels_raw)
-    formats.write_voxel_bits(vdir / "000000.invalid", invalid)
+    ssc.write_voxel_label(vdir / "000000.label", labels_raw)
+    ssc.write_voxel_bits(vdir / "000000.invalid", invalid)
     if points is not None:
-        formats.write_npz(root / "sequences" / "08" / "gt_points" / "000000.npz", points=points,
+        npz.write_npz(root / "sequences" / "08" / "gt_points" / "000000.npz", points=points,
                           labels=np.zeros(len(points), np.uint8))
 
 
@@ -99,8 +99,8 @@ def test_evaluate_cli_json_voxels_and_points(tmp_path, capsys) -> None:
     import json
 
     from diffssc.cli import main as cli_main
-    from diffssc_runtime import classes, formats
-    from diffssc_runtime.formats import V_KITTI
+    from diffssc_runtime.io import classes, npz, ply, ssc
+    from diffssc_runtime.io.ssc import V_KITTI
 
     lab = np.zeros(V_KITTI.shape, np.uint16)
     lab[10:20, 100:110, 5:8] = 10  # car
@@ -113,7 +113,7 @@ def test_evaluate_cli_json_voxels_and_points(tmp_path, capsys) -> None:
     _write_gt(tmp_path / "gt", lab, inv, points=centers)
     # 1. submission layout, raw ids: the car only -> building missed
     pred = np.where(lab == 10, 10, 0).astype(np.uint16)
-    formats.write_voxel_label(tmp_path / "sub" / "sequences" / "08" / "predictions" / "000000.label", pred)
+    ssc.write_voxel_label(tmp_path / "sub" / "sequences" / "08" / "predictions" / "000000.label", pred)
     assert cli_main(["evaluate", "--pred", str(tmp_path / "sub"), "--gt", str(tmp_path / "gt"), "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) == 1
@@ -124,12 +124,12 @@ def test_evaluate_cli_json_voxels_and_points(tmp_path, capsys) -> None:
     assert r["per_class"]["car"] == pytest.approx(100.0) and r["per_class"]["building"] == 0.0
     assert r["miou"] == pytest.approx(100.0 / 19)
     # 2. flat point predictions (voxel centres of the car) -> same scores + Chamfer vs gt_points
-    formats.write_npz(tmp_path / "pts" / "000000.npz", points=centers, labels=np.ones(len(centers), np.uint8))
+    npz.write_npz(tmp_path / "pts" / "000000.npz", points=centers, labels=np.ones(len(centers), np.uint8))
     assert cli_main(["evaluate", "--pred", str(tmp_path / "pts"), "--gt", str(tmp_path / "gt"), "--json"]) == 0
     r2 = json.loads(capsys.readouterr().out)
     assert r2["iou"] == pytest.approx(50.0) and r2["chamfer"] == pytest.approx(0.0)
     # 3. PLY predictions under sequences/SS/ and the human-readable table
-    formats.write_ply(tmp_path / "ply" / "sequences" / "08" / "000000.ply", centers, labels=np.ones(len(centers)))
+    ply.write_ply(tmp_path / "ply" / "sequences" / "08" / "000000.ply", centers, labels=np.ones(len(centers)))
     assert cli_main(["evaluate", "--pred", str(tmp_path / "ply"), "--gt", str(tmp_path / "gt")]) == 0
     table = capsys.readouterr().out
     assert "car" in table and "100.00" in table and "mIoU" in table

@@ -23,12 +23,16 @@ from diffssc_export.onnx_export import export_onnx
 from diffssc_export.precision import WEIGHT_QMAX, variant_model
 from diffssc_export.specs import GraphSpec, pyramid_axes
 from diffssc_export.verify import VARIANT_BARS, verify_model
-from diffssc_runtime import geometry
+
 from diffssc_runtime.errors import ModelError
-from diffssc_runtime.geometry import CENTER_3, conv_plan, submanifold_map, voxelize_coords
+from diffssc_runtime.sparse.kernel_map import submanifold_map
+from diffssc_runtime.sparse.keys import CENTER_3
+from diffssc_runtime.sparse import plan as conv_plans
+from diffssc_runtime.sparse.plan import conv_plan
+from diffssc_runtime.sparse.voxelize import voxelize_coords
 from diffssc_runtime.pipeline import Pipeline
-from diffssc_runtime.pyramid import SUBM_GROUP_OFFSETS
-from diffssc_runtime.sessions import GRAPHS, MANIFEST_KEY, VARIANT_PRECISIONS
+from diffssc_runtime.sparse.pyramid import SUBM_GROUP_OFFSETS
+from diffssc_runtime.model.manifest import GRAPHS, MANIFEST_KEY, VARIANT_PRECISIONS
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +51,7 @@ def _one_conv(tmp_path: Path, cin: int = 12, cout: int = 10, seed: int = 0, part
     coords = np.unique(rng.integers(0, 12, size=(700, 3)), axis=0)
     vox = voxelize_coords(coords)
     kmap = submanifold_map(vox.keys)
-    with mock.patch.object(geometry, "PART_PAIRS", 1000):
+    with mock.patch.object(conv_plans, "PART_PAIRS", 1000):
         plan = {f"subm_s1_{k}": v for k, v in conv_plan(kmap, SUBM_GROUP_OFFSETS, parts=parts).as_arrays().items()}
     assert (np.diff(plan["subm_s1_spans"]) > 0).sum() == parts
     x = (rng.standard_normal((vox.num_voxels, cin)) * rng.uniform(0.01, 3.0, size=(vox.num_voxels, 1))).astype(np.float32)
@@ -171,10 +175,10 @@ def test_export_flags_are_checked(tiny_model, capsys):
 
 
 def test_completion_records_its_precision_and_a_rerun_at_another_is_refused(variant_model_dir, tmp_path, capsys):
-    from diffssc_runtime import formats
+    from diffssc_runtime.io import kitti
 
     scan = tmp_path / "000000.bin"
-    formats.write_scan(scan, small_scan(1))
+    kitti.write_scan(scan, small_scan(1))
     out = tmp_path / "out"
     argv = ["complete", str(scan), "--model", str(variant_model_dir), "--steps", "2", "--out", str(out)]
     assert main([*argv, "--precision", "int8"]) == 0

@@ -11,7 +11,7 @@ import onnxruntime as ort
 import pytest
 
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.sessions import PROVIDERS, SessionOptions, available_providers
+from diffssc_runtime.model.sessions import PROVIDERS, SessionOptions, available_providers
 
 from helpers import scan_folder
 
@@ -86,7 +86,7 @@ def test_io_binding_is_on_for_gpu_providers_and_gives_the_same_completion(tiny_m
     from diffssc_runtime.errors import ModelError
     from diffssc_runtime.options import CompletionOptions
     from diffssc_runtime.pipeline import Pipeline
-    from diffssc_runtime.sessions import DEVICES, IO_BINDING_PROVIDERS
+    from diffssc_runtime.model.sessions import DEVICES, IO_BINDING_PROVIDERS
 
     assert set(DEVICES) == set(PROVIDERS) and set(IO_BINDING_PROVIDERS) <= set(PROVIDERS)
     assert not SessionOptions(provider="cpu").uses_io_binding and SessionOptions(io_binding=True).uses_io_binding

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from diffssc_runtime import classes, formats
+from diffssc_runtime.io import classes, kitti, poses
 
 COUNTS = {"000000": 124668, "000001": 124605, "000002": 124478}
 
@@ -27,7 +27,7 @@ def _overlap(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def test_scans_and_labels_load(kitti_full: Path) -> None:
-    seq = formats.load_sequence(kitti_full, "00")
+    seq = kitti.load_sequence(kitti_full, "00")
     assert seq.frames == tuple(COUNTS)
     for frame, n in COUNTS.items():
         scan = seq.read_scan(frame)
@@ -44,7 +44,7 @@ def test_scans_and_labels_load(kitti_full: Path) -> None:
 
 
 def test_lidar_poses_move_forward(kitti_full: Path) -> None:
-    seq = formats.load_sequence(kitti_full, "00")
+    seq = kitti.load_sequence(kitti_full, "00")
     x = seq.poses[:, 0, 3]
     np.testing.assert_allclose(x, [0.0, 0.673, 1.375], atol=0.01)
     assert np.all(np.diff(x) > 0.5)
@@ -53,18 +53,18 @@ def test_lidar_poses_move_forward(kitti_full: Path) -> None:
 
 
 def test_registration_raises_voxel_overlap(kitti_full: Path) -> None:
-    seq = formats.load_sequence(kitti_full, "00")
+    seq = kitti.load_sequence(kitti_full, "00")
     scans = [seq.read_scan(f)[:, :3] for f in seq.frames]
     inv0 = np.linalg.inv(seq.poses[0])
     for k in (1, 2):
         unreg = _overlap(scans[0], scans[k])
-        reg = _overlap(scans[0], formats.transform_points(scans[k], inv0 @ seq.poses[k]))
+        reg = _overlap(scans[0], poses.transform_points(scans[k], inv0 @ seq.poses[k]))
         assert 0.08 < unreg < 0.25 and reg > 0.3, (k, unreg, reg)
         assert reg > unreg + 0.15
 
 
 def test_small_sample_loads(kitti_sample: Path) -> None:
     d = kitti_sample / "sequences" / "00"  # a 50-point subset without poses: read files directly
-    scan = formats.read_scan(d / "velodyne" / "000000.bin")
+    scan = kitti.read_scan(d / "velodyne" / "000000.bin")
     assert scan.shape == (50, 4)
-    assert len(formats.read_label(d / "labels" / "000000.label", len(scan))) == 50
+    assert len(kitti.read_label(d / "labels" / "000000.label", len(scan))) == 50

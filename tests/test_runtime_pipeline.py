@@ -16,7 +16,8 @@ import pytest
 from helpers import RecordingSession, small_scan
 
 from diffssc.cli import main
-from diffssc_runtime import formats, pipeline
+from diffssc_runtime import pipeline
+from diffssc_runtime.io import kitti
 from diffssc_runtime.errors import InputError, ModelError
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
@@ -29,7 +30,7 @@ def pipe(tiny_model) -> Pipeline:
 
 def test_complete_with_torch_blocked(tiny_model, tmp_path):
     scan_path = tmp_path / "sequences" / "08" / "velodyne" / "000000.bin"
-    formats.write_scan(scan_path, small_scan())
+    kitti.write_scan(scan_path, small_scan())
     script = textwrap.dedent(f"""
         import sys
         sys.modules["torch"] = None
@@ -143,7 +144,7 @@ def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
     with pytest.raises(ModelError, match=match):
         Pipeline.from_dir(model)
     scan = tmp_path / "s.bin"
-    formats.write_scan(scan, small_scan())
+    kitti.write_scan(scan, small_scan())
     assert main(["complete", str(scan), "--model", str(model), "--out", str(tmp_path / "out")]) == 2
     assert match.split()[0] in capsys.readouterr().err
     assert not (tmp_path / "out" / "sequences").exists()  # no partial output
@@ -181,7 +182,7 @@ def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     scan = tmp_path / "s.bin"
-    formats.write_scan(scan, small_scan())
+    kitti.write_scan(scan, small_scan())
     model = str(pipe.sessions["denoiser"].path.parent)
     assert main(["complete", str(scan), "--model", model, "--out", str(blocker / "out")]) == 2
     assert "not writable" in capsys.readouterr().err

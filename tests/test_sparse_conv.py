@@ -10,8 +10,9 @@ import torch.nn.functional as F
 from diffssc.sparse import (
     ResBlock, SparseConv3d, SparseUNet, sparse_conv_eager, training_maps, voxel_mean, voxel_to_points,
 )
-from diffssc_runtime.geometry import OFFSETS_2, OFFSETS_3, ConvPlan
-from diffssc_runtime.pyramid import build_pyramid
+from diffssc_runtime.sparse.keys import OFFSETS_2, OFFSETS_3
+from diffssc_runtime.sparse.plan import ConvPlan
+from diffssc_runtime.sparse.pyramid import build_pyramid
 
 
 def _cloud(seed: int, n: int = 400, extent: int = 10) -> np.ndarray:

@@ -17,7 +17,8 @@ from diffssc.config import Config, load_config
 from diffssc.models import Segmenter
 from diffssc_export.onnx_export import export_onnx
 from diffssc_export.specs import segmenter_spec
-from diffssc_runtime import geometry
+from diffssc_runtime.sparse import plan as conv_plans
+
 
 CONFIG = load_config("tiny")
 
@@ -49,7 +50,7 @@ def test_plan_in_parts_equals_one_part(exported, tmp_path):
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = 2
     sess, one = (ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"]) for p in (path, one_path))
-    with mock.patch.object(geometry, "PART_PAIRS", 2000):
+    with mock.patch.object(conv_plans, "PART_PAIRS", 2000):
         feed = spec.dummy(2, 6000)
     assert feed["subm_s1_blocks"].shape[0] == 4 and (np.diff(feed["subm_s1_spans"]) > 0).sum() == 4
     got = sess.run(None, feed)[0]

@@ -15,9 +15,9 @@ from scipy.spatial import cKDTree
 
 from diffssc_runtime import metrics
 from diffssc_runtime.calibrate import RADIUS_GRID, fit_radii, frame_confusion, gate_frame, gated_scores
-from diffssc_runtime.classes import CLASS_NAMES, NUM_CLASSES
+from diffssc_runtime.io.classes import CLASS_NAMES, NUM_CLASSES
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.formats import Volume
+from diffssc_runtime.io.ssc import Volume
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask, write_gate
 
@@ -126,7 +126,7 @@ def test_fit_keeps_true_ground_and_drops_blurred_objects() -> None:
 
 
 def test_pipeline_applies_the_gate(tiny_model: dict[str, Path]) -> None:
-    from diffssc_runtime.formats import read_scan
+    from diffssc_runtime.io.kitti import read_scan
     from diffssc_runtime.pipeline import Pipeline
 
     pipe = Pipeline.from_dir(tiny_model["model"], threads=1)

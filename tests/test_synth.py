@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffssc_runtime import classes, formats
+from diffssc_runtime.io import classes, kitti, ssc
+from diffssc_runtime.io.poses import lidar_to_camera_poses, write_calib, write_poses
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth import SPLIT_SEEDS
@@ -34,7 +35,7 @@ def small_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_layout_and_classes_short_sequence(small_root: Path) -> None:
-    seq = formats.load_sequence(small_root, "00")
+    seq = kitti.load_sequence(small_root, "00")
     assert len(seq.frames) == 20 and seq.poses.shape == (20, 4, 4)
     np.testing.assert_allclose(seq.poses[0], np.eye(4), atol=1e-9)
     assert seq.poses[-1, 0, 3] > 10  # drives forward along x
@@ -97,9 +98,9 @@ def test_config_refuses_bad_keys(cls: type, data: dict, match: str) -> None:
 def test_gt_contains_input_scan_voxels(small_root: Path) -> None:
     vdir = small_root / "sequences" / "00" / "voxels_pano"
     for f in ("000000", "000005", "000015"):
-        occ = formats.read_voxel_bits(vdir / f"{f}.bin", formats.V_PANO)
-        lab = formats.read_voxel_label(vdir / f"{f}.label", formats.V_PANO)
-        inv = formats.read_voxel_bits(vdir / f"{f}.invalid", formats.V_PANO)
+        occ = ssc.read_voxel_bits(vdir / f"{f}.bin", ssc.V_PANO)
+        lab = ssc.read_voxel_label(vdir / f"{f}.label", ssc.V_PANO)
+        inv = ssc.read_voxel_bits(vdir / f"{f}.invalid", ssc.V_PANO)
         assert occ.sum() > 1000
         assert np.all(lab[occ] > 0)  # every input voxel is occupied in the aggregated GT
         assert not inv[occ].any()
@@ -142,14 +143,14 @@ def test_occlusion_is_real_and_gt_fills_shadow(tmp_path: Path) -> None:
     seq = tmp_path / "sequences" / "00"
     for i in range(2):
         scan, lab = simulate_scan(scene, poses[i], cfg, np.random.default_rng(i))
-        formats.write_scan(seq / "velodyne" / f"{i:06d}.bin", scan)
-        formats.write_label(seq / "labels" / f"{i:06d}.label", lab)
+        kitti.write_scan(seq / "velodyne" / f"{i:06d}.bin", scan)
+        kitti.write_label(seq / "labels" / f"{i:06d}.label", lab)
     tr = synthetic_tr()
-    formats.write_calib(seq / "calib.txt", {"Tr": tr})
-    formats.write_poses(seq / "poses.txt", formats.lidar_to_camera_poses(poses, tr))
+    write_calib(seq / "calib.txt", {"Tr": tr})
+    write_poses(seq / "poses.txt", lidar_to_camera_poses(poses, tr))
     # frame 0: no wall point in the car's shadow (|y| < 2, wall height < 1.5 m)
-    scan0 = formats.read_scan(seq / "velodyne" / "000000.bin")
-    sem0 = formats.split_label(formats.read_label(seq / "labels" / "000000.label"))[0]
+    scan0 = kitti.read_scan(seq / "velodyne" / "000000.bin")
+    sem0 = kitti.split_label(kitti.read_label(seq / "labels" / "000000.label"))[0]
     wall = scan0[sem0 == RAW["building"]]
     world_z = wall[:, 2] + 1.73
     assert len(wall) > 100
@@ -157,9 +158,9 @@ def test_occlusion_is_real_and_gt_fills_shadow(tmp_path: Path) -> None:
     assert np.any((np.abs(wall[:, 1]) > 4.0) & (world_z < 1.2))  # but visible beside the shadow
     # the aggregated GT of frame 0 holds the wall inside the shadow, seen from frame 1
     build_ground_truth(tmp_path, "00", GroundTruthConfig(every=1, volumes=("pano",), ray_stride=2))
-    lab = formats.read_voxel_label(seq / "voxels_pano" / "000000.label", formats.V_PANO)
-    occ = formats.read_voxel_bits(seq / "voxels_pano" / "000000.bin", formats.V_PANO)
-    ix = int((20.1 - formats.V_PANO.origin[0]) / 0.2)
+    lab = ssc.read_voxel_label(seq / "voxels_pano" / "000000.label", ssc.V_PANO)
+    occ = ssc.read_voxel_bits(seq / "voxels_pano" / "000000.bin", ssc.V_PANO)
+    ix = int((20.1 - ssc.V_PANO.origin[0]) / 0.2)
     iy = slice(int((-1.0 + 25.6) / 0.2), int((1.0 + 25.6) / 0.2))
     iz = slice(int((0.3 - 1.73 + 2.0) / 0.2), int((1.0 - 1.73 + 2.0) / 0.2))
     shadow = lab[ix - 1:ix + 2, iy, iz]
@@ -170,7 +171,7 @@ def test_occlusion_is_real_and_gt_fills_shadow(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_all_classes_in_100_frames(tmp_path: Path) -> None:
     assert synth_main(_args(tmp_path, frames=100, azimuth_steps=2000, no_gt=True)) == 0
-    seq = formats.load_sequence(tmp_path, "00")
+    seq = kitti.load_sequence(tmp_path, "00")
     seen: set[int] = set()
     for f in seq.frames:
         scan = seq.read_scan(f)

@@ -16,7 +16,7 @@ SCRIPT = textwrap.dedent(
         for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + "."):
             importlib.import_module(info.name)
     import diffssc.cli  # the console script is torch-free too
-    from diffssc_runtime.pyramid import build_pyramid
+    from diffssc_runtime.sparse.pyramid import build_pyramid
     rng = np.random.default_rng(0)
     py = build_pyramid(rng.normal(size=(5000, 3)) * 5, 0.2, 4)
     assert py.tensors["subm_s1_unperm"].shape[0] == py.num_voxels[0]

@@ -2,7 +2,7 @@
 Architecture: "the raw semantic point cloud X is encoded as a conditional input C").
 
 It runs once per scan at inference; its output rows are the stride-1 voxels of its own pyramid
-(``diffssc_runtime.denoiser_inputs.condition_inputs``), at the denoiser's base voxel size.
+(``diffssc_runtime.sparse.denoiser_inputs.condition_inputs``), at the denoiser's base voxel size.
 """
 
 from __future__ import annotations

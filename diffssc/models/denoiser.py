@@ -17,13 +17,13 @@ from torch import Tensor, nn
 
 from diffssc.config import Config, DenoiserConfig
 from diffssc.diffusion import DiffusionConfig
-from diffssc_runtime.schedules import NoiseSchedule
+from diffssc_runtime.sampling.schedules import NoiseSchedule
 from diffssc.sparse import Maps
 from diffssc.tensors import tensorize
-from diffssc_runtime.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
+from diffssc_runtime.sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
 from diffssc_runtime.logits import logit_levels
-from diffssc_runtime.pyramid import level_strides
-from diffssc_runtime.samplers import classifier_free_guidance
+from diffssc_runtime.sparse.pyramid import level_strides
+from diffssc_runtime.sampling.loop import classifier_free_guidance
 
 from .blocks import PointVoxelNet
 from .condition import ConditionEncoder

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from diffssc.sparse import Maps, conv_with_plan, voxel_mean
-from diffssc_runtime.geometry import OFFSETS_2, OFFSETS_3
+from diffssc_runtime.sparse.keys import OFFSETS_2, OFFSETS_3
 
 __all__ = ["BASE_WIDTHS", "LidiffDenoiser", "LidiffEncoder", "LidiffRefiner", "ME_TO_OURS", "fold_batchnorm",
            "lidiff_widths", "timestep_embedding"]

@@ -39,9 +39,9 @@ class Refiner(nn.Module):
 
 def _nearest_rows(a: Tensor, b: Tensor, chunk: int) -> Tensor:
     """Row of the nearest point of ``b`` for each row of ``a`` (no autograd): a KD-tree
-    (``diffssc_runtime.geometry.NearestIndex``) for CPU tensors, chunked ``torch.cdist`` on a GPU."""
+    (``diffssc_runtime.sparse.neighbours.NearestIndex``) for CPU tensors, chunked ``torch.cdist`` on a GPU."""
     if a.device.type == "cpu":
-        from diffssc_runtime.geometry import NearestIndex
+        from diffssc_runtime.sparse.neighbours import NearestIndex
 
         idx, _ = NearestIndex(b.detach().double().numpy()).query(a.detach().double().numpy())
         return torch.from_numpy(idx)

@@ -12,7 +12,7 @@ from torch import Tensor, nn
 
 from diffssc.config import SegmenterConfig
 from diffssc.sparse import Maps
-from diffssc_runtime.classes import UNLABELED
+from diffssc_runtime.io.classes import UNLABELED
 
 from .blocks import PointVoxelNet
 

@@ -22,10 +22,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..denoiser_inputs import TIE_BREAK
+from ..sparse.denoiser_inputs import TIE_BREAK
 from ..errors import InputError
-from ..geometry import MAX_ABS_COORD, NearestIndex
-from ..pyramid import Levels, Pyramid, coord_levels, level_strides, pyramid_plans
+from ..sparse.keys import MAX_ABS_COORD
+from ..sparse.neighbours import NearestIndex
+from ..sparse.pyramid import Levels, Pyramid, coord_levels, level_strides, pyramid_plans
 
 #: Pyramid depth of every LiDiff net (strides 1, 2, 4, 8, 16).
 LEVELS = 5

@@ -24,16 +24,17 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .. import classes
+from ..io import classes
 from ..budget import ScanBudget, anchor_budget, check_memory
 from ..errors import InputError
 from ..logits import softmax
 from ..options import CompletionOptions
 from ..pipeline import Completion
-from ..pyramid import build_pyramid, pyramid_plans
-from ..samplers import seeded_noise
+from ..sparse.pyramid import build_pyramid, pyramid_plans
+from ..sampling.loop import seeded_noise
 from ..scans import check_distinct, check_scan_array
-from ..sessions import GraphSession, SessionOptions, graph_files
+from ..model.manifest import graph_files
+from ..model.sessions import GraphSession, SessionOptions
 from .inputs import EncoderIndex, denoiser_inputs, encoder_inputs, lidiff_levels
 from .manifest import read_lidiff_manifest
 from .sampler import VPDPMSolver, VPSolverConfig
@@ -116,7 +117,7 @@ class LidiffPipeline:
         sessions = {name: GraphSession(model_dir / f, manifest, options) for name, f in files.items()}
         seg = None
         if manifest.get("segmenter"):
-            from ..sessions import read_manifest
+            from ..model.manifest import read_manifest
 
             folder = model_dir / manifest["segmenter"]["folder"]
             seg_manifest = read_manifest(folder)

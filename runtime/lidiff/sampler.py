@@ -4,7 +4,7 @@ configure it (``beta_schedule="linear"``, ``algorithm_type="sde-dpmsolver++"``,
 ``solver_order=2``, every other argument at its default: ``timestep_spacing="linspace"``,
 ``final_sigmas_type="zero"``, epsilon prediction). A test holds it equal to diffusers.
 
-Not the toolkit's own samplers (``diffssc_runtime.samplers``), which invert DiffSSC's local
+Not the toolkit's own samplers (``diffssc_runtime.sampling.samplers``), which invert DiffSSC's local
 variance-exploding process. LiDiff trains on ``x_t = x_0 + sqrt(1 - abar_t) eps`` but samples by
 applying these VP steps to the offset ``x_t - x_init`` from the repeated partial scan
 (docs/lidiff.md); the imported weights are run exactly that way.

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import formats
+from ..io import kitti, poses
 from ..config_base import ConfigSection
 from ..errors import InputError
-from ..io_utils import atomic_write_bytes
+from ..io.files import atomic_write_bytes
 from .lidar import LidarConfig, simulate_scan
 from .scene import EgoPath, Scene
 from .street import SceneConfig, generate_scene
@@ -90,13 +90,13 @@ def write_sequence(root: str | Path, sequence: str, cfg: SynthConfig) -> Path:
     for i in range(cfg.frames):
         rng = np.random.default_rng([cfg.seed, i])
         scan, label = simulate_scan(scene.at(times[i]), poses_world[i], cfg.lidar, rng)
-        formats.write_scan(seq_dir / "velodyne" / f"{i:06d}.bin", scan)
-        formats.write_label(seq_dir / "labels" / f"{i:06d}.label", label)
+        kitti.write_scan(seq_dir / "velodyne" / f"{i:06d}.bin", scan)
+        kitti.write_label(seq_dir / "labels" / f"{i:06d}.label", label)
     p = _projection(718.856, 607.1928, 185.2157, 0.0)
-    formats.write_calib(seq_dir / "calib.txt", {
+    poses.write_calib(seq_dir / "calib.txt", {
         "P0": p, "P1": _projection(718.856, 607.1928, 185.2157, 0.54), "P2": p, "P3": p, "Tr": tr})
-    formats.write_poses(seq_dir / "poses.txt", formats.lidar_to_camera_poses(rel, tr))
-    formats.write_times(seq_dir / "times.txt", times)
+    poses.write_poses(seq_dir / "poses.txt", poses.lidar_to_camera_poses(rel, tr))
+    poses.write_times(seq_dir / "times.txt", times)
     atomic_write_bytes(seq_dir / "synth_config.json",
                        (json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n").encode())
     return seq_dir

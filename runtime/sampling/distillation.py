@@ -3,7 +3,7 @@
 A few-step student learns to land, in one of its steps, where the teacher's deterministic
 sampler lands after ``k`` of its own (``k = 2``: progressive distillation, Salimans & Ho 2022).
 Everything happens in the whitened residual coordinates ``x = W^{-1} (y - a)`` of
-:mod:`diffssc_runtime.samplers`, where Eq. (local diffusion) is the VE process
+:mod:`diffssc_runtime.sampling.samplers`, where Eq. (local diffusion) is the VE process
 ``x_t = x_0 + sigma_t eps``; docs/sampler_derivation.md, Sec. 7 derives the targets.
 
 The student runs DDIM (eta = 0) on a sub-grid of the teacher's timesteps. One student step from
@@ -29,8 +29,9 @@ from typing import Any, Callable, TypeVar
 
 import numpy as np
 
-from .errors import InputError
-from .samplers import Sampler, make_timesteps
+from ..errors import InputError
+from .samplers import Sampler
+from .timesteps import make_timesteps
 
 __all__ = ["StudentGrid", "student_grid", "teacher_states", "eps_target", "student_step", "student_targets",
            "off_distillation"]

@@ -23,9 +23,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import (ConvPlan, Downsample, KernelMap, Voxelization, conv_plan, downsample, quantize, submanifold_map,
-                       voxelize_coords)
+from ..errors import InputError
+from .kernel_map import Downsample, KernelMap, downsample, submanifold_map
+from .plan import ConvPlan, conv_plan
+from .voxelize import Voxelization, quantize, voxelize_coords
 
 #: x-shift between batched scans, in base voxels (a multiple of every level's stride).
 BATCH_STRIDE = 1 << 13

@@ -1,6 +1,6 @@
 """A full disk as one clear error: the file that could not be written and the space left.
 
-Every writer of a run goes through :func:`diffssc_runtime.io_utils.atomic_path` or the journal,
+Every writer of a run goes through :func:`diffssc_runtime.io.files.atomic_path` or the journal,
 and both turn ``ENOSPC`` / ``EDQUOT`` into :class:`DiskFullError`. A dataset run stops at the
 first one (exit 2) instead of computing every remaining scan only to fail writing it, and it
 checks before the first scan that the output folder holds at least one scan's outputs.
@@ -13,7 +13,7 @@ import os
 import shutil
 from pathlib import Path
 
-from .errors import DiffsscError
+from ..errors import DiffsscError
 
 #: errno values that mean "no room": the device is full, or the user's quota is spent.
 FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT)

@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import InputError
-from .geometry import NearestIndex, QueryQueue
+from ..errors import InputError
+from .neighbours import NearestIndex, QueryQueue
 from .pyramid import BATCH_STRIDE, Levels, Pyramid, build_pyramid, level_strides, pyramid_levels, pyramid_plans
 
 #: Offset of the queries (doubled base-voxel units) that makes lattice ties unique.

@@ -1,4 +1,5 @@
-"""Atomic file writing: write to a temporary file in the same folder, then rename.
+"""Files: atomic writes (a temporary file in the same folder, then rename), and reading whole
+files with errors that name them.
 
 A temporary is named ``.NAME.PID-XXXXXXXXXXXX.tmp``: the target's name and the writing
 process, so a cleanup removes only what a dead writer left (:func:`remove_stale_temporaries`)
@@ -14,6 +15,9 @@ import secrets
 from pathlib import Path
 from typing import Iterable, Iterator
 
+import numpy as np
+
+from ..errors import InputError
 from .disk import disk_full_error, is_disk_full
 
 _TEMPORARY = re.compile(r"\.(?P<target>.+)\.(?:(?P<pid>\d+)-)?[0-9a-f]{12}\.tmp")
@@ -119,3 +123,24 @@ def remove_stale_temporaries(paths: Iterable[Path] | None = None, folder: Path |
                 Path(entry.path).unlink(missing_ok=True)
                 removed += 1
     return removed
+
+
+PathLike = str | os.PathLike
+
+
+def read_bytes(path: PathLike, what: str) -> bytes:
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{what} file not found: {p} (check the path / dataset layout)")
+    return p.read_bytes()
+
+
+def check_finite(points: np.ndarray, path: PathLike | str) -> None:
+    """Raise InputError naming `path` and the count of points with NaN/Inf coordinates."""
+    bad = ~np.isfinite(points).all(axis=1)  # [N]
+    n_bad = int(bad.sum())
+    if n_bad:
+        raise InputError(
+            f"{path}: {n_bad} of {len(points)} points have NaN/Inf coordinates; "
+            f"drop them before writing the scan (e.g. points[np.isfinite(points).all(1)])"
+        )

@@ -59,8 +59,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config_base import ConfigSection, is_integer
-from .errors import InputError
+from ..config_base import ConfigSection, is_integer
+from ..errors import InputError
 
 __all__ = ["SCHEDULE_NAMES", "ScheduleConfig", "NoiseSchedule", "make_betas"]
 

@@ -1,17 +1,10 @@
-"""onnxruntime sessions of an exported model folder and its manifest (docs/design.md, habit 8).
+"""onnxruntime sessions of an exported model folder: providers, threads, memory arenas, IOBinding.
 
-A model folder holds ``segmenter.onnx``, ``condition.onnx``, ``denoiser.onnx``,
-``refiner.onnx`` and ``manifest.json``; the same manifest is embedded in every ONNX file's
-metadata (key ``diffssc_manifest``), so a single file still says what it is. ``manifest.json``
-adds ``files``: the sha256 of every ONNX file. Loading checks the manifest's structure and
-format version, that every file exists with its recorded sha256 (a changed or corrupt file is
-refused, not run), parses as ONNX and carries this very manifest (an edited ``manifest.json``
-is refused), and that the graphs agree on the class count.
+``load_sessions`` opens every graph the manifest (``manifest.py``) lists, after its checks.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass
@@ -20,27 +13,10 @@ from typing import Any
 
 import numpy as np
 
-from .config_base import is_integer
-from .errors import InputError, ModelError
-
-#: 2: conv plans in parts (``{conv}_spans``, ``blocks`` ``[B, K + 1]``, ``graphs.*.plan_parts``);
-#: 3: the condition graph outputs every fusion stage's condition rows, ``cond_rows``
-#: ``[S, M_c + 1, H]``, the denoiser's input (it took ``cond_feats`` ``[M_c, D]``)
-FORMAT_VERSION = 3
-MANIFEST_KEY = "diffssc_manifest"
-GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
-#: ``--precision`` names: ``fp32`` is the export itself, the others are variants written beside it
-#: by ``diffssc export --precision`` (``diffssc_export.precision``) and listed under ``variants``.
-PRECISIONS = ("fp32", "int8", "fp16")
-VARIANT_PRECISIONS = PRECISIONS[1:]
-#: manifest.json entries the embedded manifests do not carry (written after the graphs)
-UNEMBEDDED = ("files", "variants")
-#: Top-level manifest entries the runtime reads, with their JSON types.
-REQUIRED: dict[str, type] = {
-    "format_version": int, "weights_sha256": str, "num_classes": int, "diffusion": dict, "sampler": dict,
-    "guidance": dict, "upsample": dict, "refiner": dict, "configs": dict, "graphs": dict, "files": dict,
-}
-
+from ..config_base import is_integer
+from ..errors import InputError, ModelError
+from .manifest import (GRAPHS, MANIFEST_KEY, PRECISIONS, UNEMBEDDED, base_folder, check_recorded_sha256, graph_files,
+                       read_manifest)
 
 #: ``--provider`` -> the onnxruntime execution providers a session asks for, in priority order
 #: (nodes a GPU provider cannot run fall back to the next one, the CPU last).
@@ -50,7 +26,6 @@ PROVIDERS: dict[str, tuple[str, ...]] = {
     "tensorrt": ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider"),
     "openvino": ("OpenVINOExecutionProvider", "CPUExecutionProvider"),
 }
-
 
 #: onnxruntime's ``session.force_spinning_stop``: "1" stops the intra-op threads' spinning as
 #: soon as a run returns (they still spin between the nodes of a run). Left spinning, they burned
@@ -62,12 +37,14 @@ FORCE_SPINNING_STOP = "1"
 
 #: ``--provider`` -> the device of its inputs and outputs (``onnxruntime.OrtValue`` names).
 DEVICES = {"cpu": "cpu", "cuda": "cuda", "tensorrt": "cuda", "openvino": "cpu"}
+
 #: Providers whose sessions run through IOBinding by default: their graphs read the device's
 #: memory, so an input a loop reuses (the denoiser's condition rows) is uploaded once, not at
 #: every step. On the CPU a numpy input is read in place and there is nothing to save.
 IO_BINDING_PROVIDERS = ("cuda", "tensorrt")
 
 CPU_ARENAS = ("shared", "session", "off")
+
 _SHARED_ARENA: list[bool] = []  # registered once per process
 
 
@@ -140,81 +117,6 @@ class SessionOptions:
         return self.provider in IO_BINDING_PROVIDERS if self.io_binding is None else bool(self.io_binding)
 
 
-def variant_file(fp32_file: str, precision: str) -> str:
-    """File name of the ``precision`` variant of a graph file (``denoiser.onnx`` -> ``denoiser.int8.onnx``)."""
-    return fp32_file if precision == "fp32" else f"{Path(fp32_file).stem}.{precision}.onnx"
-
-
-def graph_files(manifest: dict[str, Any], model_dir: Path, precision: str,
-                graphs: tuple[str, ...] = GRAPHS) -> dict[str, str]:
-    """The file of every graph of ``graphs`` at ``precision`` (a ``PRECISIONS`` name,
-    ``SessionOptions`` checks it); refuses a precision the folder has no variant of."""
-    if precision == "fp32":
-        return {g: manifest["graphs"][g]["file"] for g in graphs}
-    variants = manifest.get("variants", {})
-    entry = variants.get(precision) if isinstance(variants, dict) else None
-    if not isinstance(entry, dict) or any(not isinstance(entry.get(g), str) for g in graphs):
-        have = ", ".join(["fp32", *sorted(variants)]) if isinstance(variants, dict) else "fp32"
-        raise ModelError(f"{model_dir} has no {precision} variant (it has: {have}); write it with "
-                         f"`diffssc export --model {model_dir} --precision {precision}`")
-    return {g: entry[g] for g in graphs}
-
-
-def file_sha256(path: Path) -> str:
-    """sha256 of a file's bytes, read in 4 MiB blocks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def check_recorded_sha256(path: Path, manifest: dict[str, Any]) -> None:
-    """Refuse a graph file whose sha256 is not the one ``manifest['files']`` records for it."""
-    expected = manifest["files"].get(path.name)
-    if expected is None:
-        raise ModelError(f"{path.parent / 'manifest.json'} records no sha256 for {path.name}; re-export the model")
-    if file_sha256(path) != expected:
-        raise ModelError(f"{path} does not match the sha256 in {path.parent / 'manifest.json'}: the file was "
-                         "changed or is corrupt; restore it or re-export the model folder")
-
-
-def _check_structure(manifest: object, path: Path) -> None:
-    fix = "restore it or re-export the model with `diffssc export`"
-    if not isinstance(manifest, dict):
-        raise ModelError(f"{path}: a manifest is a JSON object, got {type(manifest).__name__}; {fix}")
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ModelError(
-            f"{path}: manifest format version {manifest.get('format_version')!r}, this runtime reads version "
-            f"{FORMAT_VERSION}; re-export the model with this diffssc version"
-        )
-    bad = [f"{k} (expected a JSON {tp.__name__}, got {type(manifest.get(k)).__name__})"
-           for k, tp in REQUIRED.items() if not isinstance(manifest.get(k), tp) or isinstance(manifest.get(k), bool)]
-    if bad:
-        raise ModelError(f"{path}: entries missing or of the wrong type: {', '.join(bad)}; {fix}")
-    graphs = manifest["graphs"]
-    missing = [g for g in GRAPHS if not isinstance(graphs.get(g), dict) or not isinstance(graphs[g].get("file"), str)]
-    if missing:
-        raise ModelError(f"{path}: graphs {missing} missing from the manifest (each needs a 'file'); {fix}")
-    if not isinstance(manifest["configs"].get("diffusion"), dict):
-        raise ModelError(f"{path}: configs.diffusion missing from the manifest; {fix}")
-
-
-def read_manifest(model_dir: str | Path) -> dict[str, Any]:
-    """``manifest.json`` of a model folder, validated (format version, graph list)."""
-    path = Path(model_dir) / "manifest.json"
-    if not Path(model_dir).is_dir():
-        raise ModelError(f"model folder not found: {model_dir} (export one with `diffssc export`)")
-    if not path.is_file():
-        raise ModelError(f"{path} is missing: not a diffssc model folder (export one with `diffssc export`)")
-    try:
-        manifest = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{path} is not valid JSON ({exc}); re-export the model") from exc
-    _check_structure(manifest, path)
-    return manifest
-
-
 class GraphSession:
     """One ONNX graph: ``run(feed) -> dict`` of named outputs, inputs checked by name."""
 
@@ -285,28 +187,6 @@ class GraphSession:
             binding.bind_output(n, "cpu")
         self.session.run_with_iobinding(binding)
         return dict(zip(self.output_names, binding.copy_outputs_to_cpu()))
-
-
-def base_folder(manifest: dict[str, Any], model_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
-    """The base model folder of a folder that borrows graphs (a distilled student, whose
-    ``manifest["base"]`` names the teacher's folder relative to its own and ``base_graphs`` the
-    graphs it runs from there), with the base's manifest; None for a self-contained folder. The
-    base must be the export the student was made beside (``base_weights_sha256``)."""
-    rel = manifest.get("base")
-    if rel is None:
-        return None
-    where = Path(model_dir) / "manifest.json"
-    borrowed = manifest.get("base_graphs")
-    if not isinstance(rel, str) or not isinstance(borrowed, list) or any(g not in GRAPHS for g in borrowed):
-        raise ModelError(f"{where}: 'base' must be a relative folder and 'base_graphs' a list of {GRAPHS}; re-export it")
-    base = (Path(model_dir) / rel).resolve()
-    base_manifest = read_manifest(base)
-    if base_manifest.get("weights_sha256") != manifest.get("base_weights_sha256"):
-        raise ModelError(f"{where} was exported beside another export of {base} (base weights "
-                         f"{str(manifest.get('base_weights_sha256'))[:12]}, the folder has "
-                         f"{str(base_manifest.get('weights_sha256'))[:12]}); re-export it with `diffssc export --checkpoints CK --base "
-                         f"{base} --out {model_dir}`")
-    return base, base_manifest
 
 
 def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) -> tuple[dict[str, Any], dict[str, GraphSession]]:

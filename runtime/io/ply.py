@@ -1,0 +1,88 @@
+"""Binary little-endian PLY point clouds: ``x y z`` float, optional ``red green blue`` uchar and a ``label``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import InputError
+from .files import PathLike, atomic_write_bytes, check_finite, read_bytes
+
+_PLY_TYPES: dict[str, str] = {
+    "char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4", "uint": "<u4",
+    "float": "<f4", "double": "<f8", "int8": "i1", "uint8": "u1", "int16": "<i2",
+    "uint16": "<u2", "int32": "<i4", "uint32": "<u4", "float32": "<f4", "float64": "<f8",
+}
+
+
+def write_ply(path: PathLike, points: np.ndarray, colors: np.ndarray | None = None,
+              labels: np.ndarray | None = None, label_type: str = "ushort") -> None:
+    """Write a binary little-endian PLY (atomic).
+
+    Args:
+        points: [N, 3] -> x, y, z float.
+        colors: [N, 3] uint8 -> red, green, blue uchar (optional).
+        labels: [N] -> label `label_type` ("ushort" or "uint") (optional).
+    """
+    pts = np.asarray(points, dtype="<f4")
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise InputError(f"{path}: PLY points must be [N, 3], got {pts.shape}")
+    check_finite(pts, path)
+    fields: list[tuple[str, str]] = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if colors is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    if labels is not None:
+        if label_type not in ("ushort", "uint"):
+            raise InputError(f"PLY label_type must be 'ushort' or 'uint', got {label_type!r}")
+        fields.append(("label", _PLY_TYPES[label_type]))
+    rec = np.zeros(len(pts), dtype=fields)  # [N] structured
+    rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    if colors is not None:
+        c = np.asarray(colors, dtype=np.uint8)  # [N, 3]
+        rec["red"], rec["green"], rec["blue"] = c[:, 0], c[:, 1], c[:, 2]
+    if labels is not None:
+        rec["label"] = np.asarray(labels)
+    names = {"<f4": "float", "u1": "uchar", "<u2": "ushort", "<u4": "uint"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(pts)}"]
+    header += [f"property {names[t]} {n}" for n, t in fields]
+    header.append("end_header")
+    atomic_write_bytes(path, ("\n".join(header) + "\n").encode() + rec.tobytes())
+
+
+def read_ply(path: PathLike) -> dict[str, np.ndarray]:
+    """Read a binary little-endian PLY vertex element -> {property name: [N] array}.
+
+    Also adds "points" [N, 3] float32 (and "colors" [N, 3] uint8 when red/green/blue exist).
+    """
+    data = read_bytes(path, "PLY")
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply") or end < 0:
+        raise InputError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
+    header = data[:end].decode("ascii", errors="replace").splitlines()
+    body = data[end + len(b"end_header\n"):]
+    if "format binary_little_endian 1.0" not in header:
+        raise InputError(f"{path}: only binary_little_endian PLY is supported")
+    n_vertex, fields, in_vertex = 0, [], False
+    for line in header:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            in_vertex = parts[1] == "vertex"
+            if in_vertex:
+                n_vertex = int(parts[2])
+            elif n_vertex == 0:
+                raise InputError(f"{path}: the vertex element must come first")
+        elif parts[:1] == ["property"] and in_vertex:
+            if parts[1] == "list" or parts[1] not in _PLY_TYPES:
+                raise InputError(f"{path}: unsupported vertex property {line!r}")
+            fields.append((parts[2], _PLY_TYPES[parts[1]]))
+    dtype = np.dtype(fields)
+    if len(body) < n_vertex * dtype.itemsize:
+        raise InputError(f"{path}: truncated: {n_vertex} vertices need {n_vertex * dtype.itemsize} "
+                         f"bytes, found {len(body)}")
+    rec = np.frombuffer(body, dtype=dtype, count=n_vertex)
+    out = {name: rec[name].copy() for name, _ in fields}
+    if not {"x", "y", "z"} <= out.keys():
+        raise InputError(f"{path}: PLY vertices need x, y, z properties")
+    out["points"] = np.stack([out["x"], out["y"], out["z"]], axis=1).astype(np.float32)  # [N, 3]
+    if {"red", "green", "blue"} <= out.keys():
+        out["colors"] = np.stack([out["red"], out["green"], out["blue"]], axis=1).astype(np.uint8)
+    return out
