@@ -27,6 +27,7 @@ from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, me
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
 from diffssc_runtime.sparse.plan import MAX_PARTS
+from diffssc_runtime.sparse.pyramid import PyramidLayout
 from diffssc_runtime.sampling.samplers import SamplerConfig
 
 from .augment import AugmentConfig
@@ -55,6 +56,12 @@ __all__ = [
 ]
 
 NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
+#: graph -> (the section that sets its base voxel, the section whose ``unet`` sets its levels and
+#: plan parts): the condition encoder voxelizes at the denoiser's voxel with its own UNet depth
+GRAPH_SECTIONS: dict[str, tuple[str, str]] = {
+    "segmenter": ("segmenter", "segmenter"), "condition": ("denoiser", "condition"),
+    "denoiser": ("denoiser", "denoiser"), "refiner": ("refiner", "refiner"),
+}
 #: ``diffssc train`` tasks: the three nets, and ``distill`` (a few-step student of the diffusion
 #: net, saved as a ``diffusion`` checkpoint; ``diffssc.distill``)
 TRAIN_TASKS: tuple[str, ...] = (*NETS, "distill")
@@ -389,6 +396,14 @@ class Config(_Section):
     @classmethod
     def from_json(cls, text: str) -> "Config":
         return cls.from_dict(json.loads(text))
+
+    def layout(self, graph: str, parts: int | None = None) -> PyramidLayout:
+        """The sparse layout of ``graph`` (``GRAPH_SECTIONS``): its base voxel, levels and conv
+        plan parts (``parts`` overrides them: training evaluates plans in one part)."""
+        voxel_section, unet_section = GRAPH_SECTIONS[graph]
+        unet = getattr(self, unet_section).unet
+        return PyramidLayout(getattr(self, voxel_section).voxel_size, unet.levels,
+                             unet.plan_parts if parts is None else parts)
 
     def replace(self, **changes: Any) -> "Config":
         """A copy with top-level sections replaced (sections are copied via their dicts)."""

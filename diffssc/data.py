@@ -242,10 +242,9 @@ def diffusion_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator]
     cond_batch = batch_ids([e["cond_x"].shape[0] for e in ex])
     y_t = np.concatenate([e["y_t"] for e in ex])
     batch = batch_ids([e["y_t"].shape[0] for e in ex])
-    vs = config.denoiser.voxel_size
-    cond = condition_inputs(cond_x, vs, config.condition.unet.levels, batch=cond_batch)
+    cond = condition_inputs(cond_x, config.layout("condition", parts=1), batch=cond_batch)
     drop = np.array([bool(e["drop"]) for e in ex])
-    maps = denoiser_inputs(y_t, cond, vs, config.denoiser.unet.levels, batch=batch, drop=drop)
+    maps = denoiser_inputs(y_t, cond, config.layout("denoiser", parts=1), batch=batch, drop=drop)
     return {
         "cond_x": cond_x, "cond_maps": training_maps(cond.pyramid.tensors, config.condition.unet.levels),
         "y_t": y_t, "eps": np.concatenate([e["eps"] for e in ex]),

@@ -71,10 +71,9 @@ class Teacher:
         """The teacher's chain over a batch of scenes, whitened, at the student's timesteps and
         at the end: ``S + 1`` tensors ``[N*, 3 + C]``."""
         cfg = self.config
-        vs, clev, dlev = cfg.denoiser.voxel_size, cfg.condition.unet.levels, cfg.denoiser.unet.levels
-        cond = condition_inputs(cond_x, vs, clev, batch=cond_batch)
+        cond = condition_inputs(cond_x, cfg.layout("condition", parts=1), batch=cond_batch)
         cond_rows = self.model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
-        raw = DenoiserAdapter(self.model.denoiser, cond_rows, cond, vs, dlev, self.guidance, batch)
+        raw = DenoiserAdapter(self.model.denoiser, cond_rows, cond, cfg.layout("denoiser", parts=1), self.guidance, batch)
         adapter = ResidualAdapter(torch.from_numpy(anchor), self.w_diag)
         x_T = initial_sample(self.sampler.init_noise_sigma, torch.from_numpy(z))  # [N*, 3 + C]
         return teacher_states(adapter.wrap(raw), x_T, self.sampler, self.grid)
@@ -141,11 +140,10 @@ def distill_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
             cond_scan_sizes.append(cond_sizes[b])
     y_all = cat(y_t).astype(np.float32)  # [B S n, 3 + C]
     cond_all = cat(conds).astype(np.float32)  # [B S n_c, 3 + C]
-    vs = config.denoiser.voxel_size
-    cond = condition_inputs(cond_all, vs, config.condition.unet.levels, batch=batch_ids(cond_scan_sizes))
+    cond = condition_inputs(cond_all, config.layout("condition", parts=1), batch=batch_ids(cond_scan_sizes))
     batch = batch_ids(scan_sizes)
     drop = np.zeros(len(scan_sizes), dtype=bool)  # the student is conditioned: guidance is folded in
-    maps = denoiser_inputs(y_all, cond, vs, config.denoiser.unet.levels, batch=batch, drop=drop)
+    maps = denoiser_inputs(y_all, cond, config.layout("denoiser", parts=1), batch=batch, drop=drop)
     return {
         "cond_x": cond_all, "cond_maps": training_maps(cond.pyramid.tensors, config.condition.unet.levels),
         "y_t": y_all, "eps": cat(eps).astype(np.float32), "t": np.asarray(ts, np.int64), "drop": drop,

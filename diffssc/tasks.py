@@ -51,7 +51,7 @@ def _ssc_scores(points: np.ndarray, labels: np.ndarray, item: dict[str, Any], ro
     from diffssc_runtime.io import classes, ssc
 
     seq, frame = item["name"].split("/")
-    vdir = root / "sequences" / seq / "voxels"
+    vdir = root / "sequences" / seq / ssc.VOXEL_DIRS["kitti"]
     lab, inv = vdir / f"{frame}.label", vdir / f"{frame}.invalid"
     out: dict[str, float] = {}
     if "gt_points" in item:

@@ -225,11 +225,10 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
     feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
     denoiser_file = pipe.sessions["denoiser"].path.name
-    g, gc = pipe.graphs["denoiser"], pipe.graphs["condition"]
-    cond = condition_inputs(feeds["condition"]["cond_x"], gc["voxel_size"], gc["levels"], workers=THREADS)
+    cond = condition_inputs(feeds["condition"]["cond_x"], pipe.layouts["condition"], workers=THREADS)
     def numpy_step() -> None:  # a step with nothing kept from a step before (a completion's first)
         cond.memo.clear()
-        denoiser_inputs(feed["y_t"][:, :3], cond, g["voxel_size"], g["levels"], parts=g["plan_parts"])
+        denoiser_inputs(feed["y_t"][:, :3], cond, pipe.layouts["denoiser"])
 
     torch.manual_seed(0)
     net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()

@@ -17,6 +17,7 @@ from diffssc.config import NETS
 from diffssc_runtime.io.files import atomic_path
 
 from .checkpoint_set import check_config_set
+from .graphs import BuiltGraph, build_graphs, manifest_graph
 
 from .onnx_ops import translation_table
 from .specs import GraphSpec
@@ -106,21 +107,6 @@ def load_trained(checkpoints: str | Path, borrowed: dict[str, Path] | None = Non
     return out
 
 
-def graph_modules(trained: dict[str, tuple[nn.Module, object]]) -> dict[str, tuple[nn.Module, object, int]]:
-    """``{graph: (module, config, leading positional inputs)}`` for the four graphs."""
-    from diffssc.models.denoiser import ConditionGraph
-
-    seg, seg_cfg = trained["segmenter"]
-    diff, diff_cfg = trained["diffusion"]
-    ref, ref_cfg = trained["refiner"]
-    return {
-        "segmenter": (seg, seg_cfg, 1),
-        "condition": (ConditionGraph(diff), diff_cfg, 1),
-        "denoiser": (diff.denoiser, diff_cfg, 3),
-        "refiner": (ref, ref_cfg, 1),
-    }
-
-
 def weights_sha256(modules: list[nn.Module]) -> str:
     """Hash of every parameter and buffer (names, shapes and bytes), in a fixed order."""
     import hashlib
@@ -134,32 +120,16 @@ def weights_sha256(modules: list[nn.Module]) -> str:
     return h.hexdigest()
 
 
-def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict, sha: str) -> dict:
-    """The manifest (see ``diffssc_runtime.model.sessions``): everything the runtime needs to build
+def build_manifest(graphs: dict[str, BuiltGraph], sha: str) -> dict:
+    """The manifest (see ``diffssc_runtime.model.manifest``): everything the runtime needs to build
     the graph inputs and run the sampler, without torch."""
     from diffssc_runtime.io import classes
     from diffssc_runtime.sparse.plan import CHUNK, MIN_CHUNK
-    from diffssc_runtime.sparse.pyramid import BATCH_STRIDE, level_strides
+    from diffssc_runtime.sparse.pyramid import BATCH_STRIDE
     from diffssc_runtime.model.manifest import FORMAT_VERSION
 
-    diff_cfg = graphs["denoiser"][1]
-    seg_cfg, ref_cfg = graphs["segmenter"][1], graphs["refiner"][1]
-    voxel = {
-        "segmenter": seg_cfg.segmenter.voxel_size, "condition": diff_cfg.denoiser.voxel_size,
-        "denoiser": diff_cfg.denoiser.voxel_size, "refiner": ref_cfg.refiner.voxel_size,
-    }
-    levels = {
-        "segmenter": seg_cfg.segmenter.unet.levels, "condition": diff_cfg.condition.unet.levels,
-        "denoiser": diff_cfg.denoiser.unet.levels, "refiner": ref_cfg.refiner.unet.levels,
-    }
-    parts = {
-        "segmenter": seg_cfg.segmenter.unet.plan_parts, "condition": diff_cfg.condition.unet.plan_parts,
-        "denoiser": diff_cfg.denoiser.unet.plan_parts, "refiner": ref_cfg.refiner.unet.plan_parts,
-    }
-    out_channels = {
-        "segmenter": seg_cfg.num_classes, "condition": diff_cfg.denoiser.fusion_hidden,
-        "denoiser": 3 + diff_cfg.num_classes, "refiner": 3,
-    }
+    diff_cfg = graphs["denoiser"].config
+    seg_cfg, ref_cfg = graphs["segmenter"].config, graphs["refiner"].config
     return {
         "format_version": FORMAT_VERSION,
         "weights_sha256": sha,
@@ -175,22 +145,7 @@ def build_manifest(graphs: dict[str, tuple[nn.Module, object, int]], specs: dict
         "max_range": diff_cfg.data.max_range,
         "sparse": {"chunk_max": CHUNK, "chunk_min": MIN_CHUNK, "batch_stride": BATCH_STRIDE},
         "configs": {"segmenter": seg_cfg.to_dict(), "diffusion": diff_cfg.to_dict(), "refiner": ref_cfg.to_dict()},
-        "graphs": {
-            name: {
-                "file": f"{name}.onnx",
-                "inputs": specs[name].inputs,
-                "outputs": specs[name].outputs,
-                "voxel_size": voxel[name],
-                "levels": levels[name],
-                "plan_parts": parts[name],
-                "voxel_size_per_level": [voxel[name] * s for s in level_strides(levels[name])],
-                "num_classes": diff_cfg.num_classes,
-                "output_channels": out_channels[name],
-                "atol": specs[name].atol,
-                "opset": specs[name].opset,
-            }
-            for name in graphs
-        },
+        "graphs": {name: manifest_graph(g, diff_cfg.num_classes) for name, g in graphs.items()},
     }
 
 
@@ -278,8 +233,6 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     from diffssc_runtime.errors import ModelError
     from diffssc_runtime.model.manifest import MANIFEST_KEY, file_sha256
 
-    from .specs import graph_specs
-
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise ModelError(f"--out {out_dir} is a file; name the model folder to write")
@@ -290,10 +243,9 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     trained = load_trained(checkpoints, borrowed)
     check_config_set({net: cfg for net, (_, cfg) in trained.items()}, allow_mixed)
     base_entry = {} if base is None else student_base_entry(trained["diffusion"][1], Path(base), out_dir)
-    graphs = graph_modules(trained)
-    specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
+    graphs = build_graphs(trained)
     sha = weights_sha256([trained[n][0] for n in NETS])
-    manifest = {**build_manifest(graphs, specs, sha), **base_entry}
+    manifest = {**build_manifest(graphs, sha), **base_entry}
     if (distilled := distilled_entry(trained["diffusion"][1])) is not None:
         manifest["distilled"] = distilled
     text = json.dumps(manifest, indent=2, sort_keys=True)
@@ -301,11 +253,10 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
         names = []
-        for name, (module, _, leading) in graphs.items():
+        for name, g in graphs.items():
             if name in base_entry.get("base_graphs", ()):
                 continue  # run from the base folder
-            spec = specs[name]
-            export_onnx(module, spec, spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, leading)
+            export_onnx(g.module, g.spec, g.spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, g.leading)
             names.append(f"{name}.onnx")
         names += _write_weights(tmp, out_dir, trained, checkpoints, own_nets)
         # manifest.json adds the sha256 of each graph file (they embed the manifest without it)

@@ -10,7 +10,7 @@ import numpy as np
 
 from diffssc_runtime.sparse.plan import ConvPlan
 from diffssc_runtime.logits import softmax
-from diffssc_runtime.sparse.pyramid import build_pyramid, conv_names
+from diffssc_runtime.sparse.pyramid import conv_names
 
 OPSET = 20
 
@@ -92,15 +92,14 @@ def _fusion_axes(levels: int) -> dict[str, dict[int, str]]:
 
 def segmenter_spec(config) -> GraphSpec:  # noqa: ANN001 - diffssc.config.Config
     """``scan [N, 4]`` + pyramid -> ``logits [N, C]``."""
-    seg = config.segmenter
-    levels = seg.unet.levels
-    axes = {"scan": {0: "num_points"}, **pyramid_axes(levels)}
+    layout = config.layout("segmenter")
+    axes = {"scan": {0: "num_points"}, **pyramid_axes(layout.levels)}
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         pts = random_cloud(seed, n)
         rem = np.random.default_rng(seed).uniform(0, 1, size=(n, 1))
         scan = np.concatenate([pts, rem], axis=1).astype(np.float32)
-        return {"scan": scan, **build_pyramid(scan, seg.voxel_size, levels, parts=seg.unet.plan_parts).tensors}
+        return {"scan": scan, **layout.build(scan).tensors}
 
     return GraphSpec("segmenter", list(axes), ["logits"], axes, dummy=dummy)
 
@@ -110,13 +109,12 @@ def condition_spec(config) -> GraphSpec:  # noqa: ANN001
     stage's condition MLP over the encoder's rows and the NULL row: ``DiffusionModel.encode``)."""
     from diffssc_runtime.sparse.denoiser_inputs import condition_inputs
 
-    levels = config.condition.unet.levels
-    voxel = config.denoiser.voxel_size
-    axes = {"cond_x": {0: "num_cond_points"}, **pyramid_axes(levels, "num_cond_points")}
+    layout = config.layout("condition")
+    axes = {"cond_x": {0: "num_cond_points"}, **pyramid_axes(layout.levels, "num_cond_points")}
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         x = _cloud_with_semantics(seed, n, config.num_classes)
-        cond = condition_inputs(x, voxel, levels, parts=config.condition.unet.plan_parts)
+        cond = condition_inputs(x, layout)
         return {"cond_x": x, **cond.pyramid.tensors}
 
     return GraphSpec("condition", list(axes), ["cond_rows"], axes, dummy=dummy)
@@ -127,8 +125,8 @@ def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
     from diffssc.models.denoiser import stage_fusion_strides
     from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 
-    den = config.denoiser
-    levels = den.unet.levels
+    den, layout = config.denoiser, config.layout("denoiser")
+    levels = layout.levels
     axes = {
         "y_t": {0: "num_points"}, "t": {0: "num_scans"}, "cond_rows": {1: "num_cond_rows"},
         **pyramid_axes(levels), **_fusion_axes(levels), "cond_offset": {0: "num_points"},
@@ -138,34 +136,24 @@ def denoiser_spec(config) -> GraphSpec:  # noqa: ANN001
         # two scans in one batch, so the per-scan timestep axis is dynamic too
         y = _cloud_with_semantics(seed, n, config.num_classes)
         batch = (np.arange(n) >= n // 2).astype(np.int64)
-        cond = condition_inputs(y, den.voxel_size, config.condition.unet.levels, batch=batch)
+        cond = condition_inputs(y, config.layout("condition", parts=1), batch=batch)
         rng = np.random.default_rng(seed)
         stages = len(stage_fusion_strides(levels))
         rows = rng.normal(size=(stages, cond.num_rows + 1, den.fusion_hidden)).astype(np.float32)
         t = rng.integers(0, config.diffusion.schedule.num_timesteps, size=2).astype(np.int64)
-        return {"y_t": y, "t": t, "cond_rows": rows, **denoiser_inputs(y, cond, den.voxel_size, levels, batch=batch,
-                                                                            parts=den.unet.plan_parts)}
+        return {"y_t": y, "t": t, "cond_rows": rows, **denoiser_inputs(y, cond, layout, batch=batch)}
 
     return GraphSpec("denoiser", list(axes), ["eps"], axes, dummy=dummy)
 
 
 def refiner_spec(config) -> GraphSpec:  # noqa: ANN001
     """``x [N, 3 + C]`` (xyz, class probabilities) + pyramid -> ``offsets [N, k, 3]``."""
-    ref = config.refiner
-    levels = ref.unet.levels
-    axes = {"x": {0: "num_points"}, **pyramid_axes(levels)}
+    layout = config.layout("refiner")
+    axes = {"x": {0: "num_points"}, **pyramid_axes(layout.levels)}
 
     def dummy(seed: int, n: int = 4000) -> dict[str, np.ndarray]:
         x = _cloud_with_semantics(seed, n, config.num_classes)
         x[:, 3:] = softmax(x[:, 3:])  # [N, C]
-        return {"x": x, **build_pyramid(x, ref.voxel_size, levels, parts=ref.unet.plan_parts).tensors}
+        return {"x": x, **layout.build(x).tensors}
 
     return GraphSpec("refiner", list(axes), ["offsets"], axes, dummy=dummy)
-
-
-def graph_specs(config) -> dict[str, GraphSpec]:  # noqa: ANN001
-    """The four specs by graph name."""
-    return {
-        "segmenter": segmenter_spec(config), "condition": condition_spec(config),
-        "denoiser": denoiser_spec(config), "refiner": refiner_spec(config),
-    }

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -105,12 +105,12 @@ def _torch_graph(module, leading: int, feed: dict[str, np.ndarray], names: list[
         return module(*tensors[:leading], dict(zip(names[leading:], tensors[leading:]))).numpy()
 
 
-def verify_graphs(pipe, graphs: dict, specs: dict, scan: np.ndarray, report: Report,  # noqa: ANN001
+def verify_graphs(pipe, graphs: dict, scan: np.ndarray, report: Report,  # noqa: ANN001
                   bars: VariantBars | None = None) -> None:
     """Step 1 of the module docstring (``bars``: a variant's, else the fp32 ``spec.atol``)."""
     real = pipe.graph_feeds(scan)
-    for name, (module, _, leading) in graphs.items():
-        spec = specs[name]
+    for name, g in graphs.items():
+        spec, module, leading = g.spec, g.module, g.leading
         for source, feed in (("random", spec.dummy(1)), ("real scan", real[name])):
             ort_out = pipe.sessions[name].run(feed)[spec.outputs[0]]
             ref = _torch_graph(module, leading, feed, spec.inputs)
@@ -148,8 +148,8 @@ def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInput
     ort_rows, cond = pipe.encode_condition(cond_x)
     with torch.no_grad():
         t_rows = diff_model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
-    g = pipe.graphs["denoiser"]
-    adapter = DenoiserAdapter(diff_model.denoiser, t_rows, cond, g["voxel_size"], g["levels"], 1.0)
+    layout = replace(pipe.layouts["denoiser"], parts=1)  # the torch reference evaluates each plan in one part
+    adapter = DenoiserAdapter(diff_model.denoiser, t_rows, cond, layout, 1.0)
     return _LoopInputs(anchor.astype(np.float64), ort_rows, cond, adapter, seed)
 
 
@@ -188,7 +188,7 @@ def _check_loop(pipe, inp: _LoopInputs, name: str, steps: int, final: bool, repo
     y_ort, step_max, step_outliers, step_rms = _teacher_forced(pipe, inp, name, steps)
     y_ref = seeded_reference_sample(inp.adapter, inp.anchor, pipe.sampler(name, steps), pipe.w_diag, inp.seed)
     dist = np.linalg.norm(y_ort[:, :3] - y_ref[:, :3], axis=1)
-    tol = POINT_TOL_M if bars is None else bars.point_voxels * float(pipe.graphs["denoiser"]["voxel_size"])
+    tol = POINT_TOL_M if bars is None else bars.point_voxels * pipe.layouts["denoiser"].voxel_size
     within = float((dist <= tol).mean())
     agree = float((y_ort[:, 3:].argmax(1) == y_ref[:, 3:].argmax(1)).mean())
     row = {"sampler": name, "steps": steps, "teacher_forced_eps_max_abs": step_max,
@@ -251,8 +251,8 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     from diffssc_runtime.benchmarks import reference_scan
 
     from .checkpoint_set import check_export_configs, source_mismatch
-    from .onnx_export import graph_modules, load_trained, weights_sha256
-    from .specs import graph_specs
+    from .graphs import build_graphs
+    from .onnx_export import load_trained, weights_sha256
 
     torch.set_num_threads(threads)
     pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
@@ -263,12 +263,11 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     distilled = pipe.manifest.get("distilled")
     if distilled is not None:  # a student: its loops at the step count it was distilled for
         steps = (int(distilled["steps"]),)
-    graphs = graph_modules(trained)
-    specs = {name: graph_specs(cfg)[name] for name, (_, cfg, _) in graphs.items()}
+    graphs = build_graphs(trained)
     if scan is None:
         scan = reference_scan()[0]
     report = Report()
-    verify_graphs(pipe, graphs, specs, scan, report, bars)
+    verify_graphs(pipe, graphs, scan, report, bars)
     if mismatch is not None:
         report.failures.append(mismatch)
     else:

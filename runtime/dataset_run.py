@@ -27,7 +27,7 @@ from .io.files import remove_stale_temporaries
 from .journal import Journal, file_identity
 from .lidiff.manifest import FORMAT as LIDIFF_FORMAT, is_lidiff_model
 from .options import CompletionOptions
-from .outputs import KINDS, output_paths, remove_outputs, write_outputs
+from .outputs import output_kinds, output_paths, remove_outputs, write_outputs
 from .pipeline import Pipeline
 from .scans import ScanItem, read_points
 from .support_gate import read_gate
@@ -154,7 +154,7 @@ class ScanWorker:
             input_id = file_identity(item.path)
             progress = _progress_bar(item.path.name) if self.spec.progress else None
             result = self.pipe.complete(points, self.spec.options, labels=self.external, progress=progress)
-            written = write_outputs(result, output_paths(self.spec.out, item.sequence, item.frame), self.spec.png)
+            written = write_outputs(result, _paths(self.spec, item))
         except DiskFullError as exc:
             return ScanOutcome(item, error=str(exc), seconds=time.perf_counter() - t0, fatal=True)
         except Exception as exc:  # noqa: BLE001 - recorded per scan; KeyboardInterrupt still stops the run
@@ -191,8 +191,7 @@ class RunSummary:
 
 
 def _paths(spec: RunSpec, item: ScanItem) -> dict[str, Path]:
-    paths = output_paths(spec.out, item.sequence, item.frame)
-    return {k: paths[k] for k in KINDS if k != "png" or spec.png}
+    return output_paths(spec.out, item.sequence, item.frame, output_kinds(spec.png))
 
 
 def plan_run(items: list[ScanItem], spec: RunSpec, journal: Journal) -> tuple[list[ScanItem], int]:

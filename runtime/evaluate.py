@@ -33,6 +33,7 @@ from .io import classes, files, npz, ply, ssc
 from .errors import InputError
 from .io.classes import NUM_CLASSES
 from .io.ssc import Volume
+from .outputs import OUTPUTS, POINT_KINDS, output_paths
 
 
 @dataclass(frozen=True)
@@ -68,15 +69,17 @@ def load_gt(f: GTFrame, volume: Volume) -> tuple[np.ndarray, np.ndarray]:
 
 def find_prediction(pred_root: Path, f: GTFrame, volume: Volume, flat_ok: bool) -> Path | None:
     """The prediction file of a GT frame (see module doc for the search order), or None."""
-    pdir = "predictions" if volume.name == "kitti" else f"predictions_{volume.name}"
+    ours = output_paths(pred_root, f.sequence, f.frame, (*POINT_KINDS, volume.name))  # what `complete` writes
+    pdir = ours[volume.name].parent  # predictions/ or predictions_pano/
     seq = pred_root / "sequences" / f.sequence
     # point clouds first (they also give the Chamfer distance), then voxel predictions
     candidates = []
-    for ext in ("npz", "ply"):
-        candidates += [seq / "predictions" / f"{f.frame}.{ext}", seq / pdir / f"{f.frame}.{ext}", seq / f"{f.frame}.{ext}"]
-    candidates.append(seq / pdir / f"{f.frame}.label")
+    for kind in POINT_KINDS:
+        name = f"{f.frame}{OUTPUTS[kind].suffix}"
+        candidates += [ours[kind], pdir / name, seq / name]
+    candidates.append(ours[volume.name])
     if flat_ok:
-        candidates += [pred_root / f"{f.frame}.npz", pred_root / f"{f.frame}.ply"]
+        candidates += [pred_root / f"{f.frame}{OUTPUTS[kind].suffix}" for kind in POINT_KINDS]
     return next((c for c in candidates if c.is_file()), None)
 
 

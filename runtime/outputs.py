@@ -1,69 +1,119 @@
-"""The files of one completed scan, each written atomically.
+"""The files of one completed scan: one registry entry per output kind, each written atomically.
 
-Under ``OUT/sequences/SS/`` for frame ``FFFFFF``:
+Under ``OUT/sequences/SS/`` for frame ``FFFFFF`` (``OUTPUTS``, in the order they are written):
 
-* ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32, ``labels`` [M] learning classes,
-  ``probs`` [M, C] float16, ``input_points``, ``input_labels``, and the run ``settings``;
-* ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
-* ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` - the completion voxelized
-  into V_kitti (256x256x32) and V_pano (512x256x32), uint16 RAW SemanticKITTI ids
-  (``learning_map_inv``), ready for semantic-kitti-api's ``evaluate_completion.py``;
-* ``predictions/FFFFFF.png`` - bird's-eye and side views, input beside completion, with a legend
-  (needs matplotlib: the ``viz`` extra; skipped with a warning otherwise).
+* ``npz``: ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32, ``labels`` [M] learning
+  classes, ``probs`` [M, C] float16, ``input_points``, ``input_labels``, and the run ``settings``;
+* ``ply``: ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
+* ``kitti`` and ``pano``: ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` -
+  the completion voxelized into V_kitti (256x256x32) and V_pano (512x256x32), uint16 RAW
+  SemanticKITTI ids (``learning_map_inv``), ready for semantic-kitti-api's
+  ``evaluate_completion.py``;
+* ``png``: ``predictions/FFFFFF.png`` - bird's-eye and side views, input beside completion, with
+  a legend (optional: it needs matplotlib, the ``viz`` extra, and is skipped with a warning
+  otherwise; ``--no-png`` leaves it out).
+
+Writing, the journal, ``diffssc evaluate``, the demo and the training data reader all take the
+paths from here, so a new format is one entry of ``OUTPUTS``.
 """
 
 from __future__ import annotations
 
 import json
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from .io import classes, npz, ply, ssc
 from .errors import DiffsscError
+from .io import classes, npz, ply, ssc
 from .metrics import voxelize_prediction
-from .pipeline import Completion
 
-#: Output kinds in the order they are written (the PNG last: it is the slowest and optional).
-KINDS = ("npz", "ply", "kitti", "pano", "png")
-
-
-def output_paths(out: Path, seq: str, frame: str) -> dict[str, Path]:
-    """``{kind: path}`` of one scan's outputs under the output root ``out``."""
-    base = out / "sequences" / seq
-    return {
-        "npz": base / "predictions" / f"{frame}.npz",
-        "ply": base / "predictions" / f"{frame}.ply",
-        "kitti": base / "predictions" / f"{frame}.label",
-        "pano": base / "predictions_pano" / f"{frame}.label",
-        "png": base / "predictions" / f"{frame}.png",
-    }
+if TYPE_CHECKING:
+    from .pipeline import Completion
 
 
-def write_outputs(result: Completion, paths: dict[str, Path], png: bool = True) -> list[str]:
-    """Write one completion's NPZ, PLY, SSC voxel files and PNG (each atomically); returns the
-    kinds written (the PNG is left out when matplotlib is missing)."""
+def _write_npz(path: Path, result: Completion) -> None:
     npz.write_npz(
-        paths["npz"], points=result.points, labels=result.labels, probs=result.probs.astype(np.float16),
+        path, points=result.points, labels=result.labels, probs=result.probs.astype(np.float16),
         input_points=result.input_points.astype(np.float32), input_labels=result.input_labels,
         settings=np.array(json.dumps(result.settings, sort_keys=True)),
     )
-    ply.write_ply(paths["ply"], result.points, classes.colors_rgb(result.labels), result.labels)
-    for vol in ("kitti", "pano"):
-        grid = voxelize_prediction(result.points, result.labels, ssc.get_volume(vol))  # [X, Y, Z]
-        ssc.write_voxel_label(paths[vol], classes.to_raw(grid))
-    written = ["npz", "ply", "kitti", "pano"]
-    if png:
-        from .render import RenderOptions, render_completion
 
-        title = f"{paths['png'].stem}: {result.settings.get('sampler', 'no diffusion')} S={result.settings.get('steps', 0)}"
+
+def _write_ply(path: Path, result: Completion) -> None:
+    ply.write_ply(path, result.points, classes.colors_rgb(result.labels), result.labels)
+
+
+def _voxel_writer(volume: str) -> Callable[[Path, Completion], None]:
+    def write(path: Path, result: Completion) -> None:
+        grid = voxelize_prediction(result.points, result.labels, ssc.get_volume(volume))  # [X, Y, Z]
+        ssc.write_voxel_label(path, classes.to_raw(grid))
+
+    return write
+
+
+def _write_png(path: Path, result: Completion) -> None:
+    from .render import RenderOptions, render_completion
+
+    title = f"{path.stem}: {result.settings.get('sampler', 'no diffusion')} S={result.settings.get('steps', 0)}"
+    render_completion(path, result.input_points, result.input_labels, result.points, result.labels,
+                      RenderOptions(title=title))
+
+
+@dataclass(frozen=True)
+class OutputKind:
+    """One file of a completed scan: ``OUT/sequences/SS/{folder}/FFFFFF{suffix}``, its writer
+    ``write(path, completion)`` and whether it is optional (a ``DiffsscError`` of its writer, a
+    missing extra, is a warning and the other outputs stand)."""
+
+    folder: str
+    suffix: str
+    write: Callable[[Path, Completion], None]
+    optional: bool = False
+
+    def path(self, out: Path, seq: str, frame: str) -> Path:
+        return Path(out) / "sequences" / seq / self.folder / f"{frame}{self.suffix}"
+
+
+#: Output kinds in the order they are written (the PNG last: it is the slowest and optional).
+OUTPUTS: dict[str, OutputKind] = {
+    "npz": OutputKind("predictions", ".npz", _write_npz),
+    "ply": OutputKind("predictions", ".ply", _write_ply),
+    "kitti": OutputKind("predictions", ".label", _voxel_writer("kitti")),
+    "pano": OutputKind("predictions_pano", ".label", _voxel_writer("pano")),
+    "png": OutputKind("predictions", ".png", _write_png, optional=True),
+}
+KINDS = tuple(OUTPUTS)
+#: The kinds that hold the completion's points (``diffssc evaluate`` reads them back).
+POINT_KINDS = ("npz", "ply")
+
+
+def output_kinds(png: bool = True) -> tuple[str, ...]:
+    """The kinds a run writes: every one, or all but the PNG (``--no-png``)."""
+    return tuple(k for k in KINDS if png or k != "png")
+
+
+def output_paths(out: Path, seq: str, frame: str, kinds: tuple[str, ...] = KINDS) -> dict[str, Path]:
+    """``{kind: path}`` of one scan's outputs under the output root ``out``."""
+    return {k: OUTPUTS[k].path(out, seq, frame) for k in kinds}
+
+
+def write_outputs(result: Completion, paths: dict[str, Path]) -> list[str]:
+    """Write one completion's outputs ``{kind: path}`` (each atomically, in registry order);
+    returns the kinds written (an optional one whose writer failed is left out, with a warning)."""
+    written = []
+    for kind, path in paths.items():
         try:
-            render_completion(paths["png"], result.input_points, result.input_labels, result.points, result.labels,
-                              RenderOptions(title=title))
-            written.append("png")
-        except DiffsscError as exc:  # matplotlib missing: the other outputs are still useful
-            warnings.warn(str(exc), stacklevel=2)
+            OUTPUTS[kind].write(path, result)
+        except DiffsscError as exc:
+            if not OUTPUTS[kind].optional:
+                raise
+            warnings.warn(str(exc), stacklevel=2)  # matplotlib missing: the other outputs are still useful
+            continue
+        written.append(kind)
     return written
 
 

@@ -35,7 +35,7 @@ from .errors import InputError
 from .io.ssc import V_SPHERE_RADIUS, in_v_sphere
 from .sparse.neighbours import NearestIndex
 from .options import CompletionOptions
-from .sparse.pyramid import build_pyramid
+from .sparse.pyramid import PyramidLayout
 from .refinement import propagate
 from .budget import ScanBudget, check_memory, scan_budget
 from .sampling.loop import classifier_free_guidance, make_w_diag, residual_sample, seeded_noise
@@ -97,6 +97,8 @@ class Pipeline:
         self.w_diag = make_w_diag(self.num_classes, diff["sigma_p"], diff["sigma_s"])  # [3 + C]
         self.logit_map = diff["logit_map"]
         self.graphs = manifest["graphs"]
+        #: each graph's voxel size, levels and conv plan parts, as exported
+        self.layouts = {name: PyramidLayout.from_manifest(g) for name, g in self.graphs.items()}
         #: which graph files the sessions run (``sessions.PRECISIONS``)
         self.precision = precision
 
@@ -149,9 +151,8 @@ class Pipeline:
 
     def pyramid(self, graph: str, points: np.ndarray) -> dict[str, np.ndarray]:
         """The pyramid tensors of ``graph`` (``segmenter`` or ``refiner``) over ``points``: its
-        voxel size, levels and conv plan parts, as exported."""
-        g = self.graphs[graph]
-        return build_pyramid(points, g["voxel_size"], g["levels"], parts=g["plan_parts"]).tensors
+        layout (voxel size, levels and conv plan parts), as exported."""
+        return self.layouts[graph].build(points).tensors
 
     def segment(self, scan: np.ndarray) -> np.ndarray:
         """Segmenter graph: ``[N, 4]`` -> logits ``[N, C]``."""
@@ -204,8 +205,7 @@ class Pipeline:
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition graph (once per scan): ``[N_c, 3 + C]`` -> the denoiser's condition rows
         ``[S, M_c + 1, H]`` (every fusion stage's condition MLP, NULL row last) + index."""
-        g = self.graphs["condition"]
-        cond = condition_inputs(cond_x, g["voxel_size"], g["levels"], workers=self.threads, parts=g["plan_parts"])
+        cond = condition_inputs(cond_x, self.layouts["condition"], workers=self.threads)
         rows = self.sessions["condition"].run({"cond_x": cond_x, **cond.pyramid.tensors})["cond_rows"]
         return rows, cond
 
@@ -216,7 +216,6 @@ class Pipeline:
         points, default the manifest's; the refiner's on the anchor with softmax probabilities):
         what ``diffssc verify`` compares and ``bench step`` times."""
         scan, _ = self.prepare_scan(scan, seed)
-        g = self.graphs
         seg = {"scan": scan, **self.pyramid("segmenter", scan)}
         logits = self.sessions["segmenter"].run(seg)["logits"]
         anchor, cond_x = self.diffusion_inputs(scan, logits, seed, num_points, repeats)
@@ -226,8 +225,7 @@ class Pipeline:
         noise = np.random.default_rng(seed).standard_normal(anchor.shape)  # [N*, 3 + C]
         y_t = self.schedule.add_noise(anchor, t, noise, self.w_diag).astype(np.float32)  # [N*, 3 + C]
         den = {"y_t": y_t, "t": np.array([t], np.int64), "cond_rows": cond_rows,
-               **denoiser_inputs(y_t, cond, g["denoiser"]["voxel_size"], g["denoiser"]["levels"],
-                                  parts=g["denoiser"]["plan_parts"])}
+               **denoiser_inputs(y_t, cond, self.layouts["denoiser"])}
         x = np.concatenate([anchor[:, :3], softmax(anchor[:, 3:])], axis=1).astype(np.float32)  # [N*, 3 + C]
         ref = {"x": x, **self.pyramid("refiner", x)}
         return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
@@ -239,13 +237,13 @@ class Pipeline:
         call runs the cond and NULL copies as one batch sharing one kernel-map build). The
         condition rows are the same at every step: with IOBinding (GPU providers) they stay on
         the device for the whole loop."""
-        g = self.graphs["denoiser"]
+        layout = self.layouts["denoiser"]
         timer = timer if timer is not None else {}
         fixed = self.sessions["denoiser"].resident({"cond_rows": cond_rows})
 
         def batched_eps(y_t: np.ndarray, t: int, copies: int) -> np.ndarray:
             t0 = time.perf_counter()
-            maps = denoiser_inputs(y_t[:, :3], cond, g["voxel_size"], g["levels"], copies=copies, parts=g["plan_parts"])
+            maps = denoiser_inputs(y_t[:, :3], cond, layout, copies=copies)
             t1 = time.perf_counter()
             y32 = y_t.astype(np.float32)  # [N, 3 + C], a C-contiguous copy
             y_in = y32 if copies == 1 else np.tile(y32, (copies, 1))  # [copies N, 3 + C]

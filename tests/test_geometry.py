@@ -15,7 +15,7 @@ from diffssc_runtime.sparse.keys import CENTER_3, MAX_ABS_COORD, OFFSETS_2, OFFS
 from diffssc_runtime.sparse import plan as conv_plans
 from diffssc_runtime.sparse.plan import ConvPlan, conv_plan, slot_rows
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.sparse.pyramid import build_pyramid, pyramid_names
+from diffssc_runtime.sparse.pyramid import PyramidLayout, build_pyramid, pyramid_names
 
 
 def brute_subm(coords: np.ndarray) -> np.ndarray:
@@ -231,11 +231,11 @@ def test_denoiser_inputs_bad_points_raise_while_queries_run():
     from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 
     rng = np.random.default_rng(6)
-    cond = condition_inputs(rng.uniform(-3, 3, (200, 3)), 0.2, 3, workers=3)
+    cond = condition_inputs(rng.uniform(-3, 3, (200, 3)), PyramidLayout(0.2, 3), workers=3)
     pts = rng.uniform(-3, 3, (500, 3))
     pts[7, 1] = np.nan
     with pytest.raises(InputError, match="NaN"):
-        denoiser_inputs(pts, cond, 0.2, 3)
+        denoiser_inputs(pts, cond, PyramidLayout(0.2, 3))
 
 
 @pytest.mark.parametrize("seed, chunk", [(0, None), (1, None), (2, 50)])
@@ -253,7 +253,7 @@ def test_condition_alignment_is_the_exact_nearest_voxel(seed, chunk, monkeypatch
     rng = np.random.default_rng(seed)
     vs, levels = 0.2, 3
     cond_pts = rng.uniform(-3, 3, (400, 3))
-    cond = condition_inputs(cond_pts, vs, levels, workers=2)
+    cond = condition_inputs(cond_pts, PyramidLayout(vs, levels), workers=2)
     centres = (2 * cond.pyramid.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units
 
     def brute(q: np.ndarray) -> np.ndarray:
@@ -261,7 +261,7 @@ def test_condition_alignment_is_the_exact_nearest_voxel(seed, chunk, monkeypatch
 
     pts = rng.uniform(-4, 4, (900, 3))
     for step in range(4):
-        maps = denoiser_inputs(pts, cond, vs, levels)
+        maps = denoiser_inputs(pts, cond, PyramidLayout(vs, levels))
         nearest = brute(2 * pts / vs)
         expected = ((pts / vs - (cond.pyramid.coords[0][nearest] + 0.5)) * vs).astype(np.float32)
         np.testing.assert_array_equal(maps["cond_offset"], expected)
@@ -283,13 +283,13 @@ def test_condition_memo_changes_no_input():
     vs, levels = 0.2, 4
     batch_c = np.repeat([0, 1], 300)
     cond_pts = rng.uniform(-3, 3, (600, 3))
-    used = condition_inputs(cond_pts, vs, levels, batch=batch_c)
+    used = condition_inputs(cond_pts, PyramidLayout(vs, levels), batch=batch_c)
     for _ in range(3):
         pts = rng.uniform(-4, 4, (800, 3))
         batch = np.repeat([0, 1], 400)
         for kwargs in ({"batch": batch}, {"batch": batch, "copies": 2}, {"batch": batch, "drop": np.array([False, True])}):
-            got = denoiser_inputs(pts, used, vs, levels, **kwargs)
-            want = denoiser_inputs(pts, condition_inputs(cond_pts, vs, levels, batch=batch_c), vs, levels, **kwargs)
+            got = denoiser_inputs(pts, used, PyramidLayout(vs, levels), **kwargs)
+            want = denoiser_inputs(pts, condition_inputs(cond_pts, PyramidLayout(vs, levels), batch=batch_c), PyramidLayout(vs, levels), **kwargs)
             assert got.keys() == want.keys()
             for k in want:
                 np.testing.assert_array_equal(got[k], want[k], err_msg=k)

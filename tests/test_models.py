@@ -37,9 +37,8 @@ def _scene(seed: int, n: int = 600) -> np.ndarray:
 
 def _denoiser_call(model: DiffusionModel, cfg: Config, y: np.ndarray, cond_x: np.ndarray, t: list[int],
                    batch_y: np.ndarray | None = None, batch_c: np.ndarray | None = None, **kw) -> torch.Tensor:
-    vs = cfg.denoiser.voxel_size
-    cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels, batch=batch_c)
-    maps = denoiser_inputs(y, cond, vs, cfg.denoiser.unet.levels, batch=batch_y, **kw)
+    cond = condition_inputs(cond_x, cfg.layout("condition", parts=1), batch=batch_c)
+    maps = denoiser_inputs(y, cond, cfg.layout("denoiser", parts=1), batch=batch_y, **kw)
     copies = kw.get("copies", 1)
     with torch.no_grad():
         rows = model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
@@ -79,11 +78,10 @@ def test_cfg_null_condition_and_copies(cfg: Config) -> None:
     torch.testing.assert_close(both[n:], null_only, rtol=1e-5, atol=1e-5)
     assert not torch.allclose(cond_only, null_only)
     # the adapter with guidance w combines the two copies
-    vs = cfg.denoiser.voxel_size
-    cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels)
+    cond = condition_inputs(cond_x, cfg.layout("condition", parts=1))
     with torch.no_grad():
         rows = model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
-    ad = DenoiserAdapter(model.denoiser, rows, cond, vs, cfg.denoiser.unet.levels, guidance=3.0)
+    ad = DenoiserAdapter(model.denoiser, rows, cond, cfg.layout("denoiser", parts=1), guidance=3.0)
     got = ad(torch.from_numpy(y).double(), 300)
     torch.testing.assert_close(got.float(), null_only + 3.0 * (cond_only - null_only), rtol=1e-4, atol=1e-4)
 
@@ -190,9 +188,8 @@ def test_denoiser_overfits_one_scene(cfg: Config) -> None:
     t = 500
     y_t = diff.schedule.add_noise(y, t, eps, torch.from_numpy(diff.w_diag).float()).float()
     cond_x = _scene(10, 800)[::3]
-    vs = cfg.denoiser.voxel_size
-    cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels)
-    maps = maps_to_torch(denoiser_inputs(y_t.numpy(), cond, vs, cfg.denoiser.unet.levels))
+    cond = condition_inputs(cond_x, cfg.layout("condition", parts=1))
+    maps = maps_to_torch(denoiser_inputs(y_t.numpy(), cond, cfg.layout("denoiser", parts=1)))
     cmaps = maps_to_torch(cond.pyramid.tensors)
     model = DiffusionModel(cfg)
     opt = torch.optim.AdamW(model.parameters(), lr=1e-2, weight_decay=0.0)
@@ -211,9 +208,8 @@ def test_export_has_no_scatter(cfg: Config) -> None:
     torch.manual_seed(0)
     model = DiffusionModel(cfg).eval()
     y, cond_x = _scene(11), _scene(12, 300)
-    vs = cfg.denoiser.voxel_size
-    cond = condition_inputs(cond_x, vs, cfg.condition.unet.levels)
-    maps = maps_to_torch(denoiser_inputs(y, cond, vs, cfg.denoiser.unet.levels))
+    cond = condition_inputs(cond_x, cfg.layout("condition", parts=1))
+    maps = maps_to_torch(denoiser_inputs(y, cond, cfg.layout("denoiser", parts=1)))
     with torch.no_grad():
         rows = model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
     ep = torch.export.export(model.denoiser, (torch.from_numpy(y), torch.tensor([7]), rows, maps), strict=False)
@@ -238,7 +234,7 @@ def test_condition_graph_is_encode_and_holds_only_its_weights(cfg: Config) -> No
     torch.manual_seed(0)
     model = DiffusionModel(cfg).eval()
     cond_x = _scene(13, 300)
-    cond = condition_inputs(cond_x, cfg.denoiser.voxel_size, cfg.condition.unet.levels)
+    cond = condition_inputs(cond_x, cfg.layout("condition", parts=1))
     maps = maps_to_torch(cond.pyramid.tensors)
     graph = ConditionGraph(model)
     with torch.no_grad():

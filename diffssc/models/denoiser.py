@@ -22,7 +22,7 @@ from diffssc.sparse import Maps
 from diffssc.tensors import tensorize
 from diffssc_runtime.sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
 from diffssc_runtime.logits import logit_levels
-from diffssc_runtime.sparse.pyramid import level_strides
+from diffssc_runtime.sparse.pyramid import PyramidLayout, level_strides
 from diffssc_runtime.sampling.loop import classifier_free_guidance
 
 from .blocks import PointVoxelNet
@@ -187,7 +187,7 @@ class DenoiserAdapter:
     Args:
         denoiser: the torch module.  cond_rows: ``[S, M_c + 1, H]`` (``DiffusionModel.encode``).
         cond: its index.
-        voxel_size, levels: the denoiser's.  guidance: w.  batch: ``[N]`` scan ids or None.
+        layout: the denoiser's pyramid layout.  guidance: w.  batch: ``[N]`` scan ids or None.
     """
 
     def __init__(
@@ -195,13 +195,12 @@ class DenoiserAdapter:
         denoiser: Denoiser,
         cond_rows: Tensor,
         cond: ConditionIndex,
-        voxel_size: float,
-        levels: int,
+        layout: PyramidLayout,
         guidance: float = 1.0,
         batch: np.ndarray | None = None,
     ) -> None:
         self.denoiser, self.cond_rows, self.cond = denoiser, cond_rows, cond
-        self.voxel_size, self.levels, self.guidance = voxel_size, levels, float(guidance)
+        self.layout, self.guidance = layout, float(guidance)
         self.batch = batch
         self.num_scans = 1 if batch is None else int(np.max(batch)) + 1
         self._guided = classifier_free_guidance(self.batched_eps, self.guidance)
@@ -211,7 +210,7 @@ class DenoiserAdapter:
         """The net on ``copies`` stacked copies of ``y_t`` (cond, then NULL): ``[copies N, 3 + C]``."""
         device = self.cond_rows.device  # the net's device; the sampler's tensors may live elsewhere
         pts = y_t[:, :3].detach().cpu().numpy()  # [N, 3]
-        maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.voxel_size, self.levels, self.batch, copies), device)
+        maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.layout, self.batch, copies), device)
         tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=device)  # [B]
         y_in = y_t.to(device, torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
         return self.denoiser(y_in, tt, self.cond_rows, maps)  # [copies N, 3 + C]
@@ -225,11 +224,11 @@ def make_adapter(
     model: DiffusionModel, config: Config, cond_x: np.ndarray, guidance: float | None = None
 ) -> tuple[DenoiserAdapter, ConditionIndex]:
     """Encode the condition of one scan ``cond_x [N_c, 3 + C]`` and wrap the denoiser."""
-    cond = condition_inputs(cond_x, config.denoiser.voxel_size, config.condition.unet.levels)
+    cond = condition_inputs(cond_x, config.layout("condition", parts=1))
     device = next(model.parameters()).device
     cond_rows = model.encode(torch.from_numpy(np.asarray(cond_x, np.float32)).to(device), maps_to_torch(cond.pyramid.tensors, device))
     w = config.guidance.weight if guidance is None else guidance
-    return DenoiserAdapter(model.denoiser, cond_rows, cond, config.denoiser.voxel_size, config.denoiser.unet.levels, w), cond
+    return DenoiserAdapter(model.denoiser, cond_rows, cond, config.layout("denoiser", parts=1), w), cond
 
 
 def complete_scan(

@@ -30,7 +30,7 @@ from ..errors import InputError
 from ..logits import softmax
 from ..options import CompletionOptions
 from ..pipeline import Completion
-from ..sparse.pyramid import build_pyramid, pyramid_plans
+from ..sparse.pyramid import PyramidLayout, pyramid_plans
 from ..sampling.loop import seeded_noise
 from ..scans import check_distinct, check_scan_array
 from ..model.manifest import graph_files
@@ -83,8 +83,7 @@ class _Segmenter:
     num_classes: int
 
     def logits(self, scan: np.ndarray) -> np.ndarray:
-        g = self.graph
-        pyr = build_pyramid(scan, g["voxel_size"], g["levels"], parts=g["plan_parts"]).tensors
+        pyr = PyramidLayout.from_manifest(self.graph).build(scan).tensors
         return self.session.run({"scan": scan, **pyr})["logits"]  # [N, C]
 
 

@@ -35,7 +35,7 @@ import numpy as np
 
 from ..errors import InputError
 from .neighbours import NearestIndex, QueryQueue
-from .pyramid import BATCH_STRIDE, Levels, Pyramid, build_pyramid, level_strides, pyramid_levels, pyramid_plans
+from .pyramid import BATCH_STRIDE, Levels, Pyramid, PyramidLayout, level_strides, pyramid_levels, pyramid_plans
 
 #: Offset of the queries (doubled base-voxel units) that makes lattice ties unique.
 TIE_BREAK = np.array([1.0, 2.0**0.5, 3.0**0.5]) * 1e-6
@@ -142,9 +142,8 @@ def _voxel_queries(lv: Levels, fused: list[int], levels: list[int], cond: Condit
     return known, todo, found
 
 
-def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, voxel_size: float, levels: int,
-                         batch: np.ndarray | None, copies: int, parts: int
-                         ) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
+def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIndex, layout: PyramidLayout,
+                         batch: np.ndarray | None, copies: int) -> tuple[Pyramid, np.ndarray, list[np.ndarray]]:
     """The pyramid and the closest condition row of every point ``[N]`` and of every voxel
     ``[M_s]`` of the fused strides. The queries are shared out in chunks (``QueryQueue``):
     helper threads (the index's threads but one) start on the points while this thread builds
@@ -153,17 +152,17 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
     which this thread queried the voxels only after the plans (docs/benchmarks.md)."""
     queue = QueryQueue(cond.index)
     point_rows = queue.add(2.0 * grid + TIE_BREAK)  # [N] doubled units
-    fused = fusion_strides(levels)
-    fused_levels = [level_strides(levels).index(s) for s in fused]  # pyramid level of each stride
+    fused = fusion_strides(layout.levels)
+    fused_levels = [level_strides(layout.levels).index(s) for s in fused]  # pyramid level of each stride
     threads = max(1, cond.index.workers - 1)
     with ThreadPoolExecutor(threads) as pool:
         helpers = [pool.submit(queue.drain) for _ in range(threads)]
         try:
-            lv = pyramid_levels(points, voxel_size, levels, batch)
+            lv = pyramid_levels(points, layout.voxel_size, layout.levels, batch)
             known, todo, found = _voxel_queries(lv, fused, fused_levels, cond, queue)
         finally:
             queue.close()
-        pyr = pyramid_plans(lv, copies, parts)
+        pyr = pyramid_plans(lv, copies, layout.parts)
         queue.drain()
         for helper in helpers:
             helper.result()
@@ -173,10 +172,8 @@ def _pyramid_and_nearest(points: np.ndarray, grid: np.ndarray, cond: ConditionIn
     return pyr, point_rows, known
 
 
-def condition_inputs(
-    cond_points: np.ndarray, voxel_size: float, levels: int, batch: np.ndarray | None = None, workers: int = 1,
-    parts: int = 1,
-) -> ConditionIndex:
+def condition_inputs(cond_points: np.ndarray, layout: PyramidLayout, batch: np.ndarray | None = None,
+                     workers: int = 1) -> ConditionIndex:
     """Index inputs of the condition encoder over the partial semantic scan ``[N_c, >=3]``.
 
     Built once per scan (per batch in training); ``.pyramid.tensors`` are the encoder's graph
@@ -184,8 +181,8 @@ def condition_inputs(
     queries run on ``workers`` threads).
     """
     cond_points = np.asarray(cond_points)
-    _check_extent(cond_points, voxel_size)
-    pyr = build_pyramid(cond_points, voxel_size, levels, batch=batch, parts=parts)
+    _check_extent(cond_points, layout.voxel_size)
+    pyr = layout.build(cond_points, batch=batch)
     centres = (2 * pyr.coords[0] + 1).astype(np.float64)  # [M_c, 3] doubled units, exact integers
     return ConditionIndex(pyr, NearestIndex(centres, workers), int(pyr.coords[0].shape[0]))
 
@@ -193,27 +190,24 @@ def condition_inputs(
 def denoiser_inputs(
     points: np.ndarray,
     cond: ConditionIndex,
-    voxel_size: float,
-    levels: int,
+    layout: PyramidLayout,
     batch: np.ndarray | None = None,
     copies: int = 1,
     null_copies: tuple[bool, ...] | None = None,
     drop: np.ndarray | None = None,
-    parts: int = 1,
 ) -> dict[str, np.ndarray]:
     """All index inputs of one denoiser call over the current points ``[N, >=3]``.
 
     Args:
         points: current samples (only xyz is used), one row per point of every scan.
-        cond: from :func:`condition_inputs` (same ``voxel_size`` and ``batch`` convention).
-        voxel_size, levels: the denoiser's base voxel and pyramid depth.
+        cond: from :func:`condition_inputs` (same base voxel and ``batch`` convention).
+        layout: the denoiser's base voxel, pyramid depth and conv plan parts.
         batch: ``[N]`` scan index (0..B-1) or None for one scan.
         copies: stacked identical copies (classifier-free guidance: 2, cond + uncond in one
             batch sharing one kernel-map build).
         null_copies: per copy, True = every voxel of that copy uses the NULL condition row;
             default: no copy for ``copies == 1``, the second for ``copies == 2``.
         drop: ``[B]`` bool, scans whose condition is dropped (CFG training).
-        parts: the parts of every conv plan (the denoiser graph's ``plan_parts``).
 
     Returns:
         ``pyramid_names(levels)`` tensors plus ``cond_idx_s{s}`` and ``batch_s{s}`` ``[M_s]``
@@ -225,13 +219,14 @@ def denoiser_inputs(
         observed surface a point lies, which the unit noise of the xyz channels depends on.
     """
     points = np.asarray(points)
+    voxel_size, levels = layout.voxel_size, layout.levels
     _check_extent(points, voxel_size)
     if null_copies is None:
         null_copies = tuple(c == 1 for c in range(copies)) if copies == 2 else (False,) * copies
     if len(null_copies) != copies:
         raise InputError(f"null_copies needs {copies} entries, got {len(null_copies)}")
     grid = _point_grid(points, voxel_size, batch)  # [N, 3]
-    pyr, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, voxel_size, levels, batch, copies, parts)
+    pyr, point_idx, level_idx = _pyramid_and_nearest(points, grid, cond, layout, batch, copies)
     strides = level_strides(levels)
     fused = [(s, pyr.coords[strides.index(s)]) for s in fusion_strides(levels)]  # [M_s, 3] voxels (one copy)
     out = dict(pyr.tensors)

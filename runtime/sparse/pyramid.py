@@ -8,8 +8,7 @@ that work needing only the voxel sets (the denoiser's nearest-condition queries)
 another thread while the plans are built. Names follow the stride of each level
 (docs/design.md, habit 5): ``subm_s4_*`` is the submanifold conv at stride 4, ``down_s4s8_*`` the stride-2
 conv from stride 4 to 8 and ``up_s8s4_*`` the decoder's transposed conv back, planned from the
-transpose of the same kernel map. Each conv takes the five ``ConvPlan`` tensors
-(``gather``, ``chunks``, ``pairs``, ``blocks``, ``unperm``).
+transpose of the same kernel map. Each conv takes the ``ConvPlan.PARTS`` tensors.
 
 Several scans are batched by shifting each scan's voxels along x by ``BATCH_STRIDE`` voxels,
 far enough that no kernel ever reaches across scans at any level. Classifier-free guidance
@@ -20,6 +19,7 @@ neighbours twice.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -183,3 +183,28 @@ def build_pyramid(
         parts: the parts of every conv plan (``conv_plan``; the graph's ``plan_parts``).
     """
     return pyramid_plans(pyramid_levels(points, voxel_size, levels, batch), copies, parts)
+
+
+@dataclass(frozen=True)
+class PyramidLayout:
+    """The sparse layout of one graph: its base voxel edge (m), its pyramid levels and the parts
+    of its conv plans. Config sections set it (``diffssc.config.Config.layout``), the manifest
+    records it per graph (``graphs.NAME``), and every pyramid of the graph is built from it."""
+
+    voxel_size: float
+    levels: int
+    parts: int = 1
+
+    @classmethod
+    def from_manifest(cls, graph: Mapping[str, Any]) -> "PyramidLayout":
+        """The layout of a manifest's graph entry."""
+        return cls(float(graph["voxel_size"]), int(graph["levels"]), int(graph.get("plan_parts", 1)))
+
+    def manifest_entry(self) -> dict[str, Any]:
+        """The entries of a manifest's graph record (``from_manifest`` reads them back)."""
+        return {"voxel_size": self.voxel_size, "levels": self.levels, "plan_parts": self.parts,
+                "voxel_size_per_level": [self.voxel_size * s for s in level_strides(self.levels)]}
+
+    def build(self, points: np.ndarray, batch: np.ndarray | None = None, copies: int = 1) -> Pyramid:
+        """``build_pyramid`` of ``points`` ``[N, >=3]`` in this layout."""
+        return build_pyramid(points, self.voxel_size, self.levels, batch=batch, copies=copies, parts=self.parts)

@@ -1,0 +1,71 @@
+"""The registries that make a change one entry: graphs (export) against the runtime's manifest
+schema and the config sections, and the output kinds every writer and reader takes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from diffssc.config import GRAPH_SECTIONS, NETS, Config
+from diffssc_export.graphs import GRAPH_DEFS
+from diffssc_runtime.errors import DiffsscError
+from diffssc_runtime.io import npz
+from diffssc_runtime.model.manifest import GRAPHS
+from diffssc_runtime.outputs import KINDS, OUTPUTS, OutputKind, output_kinds, output_paths, write_outputs
+from diffssc_runtime.pipeline import Completion
+from diffssc_runtime.sparse.pyramid import PyramidLayout
+
+
+def test_graph_registry_is_the_runtime_schema_and_the_config_sections():
+    assert tuple(d.name for d in GRAPH_DEFS) == GRAPHS == tuple(GRAPH_SECTIONS)
+    assert {d.net for d in GRAPH_DEFS} == set(NETS)
+
+
+def test_layout_of_each_graph_comes_from_its_sections_and_round_trips_the_manifest():
+    cfg = Config()
+    cond = cfg.layout("condition")
+    assert (cond.voxel_size, cond.levels, cond.parts) == (
+        cfg.denoiser.voxel_size, cfg.condition.unet.levels, cfg.condition.unet.plan_parts)
+    assert cfg.layout("denoiser", parts=3).parts == 3
+    for graph in GRAPHS:
+        layout = cfg.layout(graph)
+        assert PyramidLayout.from_manifest(layout.manifest_entry()) == layout
+
+
+def _completion(n: int = 50) -> Completion:
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-5, 5, (n, 3)).astype(np.float32)
+    labels = rng.integers(0, 20, n)
+    probs = np.eye(20, dtype=np.float32)[labels]
+    return Completion(pts, labels, probs, pts, labels, None, settings={"sampler": "ddim", "steps": 1})
+
+
+def test_output_paths_follow_the_registry(tmp_path):
+    paths = output_paths(tmp_path, "08", "000007")
+    assert list(paths) == list(KINDS)
+    assert paths["pano"] == tmp_path / "sequences/08/predictions_pano/000007.label"
+    assert paths["npz"] == tmp_path / "sequences/08/predictions/000007.npz"
+    assert output_kinds(png=False) == tuple(k for k in KINDS if k != "png")
+
+
+def test_a_new_output_kind_is_one_entry(tmp_path, monkeypatch):
+    """Registering a kind is all it takes for the paths and the writer to carry it."""
+    def write_xyz(path, result):
+        npz.write_npz(path, points=result.points)
+
+    monkeypatch.setitem(OUTPUTS, "xyz", OutputKind("predictions_xyz", ".npz", write_xyz))
+    paths = output_paths(tmp_path, "00", "000000", ("npz", "xyz"))
+    assert write_outputs(_completion(), paths) == ["npz", "xyz"]
+    assert npz.read_npz(paths["xyz"])["points"].shape == (50, 3)
+
+
+def test_an_optional_output_that_fails_is_a_warning_and_a_required_one_raises(tmp_path, monkeypatch):
+    def broken(path, result):
+        raise DiffsscError("the extra this output needs is not installed")
+
+    monkeypatch.setitem(OUTPUTS, "opt", OutputKind("predictions", ".opt", broken, optional=True))
+    monkeypatch.setitem(OUTPUTS, "req", OutputKind("predictions", ".req", broken))
+    with pytest.warns(UserWarning, match="not installed"):
+        assert write_outputs(_completion(), output_paths(tmp_path, "00", "000000", ("ply", "opt"))) == ["ply"]
+    with pytest.raises(DiffsscError):
+        write_outputs(_completion(), output_paths(tmp_path, "00", "000000", ("req",)))
