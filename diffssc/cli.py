@@ -28,7 +28,8 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "evaluate": ("diffssc_commands.evaluate", "evaluate_main", None),
     "evaluate-segmenter": ("diffssc_commands.evaluate", "evaluate_segmenter_main", None),
     "calibrate": ("diffssc_commands.calibrate", "calibrate_main", None),
-    "bench": ("diffssc_export.bench", "bench_main", "export"),
+    "bench sparse": ("diffssc_export.bench", "bench_main", "export"),
+    "bench step": ("diffssc_export.bench", "bench_main", "export"),
     "bench pipeline": ("diffssc_commands.bench_pipeline", "bench_pipeline_main", None),
     "bench train": ("diffssc.bench_train", "bench_train_main", "train"),
     "bench batch": ("diffssc_commands.bench_batch", "bench_batch_main", "cluster"),
@@ -294,28 +295,40 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
-    """`diffssc bench sparse|step|pipeline|train|batch`."""
+    """`diffssc bench sparse|step|pipeline|train|batch`: one subparser per benchmark."""
     b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
-    b.add_argument("what", choices=["sparse", "step", "pipeline", "train", "batch"])
-    b.add_argument("--json", action="store_true")
-    b.add_argument("--repeats", type=int, default=None)
-    b.add_argument("--model", default=None, help="model folder (step/pipeline)")
-    _add_session_flags(b)
-    b.add_argument("--config", default=None,
-                   help="step/pipeline: a model of this config (tiny, cpu, paper or JSON) with seeded random weights; "
-                        "pipeline: also lidiff / scorelidar (the imported architecture, random weights); "
-                        "train: the training config (default: cpu)")
-    b.add_argument("--points", type=int, default=None, help="step: denoiser points (default: the model's anchor)")
-    b.add_argument("--profile", action="store_true", help="step: add onnxruntime's profile of the denoiser (time by op type)")
-    b.add_argument("--data", default=None, help="train: dataset root (default: a synthetic sequence made on the spot)")
-    b.add_argument("--device", default=None, help="train: auto | cpu | cuda | cuda:N (default: cpu)")
-    b.add_argument("--threads", type=int, default=None, help="train: torch threads (default 2)")
-    b.add_argument("--curve", type=_nonneg_int, default=None, help="train: also N training steps along both paths")
-    b.add_argument("--scans", type=int, default=4, help="batch: synthetic scans per run (default 4)")
-    b.add_argument("--steps", type=int, default=None, help="pipeline, batch: sampler steps (default: the model's; DDIM 20 for the shipped teacher)")
-    b.add_argument("--sampler", choices=list(sampler_names()), default=None, help="pipeline: sampler (default: the model's)")
-    b.add_argument("--guidance", type=float, default=None,
-                   help="pipeline: classifier-free guidance weight (default: the model's; 1 = off, one denoiser copy)")
+    what = b.add_subparsers(dest="what", required=True, metavar="{sparse,step,pipeline,train,batch}")
+    config_help = "a model of this config (tiny, cpu, paper or JSON) with seeded random weights"
+    sp = what.add_parser("sparse", help="one sparse conv: our plan in onnxruntime against torch (and spconv)")
+    st = what.add_parser("step", help="one denoiser step: onnxruntime, its numpy inputs and torch")
+    pl = what.add_parser("pipeline", help="one completion of the benchmark scan in a fresh process")
+    tr = what.add_parser("train", help="training steps per second")
+    ba = what.add_parser("batch", help="a dataset run: local against Ray")
+    for p in (sp, st, tr):
+        p.add_argument("--repeats", type=int, default=None)
+    for p in (sp, st, pl, tr, ba):
+        p.add_argument("--json", action="store_true")
+    for p in (st, pl, ba):
+        p.add_argument("--model", default=None, help="model folder (default: the shipped model)")
+    for p in (st, pl):
+        _add_session_flags(p)
+    st.add_argument("--config", default=None, help=config_help)
+    st.add_argument("--points", type=int, default=None, help="denoiser points (default: the model's anchor)")
+    st.add_argument("--profile", action="store_true", help="add onnxruntime's profile of the denoiser (time by op type)")
+    pl.add_argument("--config", default=None,
+                    help=config_help + "; also lidiff / scorelidar (the imported architecture, random weights)")
+    pl.add_argument("--sampler", choices=list(sampler_names()), default=None, help="sampler (default: the model's)")
+    pl.add_argument("--guidance", type=float, default=None,
+                    help="classifier-free guidance weight (default: the model's; 1 = off, one denoiser copy)")
+    for p in (pl, ba):
+        p.add_argument("--steps", type=int, default=None,
+                       help="sampler steps (default: the model's; DDIM 20 for the shipped teacher)")
+    tr.add_argument("--config", default=None, help="the training config (default: cpu)")
+    tr.add_argument("--data", default=None, help="dataset root (default: a synthetic sequence made on the spot)")
+    tr.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: cpu)")
+    tr.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
+    tr.add_argument("--curve", type=_nonneg_int, default=None, help="also N training steps along both paths")
+    ba.add_argument("--scans", type=int, default=4, help="synthetic scans per run (default 4)")
     b.set_defaults(target="bench")
 
 
@@ -357,7 +370,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    target = f"bench {args.what}" if args.target == "bench" and args.what in ("pipeline", "train", "batch") else args.target
+    target = f"bench {args.what}" if args.target == "bench" else args.target
     try:
         rc = _resolve(target)(args)
     except KeyboardInterrupt:

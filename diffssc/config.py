@@ -26,6 +26,7 @@ from typing import Any, Callable
 from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, merge_config, to_plain
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
+from diffssc_runtime.model.manifest import GRAPH_SECTIONS
 from diffssc_runtime.sparse.plan import MAX_PARTS
 from diffssc_runtime.sparse.pyramid import PyramidLayout
 from diffssc_runtime.sampling.samplers import SamplerConfig
@@ -56,12 +57,6 @@ __all__ = [
 ]
 
 NETS: tuple[str, ...] = ("segmenter", "diffusion", "refiner")
-#: graph -> (the section that sets its base voxel, the section whose ``unet`` sets its levels and
-#: plan parts): the condition encoder voxelizes at the denoiser's voxel with its own UNet depth
-GRAPH_SECTIONS: dict[str, tuple[str, str]] = {
-    "segmenter": ("segmenter", "segmenter"), "condition": ("denoiser", "condition"),
-    "denoiser": ("denoiser", "denoiser"), "refiner": ("refiner", "refiner"),
-}
 #: ``diffssc train`` tasks: the three nets, and ``distill`` (a few-step student of the diffusion
 #: net, saved as a ``diffusion`` checkpoint; ``diffssc.distill``)
 TRAIN_TASKS: tuple[str, ...] = (*NETS, "distill")

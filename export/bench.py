@@ -84,17 +84,39 @@ def _spconv_times(coords: np.ndarray, feats_np: np.ndarray, repeats: int) -> tup
     return cached_ms, max(full_ms - cached_ms, 0.0)
 
 
-def bench_sparse(repeats: int = 10) -> list[dict]:
-    """One submanifold conv at 0.1 m / 0.05 m and C in {32, 64}; see the module docstring."""
+def _subm_sessions(scan: np.ndarray, spec, folder: Path) -> tuple[dict, dict]:  # noqa: ANN001 - a GraphSpec
+    """``({C: torch conv}, {C: its ORT session})`` of the submanifold conv at C in {32, 64}."""
     import torch
 
     from diffssc.sparse import SparseConv3d
     from diffssc_export.onnx_export import export_onnx
+    from diffssc_runtime.sparse.kernel_map import submanifold_map
+    from diffssc_runtime.sparse.plan import conv_plan
+    from diffssc_runtime.sparse.pyramid import SUBM_GROUP_OFFSETS
+    from diffssc_runtime.sparse.voxelize import voxelize
+
+    convs, sessions = {}, {}
+    for c in (32, 64):
+        torch.manual_seed(0)
+        convs[c] = SparseConv3d(c, c, "subm_s1").eval()
+        vox = voxelize(scan, 0.2)
+        plan = conv_plan(submanifold_map(vox.keys), SUBM_GROUP_OFFSETS).as_arrays()
+        example = {"x": np.zeros((vox.num_voxels, c), np.float32), **{f"subm_s1_{k}": v for k, v in plan.items()}}
+        path = folder / f"subm_{c}.onnx"
+        export_onnx(convs[c], spec, example, path)
+        sessions[c] = _session(path)
+    return convs, sessions
+
+
+def bench_sparse(repeats: int = 10) -> list[dict]:
+    """One submanifold conv at 0.1 m / 0.05 m and C in {32, 64}; see the module docstring."""
+    import torch
+
     from diffssc_export.specs import GraphSpec, pyramid_axes
     from diffssc_runtime.sparse.kernel_map import submanifold_map
     from diffssc_runtime.sparse.plan import ConvPlan, conv_plan
-    from diffssc_runtime.sparse.voxelize import voxelize
     from diffssc_runtime.sparse.pyramid import SUBM_GROUP_OFFSETS
+    from diffssc_runtime.sparse.voxelize import voxelize
 
     torch.set_num_threads(THREADS)
     scan, source = reference_scan()
@@ -103,16 +125,7 @@ def bench_sparse(repeats: int = 10) -> list[dict]:
     axes = {"x": {0: "num_voxels"}, **{n: pyramid_axes(1)[n] for n in plan_names}}
     spec = GraphSpec("subm_conv", ["x", *plan_names], ["y"], axes)
     with tempfile.TemporaryDirectory() as tmp:
-        convs, sessions = {}, {}
-        for c in (32, 64):
-            torch.manual_seed(0)
-            convs[c] = SparseConv3d(c, c, "subm_s1").eval()
-            vox = voxelize(scan, 0.2)
-            plan = conv_plan(submanifold_map(vox.keys), SUBM_GROUP_OFFSETS).as_arrays()
-            example = {"x": np.zeros((vox.num_voxels, c), np.float32), **{f"subm_s1_{k}": v for k, v in plan.items()}}
-            path = Path(tmp) / f"subm_{c}.onnx"
-            export_onnx(convs[c], spec, example, path)
-            sessions[c] = _session(path)
+        convs, sessions = _subm_sessions(scan, spec, Path(tmp))
         for res in (0.1, 0.05):
             vox = voxelize(scan, res)
 
@@ -195,6 +208,35 @@ def op_profile(onnx_path: Path, feed: dict[str, np.ndarray], runs: int = 3) -> d
             "share_of_nodes_under_20us": round(sum(e["dur"] for e in nodes if e["dur"] < 20) / total, 3)}
 
 
+def _step_times(pipe, feeds: dict, repeats: int, integer: bool) -> tuple[dict, float, float | None]:  # noqa: ANN001
+    """Rounds of the denoiser step in ORT, its numpy inputs and torch (``{name: [ms]}``), and the
+    float32 (and with ``integer`` the uint8 x int8) GEMM bound of its useful products."""
+    import torch
+
+    from diffssc.config import Config
+    from diffssc.models.denoiser import maps_to_torch
+    from diffssc.tasks import build_model
+    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
+
+    feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
+    cond = condition_inputs(feeds["condition"]["cond_x"], pipe.layouts["condition"], workers=THREADS)
+
+    def numpy_step() -> None:  # a step with nothing kept from a step before (a completion's first)
+        cond.memo.clear()
+        denoiser_inputs(feed["y_t"][:, :3], cond, pipe.layouts["denoiser"])
+
+    torch.manual_seed(0)
+    net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()
+    tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_rows")})
+    args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_rows"]), tmaps)
+    with torch.no_grad():
+        ms = round_robin_ms({"ort": lambda: pipe.sessions["denoiser"].run(feed), "numpy": numpy_step,
+                             "torch": lambda: net(*args)}, repeats)  # numpy after ORT, as in a completion
+        gemm_ms = _useful_gemm_ms(net, feed, repeats)
+        int8_ms = _useful_gemm_ms(net, feed, repeats, integer=True) if integer else None
+    return ms, gemm_ms, int8_ms
+
+
 def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = None,
                points: int | None = None, provider: str = "cpu", profile: bool = False,
                precision: str = "fp32", cpu_arena: str = "shared") -> dict:
@@ -210,10 +252,6 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     import onnx
     import torch
 
-    from diffssc.config import Config
-    from diffssc.models.denoiser import maps_to_torch
-    from diffssc.tasks import build_model
-    from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
     from diffssc_runtime.pipeline import Pipeline
 
     from .bench_models import random_model
@@ -223,22 +261,9 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     pipe = Pipeline.from_dir(model, THREADS, provider, precision=precision, cpu_arena=cpu_arena)
     scan, source = reference_scan()
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)
-    feed, t = feeds["denoiser"], int(feeds["denoiser"]["t"][0])
+    feed = feeds["denoiser"]
     denoiser_file = pipe.sessions["denoiser"].path.name
-    cond = condition_inputs(feeds["condition"]["cond_x"], pipe.layouts["condition"], workers=THREADS)
-    def numpy_step() -> None:  # a step with nothing kept from a step before (a completion's first)
-        cond.memo.clear()
-        denoiser_inputs(feed["y_t"][:, :3], cond, pipe.layouts["denoiser"])
-
-    torch.manual_seed(0)
-    net = build_model("diffusion", Config.from_dict(pipe.manifest["configs"]["diffusion"])).denoiser.eval()
-    tmaps = maps_to_torch({k: v for k, v in feed.items() if k not in ("y_t", "t", "cond_rows")})
-    args = (torch.from_numpy(feed["y_t"]), torch.tensor([t]), torch.from_numpy(feed["cond_rows"]), tmaps)
-    with torch.no_grad():
-        ms = round_robin_ms({"ort": lambda: pipe.sessions["denoiser"].run(feed), "numpy": numpy_step,
-                             "torch": lambda: net(*args)}, repeats)  # numpy after ORT, as in a completion
-        gemm_ms = _useful_gemm_ms(net, feed, repeats)
-        int8_ms = _useful_gemm_ms(net, feed, repeats, integer=True) if precision == "int8" else None
+    ms, gemm_ms, int8_ms = _step_times(pipe, feeds, repeats, precision == "int8")
     numpy_ms, ort_ms, torch_ms = (float(np.median(ms[k])) for k in ("numpy", "ort", "torch"))
     result = {  # the ratios: medians over rounds that run ORT, numpy and torch one after another
         "ort_step_ms": round(ort_ms, 2), "torch_step_ms": round(torch_ms, 2), "gemm_bound_ms": round(gemm_ms, 2),

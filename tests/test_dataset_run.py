@@ -36,6 +36,7 @@ def reference(tiny_model, tmp_path_factory) -> dict:
     return {"src": src, "out": base / "out", "files": _outputs(base / "out"), "model": tiny_model["model"]}
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_and_resume_skips_done_scans(reference, tmp_path, capsys):
     out = tmp_path / "b"
     assert main(_args(reference["model"], reference["src"], out)) == 0
@@ -77,6 +78,7 @@ def _wait_for(proc: subprocess.Popen, ready, timeout: float = 120.0) -> bool:  #
     return False
 
 
+@pytest.mark.slow
 def test_sigkill_at_several_points_then_resume_gives_identical_bytes(reference, tmp_path):
     """Defect 1: a run killed mid-scan (even while the PNG is written) loses nothing."""
     out = tmp_path / "out"
@@ -100,6 +102,7 @@ def test_sigkill_at_several_points_then_resume_gives_identical_bytes(reference, 
     assert _temporaries(out) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_and_sigterm_stop_cleanly(reference, tmp_path, sig):
     out = tmp_path / "out"
@@ -115,6 +118,7 @@ def test_ctrl_c_and_sigterm_stop_cleanly(reference, tmp_path, sig):
     assert _outputs(out) == reference["files"]
 
 
+@pytest.mark.slow
 def test_bad_scan_among_good_ones_is_recorded_and_the_run_goes_on(reference, tmp_path, capsys):
     """Defect 2 (and 8: the message names the file)."""
     src = _folder(tmp_path / "data", 4)
@@ -138,6 +142,7 @@ def test_bad_scan_among_good_ones_is_recorded_and_the_run_goes_on(reference, tmp
     assert not (tmp_path / "o2" / "sequences" / "00" / "predictions" / "000002.npz").exists()
 
 
+@pytest.mark.slow
 def test_rerun_with_other_settings_is_refused_unless_overwrite(reference, tmp_path, capsys):
     """Defect 3."""
     out = tmp_path / "out"
@@ -155,6 +160,7 @@ def test_rerun_with_other_settings_is_refused_unless_overwrite(reference, tmp_pa
     assert _journal(out)[0]["settings"]["seed"] == 6
 
 
+@pytest.mark.slow
 def test_two_inputs_with_one_stem_are_refused(reference, tmp_path, capsys):
     """Defect 4."""
     folder = tmp_path / "scans"
@@ -166,6 +172,7 @@ def test_two_inputs_with_one_stem_are_refused(reference, tmp_path, capsys):
     assert not (tmp_path / "out" / "sequences").exists()
 
 
+@pytest.mark.slow
 def test_shards_partition_a_dataset_and_give_the_same_bytes(reference, tmp_path, capsys):
     root = tmp_path / "data"
     _folder(root, 2, "00")
@@ -193,6 +200,7 @@ def _fails(argv: list[str], capsys: pytest.CaptureFixture, *needles: str) -> Non
         assert n in err, (n, err)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra,needle", [
     (["--seed", "-1"], "--seed"),
     (["--guidance", "nan"], "--guidance"), (["--guidance", "inf"], "--guidance"),
@@ -209,12 +217,14 @@ def test_bad_options_are_refused_by_flag(reference, tmp_path, capsys, extra, nee
     assert not (out / "sequences").exists()
 
 
+@pytest.mark.slow
 def test_empty_out_is_refused(reference, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     _fails(["complete", str(reference["src"]), "--model", str(reference["model"]), "--out", ""], capsys, "--out")
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["strings", "text", "npy", "empty", "remission_nan", "far"])
 def test_bad_scan_files_are_named(reference, tmp_path, capsys, case):
     """Defects 5 and 8: each message names the scan file."""
@@ -250,6 +260,7 @@ def test_bad_scan_files_are_named(reference, tmp_path, capsys, case):
     assert not (tmp_path / "out" / "sequences").exists()
 
 
+@pytest.mark.slow
 def test_five_million_point_scan_is_subsampled_before_it_costs_memory(reference, tmp_path):
     """Defect 9: the peak RSS stays bounded (the segmenter needs about 8 KB per point)."""
     rng = np.random.default_rng(0)
@@ -268,6 +279,7 @@ def test_five_million_point_scan_is_subsampled_before_it_costs_memory(reference,
     assert peak_gb < 3.0, peak_gb
 
 
+@pytest.mark.slow
 def test_dataset_root_lists_every_sequence(reference, tmp_path):
     from diffssc_runtime.scans import find_scans
 

@@ -39,6 +39,7 @@ def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return synth_root(tmp_path_factory.getbasetemp())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("net", ["diffusion"])
 def test_ddp_two_ranks_equal_single_process(net: str, data_root: Path, tmp_path: Path) -> None:
     steps = 3

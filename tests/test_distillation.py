@@ -134,6 +134,7 @@ def _task(d: dict, data: Path):  # noqa: ANN202
     return make_task("distill", Config.from_dict(d), data)
 
 
+@pytest.mark.slow
 def test_distill_batch_holds_the_teachers_chain(distill_setup, tmp_path: Path) -> None:  # noqa: ANN001
     from diffssc.config import Config
     from diffssc.tasks import make_task
@@ -166,6 +167,7 @@ def test_distill_batch_holds_the_teachers_chain(distill_setup, tmp_path: Path) -
     assert float(loss0) == 0.0
 
 
+@pytest.mark.slow
 def test_distill_trains_resumes_and_records_what_it_was_distilled_for(distill_setup, tmp_path: Path) -> None:  # noqa: ANN001
     from diffssc.checkpoint import latest_checkpoint, load_checkpoint
     from diffssc.config import Config
@@ -189,6 +191,7 @@ def test_distill_trains_resumes_and_records_what_it_was_distilled_for(distill_se
     assert all("distill_mse" in r for r in recs if "lr" in r)
 
 
+@pytest.mark.slow
 def test_distill_refuses_a_guided_student_and_a_stochastic_teacher(distill_setup) -> None:  # noqa: ANN001
     d, tm = distill_setup
     bad = json.loads(json.dumps(d))
@@ -221,6 +224,7 @@ def student_model(distill_setup, tmp_path_factory: pytest.TempPathFactory) -> Pa
     return tm["model"] / "students" / "s2"
 
 
+@pytest.mark.slow
 def test_student_folder_holds_its_own_graphs_and_runs_beside_the_teacher(student_model: Path) -> None:
     import warnings
 
@@ -244,6 +248,7 @@ def test_student_folder_holds_its_own_graphs_and_runs_beside_the_teacher(student
         pipe.complete(scan, CompletionOptions(num_points=200, repeats=2, steps=5))
 
 
+@pytest.mark.slow
 def test_student_verifies_against_its_torch_reference(student_model: Path) -> None:
     from diffssc_export.verify import verify_model
     from helpers import small_scan
@@ -252,6 +257,7 @@ def test_student_verifies_against_its_torch_reference(student_model: Path) -> No
     assert {r["steps"] for r in report.loops} == {2} and report.graphs
 
 
+@pytest.mark.slow
 def test_student_of_another_base_export_is_refused(student_model: Path, tmp_path: Path) -> None:
     import shutil
 
@@ -268,6 +274,7 @@ def test_student_of_another_base_export_is_refused(student_model: Path, tmp_path
         Pipeline.from_dir(copy / "students" / "s2")
 
 
+@pytest.mark.slow
 def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
     import warnings
 
@@ -289,6 +296,7 @@ def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
     assert done.settings["steps"] == 2 and done.points.shape[0] > 0
 
 
+@pytest.mark.slow
 def test_student_precision_variant_is_refused_with_the_reason(student_model: Path) -> None:
     from diffssc_runtime.errors import ModelError
     from diffssc_runtime.pipeline import Pipeline

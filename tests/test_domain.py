@@ -65,6 +65,7 @@ def test_statistics_per_class_and_object_sizes():
     assert abs(s["road"]["height_mean"]) < 0.01 and abs(s["car"]["height_mean"] - 0.72) < 0.05
 
 
+@pytest.mark.slow
 def test_compare_writes_the_table_json_and_plot(tiny_model, tmp_path, capsys):
     synth = tiny_model["data"]
     assert main(["data", "compare", str(synth), str(synth), "--out", str(tmp_path / "c"), "--scans", "4"]) == 0
@@ -154,6 +155,7 @@ def test_segmenter_scores_by_hand(tmp_path):
     assert r["all"]["per_class"] == {"car": 50.0, "road": 50.0} and r["all"]["miou"] == 50.0
 
 
+@pytest.mark.slow
 def test_evaluate_segmenter_on_the_real_scans(tiny_model, kitti_full, capsys):
     assert main(["evaluate-segmenter", str(kitti_full), "--model", str(tiny_model["model"]), "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
@@ -161,6 +163,7 @@ def test_evaluate_segmenter_on_the_real_scans(tiny_model, kitti_full, capsys):
     assert 0 <= r["all"]["accuracy"] <= 100 and "road" in r["all"]["per_class"]
 
 
+@pytest.mark.slow
 def test_the_shipped_segmenter_on_the_real_scans(kitti_full, capsys):
     """The README's real-scan rows (issue bars: accuracy >= 70 %, mIoU >= 30 % on each scan)."""
     model = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"

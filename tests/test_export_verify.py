@@ -20,6 +20,7 @@ from diffssc_runtime.model.manifest import FORMAT_VERSION, GRAPHS, MANIFEST_KEY
 SPECIFIED_OPSET = 20
 
 
+@pytest.mark.slow
 def test_export_writes_four_checked_graphs_with_manifest(tiny_model):
     model = tiny_model["model"]
     manifest = json.loads((model / "manifest.json").read_text())
@@ -38,6 +39,7 @@ def test_export_writes_four_checked_graphs_with_manifest(tiny_model):
     assert manifest["diffusion"]["sigma_s"] == 0.2 and manifest["num_classes"] == 20
 
 
+@pytest.mark.slow
 def test_verify_passes_per_graph_and_full_loop(tiny_model):
     report = verify_model(tiny_model["model"], tiny_model["checkpoints"], scan=_scan())
     assert {r["graph"] for r in report.graphs} == set(GRAPHS) and all(r["ok"] for r in report.graphs)
@@ -49,6 +51,7 @@ def test_verify_passes_per_graph_and_full_loop(tiny_model):
         assert r["free_points_within_tol"] >= 0.999 and r["free_class_agreement"] >= 0.999
 
 
+@pytest.mark.slow
 def test_perturbed_weight_fails_naming_graph_and_diff(tiny_model, tmp_path):
     ckpt = tmp_path / "ckpt"
     shutil.copytree(tiny_model["checkpoints"], ckpt)
@@ -66,6 +69,7 @@ def test_perturbed_weight_fails_naming_graph_and_diff(tiny_model, tmp_path):
         verify_model(tiny_model["model"], ckpt, scan=_scan(), steps=(1,))
 
 
+@pytest.mark.slow
 def test_info_prints_manifest(tiny_model, capsys):
     assert main(["info", str(tiny_model["model"])]) == 0
     assert json.loads(capsys.readouterr().out)["format_version"] == FORMAT_VERSION

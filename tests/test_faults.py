@@ -50,6 +50,7 @@ def _refused(argv: list[str], capsys: pytest.CaptureFixture, *needles: str) -> s
 # -- 1. one run per journal ------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_second_run_into_a_held_journal_is_refused_naming_the_holder(reference, tmp_path, capsys):
     out = tmp_path / "out"
     out.mkdir()
@@ -65,6 +66,7 @@ def test_a_second_run_into_a_held_journal_is_refused_naming_the_holder(reference
     assert output_bytes(out) == reference["files"]
 
 
+@pytest.mark.slow
 def test_cleanup_removes_only_temporaries_of_dead_writers(reference, tmp_path):
     out = tmp_path / "out"
     pred = out / "sequences" / "00" / "predictions"
@@ -111,6 +113,7 @@ def _in_small_disk(tmp_path: Path, size_mb: int, commands: list[list[str]], keep
     return [(int((tmp_path / f"rc{i}").read_text()), (tmp_path / f"o{i}").read_text()) for i in rcs]
 
 
+@pytest.mark.slow
 def test_disk_full_at_start_is_one_message_and_no_journal(reference, tmp_path):
     if (why := _can_mount_tmpfs()) is not None:
         pytest.skip(why)
@@ -121,6 +124,7 @@ def test_disk_full_at_start_is_one_message_and_no_journal(reference, tmp_path):
     assert not (keep / "journal.jsonl").exists() or (keep / "journal.jsonl").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_disk_full_mid_run_stops_at_once_and_the_rerun_completes_the_same_bytes(reference, tmp_path):
     """Each scan writes about 12.5 MB (two SSC volumes, NPZ, PLY): 40 MB holds three, not four."""
     if (why := _can_mount_tmpfs()) is not None:
@@ -158,6 +162,7 @@ def test_a_full_disk_on_a_journal_append_names_the_journal(tmp_path, monkeypatch
 # -- 3. --out inside the input ---------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["folder", "velodyne"])
 def test_out_equal_to_the_input_folder_is_refused(reference, tmp_path, capsys, where):
     src = scan_folder(tmp_path / "data", 1)
@@ -169,6 +174,7 @@ def test_out_equal_to_the_input_folder_is_refused(reference, tmp_path, capsys, w
 # -- 4. the journal ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_journal_without_its_header_is_refused_as_damaged(reference, tmp_path, capsys):
     out = tmp_path / "out"
     shutil.copytree(reference["out"], out)
@@ -179,6 +185,7 @@ def test_a_journal_without_its_header_is_refused_as_damaged(reference, tmp_path,
     assert output_bytes(out) == reference["files"]
 
 
+@pytest.mark.slow
 def test_journal_records_of_the_wrong_types_are_redone_not_a_traceback(reference, tmp_path, capsys):
     out = tmp_path / "out"
     shutil.copytree(reference["out"], out)
@@ -191,6 +198,7 @@ def test_journal_records_of_the_wrong_types_are_redone_not_a_traceback(reference
     assert output_bytes(out) == reference["files"]
 
 
+@pytest.mark.slow
 def test_a_scan_that_fails_on_overwrite_keeps_no_outputs_of_the_older_run(reference, tmp_path, capsys):
     src = tmp_path / "data"
     shutil.copytree(reference["src"], src)
@@ -205,6 +213,7 @@ def test_a_scan_that_fails_on_overwrite_keeps_no_outputs_of_the_older_run(refere
 # -- 5. settings before the first scan -------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_steps_beyond_the_schedule_are_refused_before_the_first_scan(reference, tmp_path, capsys):
     out = tmp_path / "out"
     _refused(_args(reference["model"], reference["src"], out, "--steps", "100000"), capsys, "steps")
@@ -213,6 +222,7 @@ def test_steps_beyond_the_schedule_are_refused_before_the_first_scan(reference, 
     assert output_bytes(out) == reference["files"]
 
 
+@pytest.mark.slow
 def test_a_journal_without_a_done_scan_locks_nothing(reference, tmp_path, capsys):
     src = tmp_path / "data" / "sequences" / "00" / "velodyne"
     src.mkdir(parents=True)
@@ -223,6 +233,7 @@ def test_a_journal_without_a_done_scan_locks_nothing(reference, tmp_path, capsys
     assert journal_records(out)[0]["settings"]["seed"] == 2
 
 
+@pytest.mark.slow
 def test_actors_without_ray_or_below_one_are_refused_up_front(reference, tmp_path, capsys):
     _refused(_args(reference["model"], reference["src"], tmp_path / "o", "--actors", "2"), capsys, "--actors needs --ray")
     _refused(_args(reference["model"], reference["src"], tmp_path / "o", "--ray", "--actors", "0"), capsys,
@@ -232,6 +243,7 @@ def test_actors_without_ray_or_below_one_are_refused_up_front(reference, tmp_pat
 # -- 6. memory -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("extra", [["--points", "100000000"], ["--repeats", "1000000"]])
 def test_an_anchor_beyond_the_memory_is_refused_naming_the_flags(reference, tmp_path, capsys, extra):
     out = tmp_path / "out"
@@ -262,6 +274,7 @@ def _copy_checkpoints(reference, tmp_path: Path) -> Path:
     return ck
 
 
+@pytest.mark.slow
 def test_a_truncated_safetensors_is_named_by_export_and_verify(reference, tmp_path, capsys):
     from diffssc.checkpoint import latest_checkpoint
 
@@ -287,12 +300,14 @@ def _retrained_segmenter(reference, tmp_path: Path, **segmenter: object) -> Path
     return ck
 
 
+@pytest.mark.slow
 def test_verify_against_checkpoints_of_another_config_is_refused_at_once(reference, tmp_path, capsys):
     ck = _retrained_segmenter(reference, tmp_path, voxel_size=0.5)
     _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
              "trained with another config", "segmenter: segmenter.voxel_size")
 
 
+@pytest.mark.slow
 def test_verify_against_other_weights_skips_the_sampling_loops(reference, tmp_path, capsys):
     ck = _retrained_segmenter(reference, tmp_path)
     err = _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
@@ -304,6 +319,7 @@ def reference_data(reference) -> Path:
     return Path(reference["checkpoints"]).parent / "diffssc_synth"
 
 
+@pytest.mark.slow
 def test_export_of_checkpoints_with_disagreeing_configs_is_refused(reference, tmp_path, capsys):
     ck = _retrained_segmenter(reference, tmp_path, voxel_size=0.5)
     _refused(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m")], capsys, "different configs",
@@ -312,6 +328,7 @@ def test_export_of_checkpoints_with_disagreeing_configs_is_refused(reference, tm
     assert main(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m"), "--allow-mixed"]) == 0
 
 
+@pytest.mark.slow
 def test_export_out_naming_a_file_is_refused(reference, tmp_path, capsys):
     target = tmp_path / "model.onnx"
     target.write_text("x")
@@ -342,6 +359,7 @@ def _bad_corpus(folder: Path) -> dict[str, str]:
             "000007": "000007.ply", "000008": "000008.npz"}
 
 
+@pytest.mark.slow
 def test_every_bad_scan_of_a_folder_is_named_and_no_output_holds_a_traceback(reference, tmp_path):
     folder = tmp_path / "bad" / "velodyne"
     expected = _bad_corpus(folder)
@@ -358,6 +376,7 @@ def test_every_bad_scan_of_a_folder_is_named_and_no_output_holds_a_traceback(ref
         assert not list((out / "sequences" / "00").rglob(f"{name}.*"))
 
 
+@pytest.mark.slow
 def test_a_truncated_prediction_is_named_by_evaluate(reference, tmp_path, capsys):
     from helpers import synth_root
 
@@ -397,6 +416,7 @@ def _resume(run: dict, config=None):  # noqa: ANN001, ANN202
     return train("segmenter", config or run["config"], run["data"], run["out"], TrainOptions(progress=False, resume=True))
 
 
+@pytest.mark.slow
 def test_resume_survives_a_torn_metrics_line_an_empty_pointer_and_killed_temporaries(stopped_run):
     out = stopped_run["out"]
     with open(out / "metrics.jsonl", "a") as f:
@@ -412,6 +432,7 @@ def test_resume_survives_a_torn_metrics_line_an_empty_pointer_and_killed_tempora
     assert steps == [1, 2]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("change,needle", [
     (("training", "segmenter", "lr", 0.5), "training.segmenter.lr"),
     (("training", "segmenter", "seed", 7), "training.segmenter.seed"),
@@ -434,6 +455,7 @@ def test_resume_with_another_config_is_refused_listing_the_differences(stopped_r
     assert (stopped_run["out"] / "config.json").read_text() == before  # not overwritten
 
 
+@pytest.mark.slow
 def test_resume_may_change_how_it_runs(stopped_run):
     from diffssc.train import with_overrides
 

@@ -26,6 +26,7 @@ def gt_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_layout_and_sizes(gt_root: Path) -> None:
     seq = gt_root / "sequences" / "00"
     for vdir, vol in (("voxels", V_KITTI), ("voxels_pano", V_PANO)):
@@ -83,6 +84,7 @@ def test_sphere_points(gt_root: Path) -> None:
     np.testing.assert_array_equal(d["labels"], classes.learning_map(d["raw_labels"]))
 
 
+@pytest.mark.slow
 def test_volume_option(tmp_path: Path, gt_root: Path) -> None:
     import shutil
 

@@ -28,6 +28,7 @@ from diffssc_runtime.lidiff.sampler import VPDPMSolver, VPSolverConfig
 # -- the sampler --------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ["sde-dpmsolver++", "dpmsolver++"])
 @pytest.mark.parametrize("steps", [50, 8, 2, 1])
 def test_solver_equals_diffusers_dpmsolver_multistep(algorithm: str, steps: int) -> None:
@@ -71,6 +72,7 @@ def test_coordinates_round_half_to_even_in_float32() -> None:
     np.testing.assert_array_equal(lidiff_coords(p, 0.05), expect)
 
 
+@pytest.mark.slow
 def test_match_rows_are_the_tie_broken_nearest_encoder_voxel() -> None:
     rng = np.random.default_rng(0)
     part = rng.uniform(-6, 6, (3000, 3)).astype(np.float32)
@@ -114,6 +116,7 @@ def test_kernel_order_maps_minkowski_offsets_to_ours() -> None:
         assert OFFSETS_2[ours].tolist() == [k % 2, (k // 2) % 2, k // 4]
 
 
+@pytest.mark.slow
 def test_import_loads_every_weight(tmp_path: Path) -> None:
     src = fabricate(tmp_path)
     nets = load_nets(tmp_path / "diff_net.ckpt", tmp_path / "refine_net.ckpt")
@@ -163,6 +166,7 @@ def test_misshaped_key_is_refused_by_name(tmp_path: Path) -> None:
         load_nets(bad)
 
 
+@pytest.mark.slow
 def test_lightning_attribute_dict_reads_as_a_plain_dict(tmp_path: Path) -> None:
     """Lightning pickles hyper_parameters as its AttributeDict: read as data, no class needed."""
     pkg = tmp_path / "fake" / "pytorch_lightning" / "utilities"

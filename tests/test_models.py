@@ -176,6 +176,7 @@ def test_upsample_deterministic() -> None:
     assert len({tuple(r) for r in sub[:, :3]}) == 40  # no duplicates when subsampling
 
 
+@pytest.mark.slow
 def test_denoiser_overfits_one_scene(cfg: Config) -> None:
     """Tiny denoiser, one synthetic scene, fixed t and noise: loss falls by >= 5x."""
     from diffssc.diffusion import LocalAnisotropicDiffusion
@@ -203,6 +204,7 @@ def test_denoiser_overfits_one_scene(cfg: Config) -> None:
     assert losses[-1] * 5 < losses[0], losses[::10]
 
 
+@pytest.mark.slow
 def test_export_has_no_scatter(cfg: Config) -> None:
     """torch.export of the tiny denoiser: no index_add / scatter_add / accumulating index_put."""
     torch.manual_seed(0)

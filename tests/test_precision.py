@@ -70,6 +70,7 @@ def _run(model: onnx.ModelProto, feed: dict[str, np.ndarray]) -> np.ndarray:
     return sess.run(None, {i.name: feed[i.name] for i in sess.get_inputs()})[0]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("parts", [1, 3])
 def test_int8_conv_computes_the_documented_quantization(tmp_path, parts):
     """The int8 graph equals a numpy evaluation of the scheme: per-row symmetric uint8
@@ -100,6 +101,7 @@ def test_int8_conv_computes_the_documented_quantization(tmp_path, parts):
     assert np.linalg.norm(got - ref) / np.linalg.norm(ref) < 0.01  # and it is near the float32 conv
 
 
+@pytest.mark.slow
 def test_fp16_conv_runs_the_product_in_half_precision(tmp_path):
     conv, feed, _, path = _one_conv(tmp_path)
     variant, counts = variant_model(onnx.load(str(path)), "fp16")
@@ -114,6 +116,7 @@ def test_fp16_conv_runs_the_product_in_half_precision(tmp_path):
     assert 1e-6 < rel < 2e-3  # half precision: not bit-equal, but close
 
 
+@pytest.mark.slow
 def test_variants_are_listed_with_sha256_and_embed_the_manifest(variant_model_dir):
     manifest = json.loads((variant_model_dir / "manifest.json").read_text())
     assert set(manifest["variants"]) == set(VARIANT_PRECISIONS)
@@ -129,6 +132,7 @@ def test_variants_are_listed_with_sha256_and_embed_the_manifest(variant_model_di
             assert not ops & {"ScatterND", "ScatterElements"}
 
 
+@pytest.mark.slow
 def test_variant_graphs_stay_within_their_bars(variant_model_dir):
     scan = small_scan(3)
     fp32 = Pipeline.from_dir(variant_model_dir, threads=2)
@@ -143,6 +147,7 @@ def test_variant_graphs_stay_within_their_bars(variant_model_dir):
             assert 0 < rel <= VARIANT_BARS[precision].graph_rel_rms, (precision, g, rel)
 
 
+@pytest.mark.slow
 def test_verify_holds_the_int8_variant_to_its_bars(variant_model_dir, tiny_model):
     report = verify_model(variant_model_dir, tiny_model["checkpoints"], scan=small_scan(), steps=(1, 10),
                           precision="int8")
@@ -150,11 +155,13 @@ def test_verify_holds_the_int8_variant_to_its_bars(variant_model_dir, tiny_model
     assert all(0 < r["teacher_forced_eps_rel_rms"] <= VARIANT_BARS["int8"].eps_rel_rms for r in report.loops)
 
 
+@pytest.mark.slow
 def test_missing_variant_is_refused_with_the_command_that_writes_it(tiny_model):
     with pytest.raises(ModelError, match=r"no int8 variant.*diffssc export --model .* --precision int8"):
         Pipeline.from_dir(tiny_model["model"], precision="int8")
 
 
+@pytest.mark.slow
 def test_changed_variant_file_is_refused(variant_model_dir, tmp_path):
     model = tmp_path / "model"
     shutil.copytree(variant_model_dir, model)
@@ -167,6 +174,7 @@ def test_changed_variant_file_is_refused(variant_model_dir, tmp_path):
         Pipeline.from_dir(model, precision="int8")
 
 
+@pytest.mark.slow
 def test_export_flags_are_checked(tiny_model, capsys):
     assert main(["export", "--model", str(tiny_model["model"])]) == 2
     assert "--precision int8 fp16" in capsys.readouterr().err
@@ -174,6 +182,7 @@ def test_export_flags_are_checked(tiny_model, capsys):
     assert "needs --out" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_completion_records_its_precision_and_a_rerun_at_another_is_refused(variant_model_dir, tmp_path, capsys):
     from diffssc_runtime.io import kitti
 

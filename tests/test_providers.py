@@ -48,6 +48,7 @@ def test_complete_refuses_a_missing_provider_before_any_work(tmp_path) -> None: 
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_cpu_arena_choices_give_the_same_outputs(tiny_model) -> None:  # noqa: ANN001
     """``--cpu-arena`` trades memory for speed and changes no output value."""
     from helpers import small_scan
@@ -67,6 +68,7 @@ def test_cpu_arena_choices_give_the_same_outputs(tiny_model) -> None:  # noqa: A
         SessionOptions(cpu_arena="pooled")
 
 
+@pytest.mark.slow
 def test_intra_op_threads_stop_spinning_when_a_run_returns(tiny_model) -> None:  # noqa: ANN001
     """Every graph's session stops its intra-op threads' spinning when a run returns, so they
     leave the cores to the numpy build of the next sampler step (``sessions.FORCE_SPINNING_STOP``)."""
@@ -78,6 +80,7 @@ def test_intra_op_threads_stop_spinning_when_a_run_returns(tiny_model) -> None: 
         assert opts.get_session_config_entry("session.force_spinning_stop") == "1", name
 
 
+@pytest.mark.slow
 def test_io_binding_is_on_for_gpu_providers_and_gives_the_same_completion(tiny_model, monkeypatch) -> None:  # noqa: ANN001
     """IOBinding (on by default for cuda / tensorrt) keeps the denoiser's condition rows on the
     device for the loop; run on the CPU through the same path, a completion is byte-identical."""

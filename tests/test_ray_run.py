@@ -42,6 +42,7 @@ def _actor_pids() -> list[int]:
     return list(processes_with(b"ray::ScanWorker"))
 
 
+@pytest.mark.slow
 def test_ray_gives_the_local_bytes_and_survives_a_killed_worker(tiny_model, tmp_path, local_ray):
     src = _folder(tmp_path / "data", 6)
     items = find_scans(src)
@@ -72,6 +73,7 @@ def test_ray_gives_the_local_bytes_and_survives_a_killed_worker(tiny_model, tmp_
     assert _journal(out)[0] == _journal(tmp_path / "local")[0]  # same header: model and settings
 
 
+@pytest.mark.slow
 def test_cli_ray_flag_resumes_a_local_run(tiny_model, tmp_path, local_ray, capsys):
     from diffssc.cli import main
 
@@ -86,6 +88,7 @@ def test_cli_ray_flag_resumes_a_local_run(tiny_model, tmp_path, local_ray, capsy
     assert len(_outputs(out)) == 3 * 5
 
 
+@pytest.mark.slow
 def test_more_actors_than_cpus_are_capped_and_every_scan_completes(tiny_model, tmp_path, local_ray):
     """4 actors of 1 CPU asked on 2 CPUs: two would never start and hold their scans forever."""
     src = _folder(tmp_path / "data", 4)

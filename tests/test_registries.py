@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from diffssc.config import GRAPH_SECTIONS, NETS, Config
+from diffssc.config import NETS, Config
 from diffssc_export.graphs import GRAPH_DEFS
 from diffssc_runtime.errors import DiffsscError
 from diffssc_runtime.io import npz
-from diffssc_runtime.model.manifest import GRAPHS
+from diffssc_runtime.model.manifest import GRAPH_SECTIONS, GRAPHS
 from diffssc_runtime.outputs import KINDS, OUTPUTS, OutputKind, output_kinds, output_paths, write_outputs
 from diffssc_runtime.pipeline import Completion
 from diffssc_runtime.sparse.pyramid import PyramidLayout

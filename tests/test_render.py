@@ -57,6 +57,7 @@ def test_render_completion_png(tmp_path: Path) -> None:
     assert not list(target.parent.glob("*.tmp"))  # the temp file was renamed away
 
 
+@pytest.mark.slow
 def test_render_is_deterministic(tmp_path: Path) -> None:
     pts, lab = _cloud(4000, 2)
     a = render.render_completion(tmp_path / "a.png", pts, lab, pts, lab, render.RenderOptions(max_points=1000, seed=3))

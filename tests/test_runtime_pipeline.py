@@ -28,6 +28,7 @@ def pipe(tiny_model) -> Pipeline:
     return Pipeline.from_dir(tiny_model["model"], threads=2)
 
 
+@pytest.mark.slow
 def test_complete_with_torch_blocked(tiny_model, tmp_path):
     scan_path = tmp_path / "sequences" / "08" / "velodyne" / "000000.bin"
     kitti.write_scan(scan_path, small_scan())
@@ -49,6 +50,7 @@ def test_complete_with_torch_blocked(tiny_model, tmp_path):
     assert (pred / "000000.label").stat().st_size == 256 * 256 * 32 * 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampler", ["ddpm", "ddim", "dpmsolver++"])
 def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
     scan = small_scan()
@@ -60,6 +62,7 @@ def test_steps_and_sampler_chosen_at_run_time(pipe, sampler):
         assert res.probs.shape == (n_out, 20) and np.allclose(res.probs.sum(1), 1, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_full_chain_s_equals_t(pipe: Pipeline, monkeypatch: pytest.MonkeyPatch) -> None:
     """DDPM with S = T feeds the denoiser every timestep T-1..0 once, and every step is the VE
     ancestral step, written here in absolute coordinates (the anchor cancels):
@@ -93,6 +96,7 @@ def test_full_chain_s_equals_t(pipe: Pipeline, monkeypatch: pytest.MonkeyPatch) 
     assert np.abs(short.diffusion_points - res.diffusion_points).max() > 1e-3
 
 
+@pytest.mark.slow
 def test_guidance_batch_and_determinism(pipe):
     scan = small_scan()
     a = pipe.complete(scan, CompletionOptions(steps=4, sampler="ddim", seed=1, guidance=3.0))
@@ -123,6 +127,7 @@ def _set_manifest(model: Path, fn) -> None:  # noqa: ANN001
     (model / "manifest.json").write_text(json.dumps(m))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "edit,match",
     [
@@ -153,6 +158,7 @@ def test_bad_model_folders(tiny_model, tmp_path, capsys, edit, match):
         assert match.split()[0] in capsys.readouterr().err
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "kwargs,match",
     [({"steps": 0}, "steps"), ({"steps": 1001}, "steps"), ({"sampler": "euler"}, "unknown --sampler")],
@@ -162,6 +168,7 @@ def test_bad_sampler_settings(pipe, kwargs, match):
         pipe.complete(small_scan(), CompletionOptions(**kwargs))
 
 
+@pytest.mark.slow
 def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     with pytest.raises(InputError, match="empty scan"):
         pipe.complete(np.zeros((0, 4), np.float32))
@@ -189,6 +196,7 @@ def test_bad_scans(pipe, tmp_path, monkeypatch, capsys):
     assert main(["complete", str(scan), "--model", model, "--steps", "0", "--out", str(tmp_path / "o")]) == 2
 
 
+@pytest.mark.slow
 def test_ablation_stages(pipe):
     scan = small_scan()
     up = pipe.manifest["upsample"]
@@ -206,6 +214,7 @@ def test_ablation_stages(pipe):
         pipe.complete(scan, CompletionOptions(stages="half"))
 
 
+@pytest.mark.slow
 def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
     """Default output: the observed scan first (segmenter labels), then the generated points
     that survive visibility carving; none of those lies in the scan's observed free space."""
@@ -224,6 +233,7 @@ def test_completed_scene_is_observation_plus_carved_generated_points(pipe):
     np.testing.assert_array_equal(res.points[n_in:], raw.points[keep])
 
 
+@pytest.mark.slow
 def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe):
     """Condition and anchor carry the logit map of the segmenter's class (as in training),
     never the raw segmenter logits, whose scale the diffusion net never saw."""
@@ -240,6 +250,7 @@ def test_semantic_scan_maps_segmenter_classes_into_the_trained_logit_domain(pipe
     assert (sem[:, 3:].argmax(axis=1) == logits.argmax(axis=1)).all()
 
 
+@pytest.mark.slow
 def test_nearest_observed_semantics(pipe):
     """``semantics="nearest-observed"``: every generated point takes the segmenter class of the
     closest observed point; geometry is unchanged."""
@@ -256,6 +267,7 @@ def test_nearest_observed_semantics(pipe):
         pipe.complete(scan, CompletionOptions(semantics="knn"))
 
 
+@pytest.mark.slow
 def test_bench_pipeline_runs_the_named_sampler_and_guidance(tiny_model, capsys):
     """`bench pipeline` completes the benchmark scan in a fresh process with the settings it is
     given (guidance 2: the denoiser on two copies) and reports them; bad settings are refused first."""

@@ -83,6 +83,7 @@ def test_voxel_mean_and_slicing():
     np.testing.assert_array_equal(voxel_to_points(mean, maps["p2v_index"]).numpy(), mean.numpy()[idx])
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences():
     maps, coords = _maps(_cloud(5, 60, 4), 2)
     torch.manual_seed(0)

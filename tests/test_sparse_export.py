@@ -16,7 +16,7 @@ import torch
 from diffssc.config import Config, load_config
 from diffssc.models import Segmenter
 from diffssc_export.onnx_export import export_onnx
-from diffssc_export.specs import segmenter_spec
+from diffssc_export.graphs import segmenter_spec
 from diffssc_runtime.sparse import plan as conv_plans
 
 
@@ -39,6 +39,7 @@ def exported(tmp_path_factory) -> tuple[Segmenter, Path]:
     return net, path
 
 
+@pytest.mark.slow
 def test_plan_in_parts_equals_one_part(exported, tmp_path):
     """The same weights exported with plans in 4 parts; with few pairs per part, the convs of a
     6000-point cloud fill 1-4 parts, and onnxruntime equals torch and the one-part graph."""

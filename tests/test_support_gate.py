@@ -125,6 +125,7 @@ def test_fit_keeps_true_ground_and_drops_blurred_objects() -> None:
         fit_radii([])
 
 
+@pytest.mark.slow
 def test_pipeline_applies_the_gate(tiny_model: dict[str, Path]) -> None:
     from diffssc_runtime.io.kitti import read_scan
     from diffssc_runtime.pipeline import Pipeline
@@ -146,6 +147,7 @@ def test_pipeline_applies_the_gate(tiny_model: dict[str, Path]) -> None:
     np.testing.assert_array_equal(merged.points[: len(raw.input_points)], raw.input_points)
 
 
+@pytest.mark.slow
 def test_calibrate_cli_writes_a_gate_the_model_loads(tiny_model: dict[str, Path], tmp_path: Path) -> None:
     from diffssc.cli import main
     from diffssc_runtime.pipeline import Pipeline

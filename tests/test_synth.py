@@ -34,6 +34,7 @@ def small_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+@pytest.mark.slow
 def test_layout_and_classes_short_sequence(small_root: Path) -> None:
     seq = kitti.load_sequence(small_root, "00")
     assert len(seq.frames) == 20 and seq.poses.shape == (20, 4, 4)
@@ -134,6 +135,7 @@ def _occlusion_scene():
     return b.build()
 
 
+@pytest.mark.slow
 def test_occlusion_is_real_and_gt_fills_shadow(tmp_path: Path) -> None:
     scene = _occlusion_scene()
     cfg = LidarConfig(azimuth_steps=1500, range_noise=0.0)

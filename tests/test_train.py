@@ -21,6 +21,7 @@ def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return synth_root(tmp_path_factory.getbasetemp())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("net", ["diffusion", "segmenter"])
 def test_resume_is_bit_for_bit(net: str, data_root: Path, tmp_path: Path) -> None:
     cfg = small_config(net, steps=40)
@@ -73,6 +74,7 @@ def _cli_args(net: str, cfg: Config, path: Path, data_root: Path, out: Path, **k
     return argparse.Namespace(**base)
 
 
+@pytest.mark.slow
 def test_workers_and_resume_give_the_same_weights(data_root: Path, tmp_path: Path) -> None:
     """`--device cpu --workers 2` (DataLoader worker processes building the batches), stopped
     at step 3 and resumed, equals one in-process run: the batches depend on the step alone."""

@@ -26,7 +26,15 @@ FORMAT_VERSION = 3
 
 MANIFEST_KEY = "diffssc_manifest"
 
-GRAPHS = ("segmenter", "condition", "denoiser", "refiner")
+#: The graphs of a model folder, each with the config sections that set its pyramid layout (the
+#: section of its base voxel, the section whose ``unet`` sets its levels and plan parts): the
+#: condition encoder voxelizes at the denoiser's voxel with its own UNet depth. The export's
+#: graph registry (``diffssc_export.graphs.GRAPH_DEFS``) follows this order.
+GRAPH_SECTIONS: dict[str, tuple[str, str]] = {
+    "segmenter": ("segmenter", "segmenter"), "condition": ("denoiser", "condition"),
+    "denoiser": ("denoiser", "denoiser"), "refiner": ("refiner", "refiner"),
+}
+GRAPHS = tuple(GRAPH_SECTIONS)
 
 #: ``--precision`` names: ``fp32`` is the export itself, the others are variants written beside it
 #: by ``diffssc export --precision`` (``diffssc_export.precision``) and listed under ``variants``.
