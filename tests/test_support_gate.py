@@ -147,43 +147,87 @@ def test_pipeline_applies_the_gate(tiny_model: dict[str, Path]) -> None:
     np.testing.assert_array_equal(merged.points[: len(raw.input_points)], raw.input_points)
 
 
-@pytest.mark.slow
-def test_calibrate_cli_writes_a_gate_the_model_loads(tiny_model: dict[str, Path], tmp_path: Path) -> None:
+def _calibrate(model: Path, data: Path, *extra: str) -> int:
     from diffssc.cli import main
+
+    return main(["calibrate", str(model), "--data", str(data), "--volume", "kitti", *extra])
+
+
+@pytest.fixture(scope="module")
+def calibrated(tiny_model: dict[str, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the tiny model with a gate calibrated on sequence 00 (2 frames, 2 steps)."""
+    model = tmp_path_factory.mktemp("calibrated") / "model"
+    shutil.copytree(tiny_model["model"], model)
+    assert _calibrate(model, tiny_model["data"], "--sequences", "00", "--steps", "2", "--threads", "1") == 0
+    return model
+
+
+def _copy(model: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "model"
+    shutil.copytree(model, out)
+    return out
+
+
+@pytest.mark.slow
+def test_calibrate_cli_writes_a_gate_the_model_loads(calibrated: Path, tiny_model: dict[str, Path]) -> None:
     from diffssc_runtime.pipeline import Pipeline
 
-    model = tmp_path / "model"
-    shutil.copytree(tiny_model["model"], model)
-    assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "00",
-                 "--volume", "kitti", "--steps", "2", "--threads", "1"]) == 0
-    gate = read_gate(model / GATE_FILE)
+    gate = read_gate(calibrated / GATE_FILE)
     cal = gate.calibration
     assert cal["frames"] == 2 and cal["sequences"] == ["00"] and cal["volume"] == "kitti"
-    # provenance names the data by frames and a hash of scans + ground truth, never by a machine path
-    assert cal["frame_list"] == ["00/000000", "00/000005"] and len(cal["data_sha256"]) == 64
-    assert str(tiny_model["data"]) not in (model / GATE_FILE).read_text() and "data_root" not in cal
     grid = {None if not np.isfinite(r) else r for r in RADIUS_GRID}
     assert set(gate.radii) == set(CLASS_NAMES[1:]) and set(gate.radii.values()) <= grid
     assert set(cal["gated"]) >= {"iou", "miou", "precision", "per_class"}
-    assert Pipeline.from_dir(model, threads=1).support_gate == gate
-    # a gate of another export is refused with the file named
-    write_gate(model / GATE_FILE, SupportGateConfig(gate.radii, "0" * 64))
+    assert Pipeline.from_dir(calibrated, threads=1).support_gate == gate
+
+
+@pytest.mark.slow
+def test_calibration_names_its_data_by_frames_and_hash_never_by_a_path(calibrated: Path,
+                                                                        tiny_model: dict[str, Path]) -> None:
+    cal = read_gate(calibrated / GATE_FILE).calibration
+    assert cal["frame_list"] == ["00/000000", "00/000005"] and len(cal["data_sha256"]) == 64
+    assert str(tiny_model["data"]) not in (calibrated / GATE_FILE).read_text() and "data_root" not in cal
+
+
+@pytest.mark.slow
+def test_a_gate_of_another_export_is_refused_naming_the_file(calibrated: Path, tmp_path: Path) -> None:
+    from diffssc_runtime.pipeline import Pipeline
+
+    model = _copy(calibrated, tmp_path)
+    write_gate(model / GATE_FILE, SupportGateConfig(read_gate(model / GATE_FILE).radii, "0" * 64))
     with pytest.raises(InputError, match=f"{GATE_FILE}.*another export"):
         Pipeline.from_dir(model, threads=1)
-    # ... but `complete --no-gate` runs, and `calibrate` replaces the stale gate
+
+
+@pytest.mark.slow
+def test_a_stale_gate_leaves_no_gate_runs_and_calibrate_replaces_it(calibrated: Path, tiny_model: dict[str, Path],
+                                                                    tmp_path: Path) -> None:
+    from diffssc.cli import main
+    from diffssc_runtime.pipeline import Pipeline
+
+    model = _copy(calibrated, tmp_path)
+    gate = read_gate(model / GATE_FILE)
+    write_gate(model / GATE_FILE, SupportGateConfig(gate.radii, "0" * 64))
     scan = tiny_model["data"] / "sequences" / "00" / "velodyne" / "000000.bin"
     assert main(["complete", str(scan), "--model", str(model), "--steps", "1", "--no-gate",
                  "--out", str(tmp_path / "out")]) == 0
-    assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "00",
-                 "--volume", "kitti", "--steps", "2", "--threads", "1"]) == 0
+    assert _calibrate(model, tiny_model["data"], "--sequences", "00", "--steps", "2", "--threads", "1") == 0
     assert Pipeline.from_dir(model, threads=1).support_gate.radii == gate.radii
-    assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "07",
-                 "--volume", "kitti"]) == 2
-    (tmp_path / "a_file").write_text("")  # an --out below a file: refused before any completion runs
-    assert main(["calibrate", str(model), "--data", str(tiny_model["data"]), "--sequences", "00",
-                 "--volume", "kitti", "--out", str(tmp_path / "a_file" / "gate.json")]) == 2
-    with pytest.raises(SystemExit):  # --no-gate and --support-gate exclude each other
-        main(["complete", str(scan), "--model", str(model), "--no-gate", "--support-gate", "g.json", "--out", "o"])
+
+
+@pytest.mark.slow
+def test_calibrate_refuses_sequences_without_ground_truth_and_an_out_below_a_file(
+        calibrated: Path, tiny_model: dict[str, Path], tmp_path: Path) -> None:
+    assert _calibrate(calibrated, tiny_model["data"], "--sequences", "07") == 2
+    (tmp_path / "a_file").write_text("")  # refused before any completion runs
+    assert _calibrate(calibrated, tiny_model["data"], "--sequences", "00", "--out", str(tmp_path / "a_file" / "gate.json")) == 2
+
+
+def test_no_gate_and_support_gate_exclude_each_other() -> None:
+    from diffssc.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["complete", "scan.bin", "--model", "m", "--no-gate", "--support-gate", "g.json", "--out", "o"])
 
 
 def test_shipped_gate_belongs_to_the_shipped_export() -> None:
