@@ -38,7 +38,8 @@ from .options import CompletionOptions
 from .sparse.pyramid import PyramidLayout
 from .refinement import propagate
 from .budget import ScanBudget, check_memory, scan_budget
-from .sampling.loop import classifier_free_guidance, make_w_diag, residual_sample, seeded_noise
+from .sampling.guided import GuidedDenoiser
+from .sampling.loop import make_w_diag, residual_sample, seeded_noise
 from .sampling.samplers import SamplerConfig, make_sampler
 from .scans import check_distinct, check_scan_array
 from .sampling.schedules import NoiseSchedule, ScheduleConfig
@@ -231,29 +232,22 @@ class Pipeline:
         return {"segmenter": seg, "condition": cnd, "denoiser": den, "refiner": ref}
 
     def raw_denoiser(self, cond_rows: np.ndarray, cond: ConditionIndex, guidance: float = 1.0,
-                     timer: dict[str, float] | None = None) -> Callable[[np.ndarray, int], np.ndarray]:
+                     timer: dict[str, float] | None = None) -> GuidedDenoiser:
         """``raw_denoise(y_t, t) -> eps`` on absolute samples through the denoiser graph, with
-        classifier-free guidance ``w`` (:func:`classifier_free_guidance`: with ``w != 1`` one
-        call runs the cond and NULL copies as one batch sharing one kernel-map build). The
-        condition rows are the same at every step: with IOBinding (GPU providers) they stay on
-        the device for the whole loop."""
-        layout = self.layouts["denoiser"]
-        timer = timer if timer is not None else {}
-        fixed = self.sessions["denoiser"].resident({"cond_rows": cond_rows})
+        classifier-free guidance ``w`` (``GuidedDenoiser``: with ``w != 1`` one call runs the cond
+        and NULL copies as one batch sharing one kernel-map build). The condition rows are the
+        same at every step: with IOBinding (GPU providers) they stay on the device for the whole
+        loop. ``timer`` gets ``numpy_s`` (index inputs) and ``ort_s`` (the graph)."""
+        session = self.sessions["denoiser"]
+        fixed = session.resident({"cond_rows": cond_rows})
 
-        def batched_eps(y_t: np.ndarray, t: int, copies: int) -> np.ndarray:
-            t0 = time.perf_counter()
-            maps = denoiser_inputs(y_t[:, :3], cond, layout, copies=copies)
-            t1 = time.perf_counter()
+        def run(y_t: np.ndarray, t: int, copies: int, maps: dict[str, np.ndarray]) -> np.ndarray:
             y32 = y_t.astype(np.float32)  # [N, 3 + C], a C-contiguous copy
             y_in = y32 if copies == 1 else np.tile(y32, (copies, 1))  # [copies N, 3 + C]
             feed = {"y_t": y_in, "t": np.array([t], np.int64), **maps}
-            eps = self.sessions["denoiser"].run(feed, fixed)["eps"].astype(np.float64)  # [copies N, 3 + C]
-            timer["numpy_s"] = timer.get("numpy_s", 0.0) + (t1 - t0)
-            timer["ort_s"] = timer.get("ort_s", 0.0) + (time.perf_counter() - t1)
-            return eps
+            return session.run(feed, fixed)["eps"].astype(np.float64)  # [copies N, 3 + C]
 
-        return classifier_free_guidance(batched_eps, guidance)
+        return GuidedDenoiser(run, cond, self.layouts["denoiser"], guidance, timer=timer, net_key="ort_s")
 
     def check_options(self, opts: CompletionOptions) -> ScanBudget:
         """The estimated cost of one completion; refuses, before any work (:mod:`.budget`), the

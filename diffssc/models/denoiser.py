@@ -20,10 +20,10 @@ from diffssc.diffusion import DiffusionConfig
 from diffssc_runtime.sampling.schedules import NoiseSchedule
 from diffssc.sparse import Maps
 from diffssc.tensors import tensorize
-from diffssc_runtime.sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs, fusion_strides
+from diffssc_runtime.sparse.denoiser_inputs import ConditionIndex, condition_inputs, fusion_strides
 from diffssc_runtime.logits import logit_levels
 from diffssc_runtime.sparse.pyramid import PyramidLayout, level_strides
-from diffssc_runtime.sampling.loop import classifier_free_guidance
+from diffssc_runtime.sampling.guided import GuidedDenoiser
 
 from .blocks import PointVoxelNet
 from .condition import ConditionEncoder
@@ -176,13 +176,11 @@ class ConditionGraph(nn.Module):
         return stage_condition_rows(self.condition(cond_x, cond_maps), self.null_cond, list(self.cond_mlps))
 
 
-class DenoiserAdapter:
-    """``raw_denoise(y_t, t) -> eps`` for :func:`diffssc.diffusion.reference_sample`.
-
-    Holds the prebuilt condition features and their :class:`ConditionIndex`; every call rebuilds
-    the pyramid and ``cond_idx`` from the current points (they move). With guidance weight
-    ``w != 1`` the cond and uncond passes run as ONE batch of two copies sharing one kernel-map
-    build (docs/design.md), combined as ``eps_u + w (eps_c - eps_u)`` (LiDiff).
+class DenoiserAdapter(GuidedDenoiser):
+    """``raw_denoise(y_t, t) -> eps`` of the torch denoiser for
+    :func:`diffssc.diffusion.reference_sample`: the runtime's ``GuidedDenoiser`` (the index
+    inputs rebuilt from the current points, the cond and NULL copies as one batch, guidance as
+    ``eps_u + w (eps_c - eps_u)``) around the torch module.
 
     Args:
         denoiser: the torch module.  cond_rows: ``[S, M_c + 1, H]`` (``DiffusionModel.encode``).
@@ -190,34 +188,22 @@ class DenoiserAdapter:
         layout: the denoiser's pyramid layout.  guidance: w.  batch: ``[N]`` scan ids or None.
     """
 
-    def __init__(
-        self,
-        denoiser: Denoiser,
-        cond_rows: Tensor,
-        cond: ConditionIndex,
-        layout: PyramidLayout,
-        guidance: float = 1.0,
-        batch: np.ndarray | None = None,
-    ) -> None:
-        self.denoiser, self.cond_rows, self.cond = denoiser, cond_rows, cond
-        self.layout, self.guidance = layout, float(guidance)
-        self.batch = batch
+    def __init__(self, denoiser: Denoiser, cond_rows: Tensor, cond: ConditionIndex, layout: PyramidLayout,
+                 guidance: float = 1.0, batch: np.ndarray | None = None) -> None:
+        self.denoiser, self.cond_rows = denoiser, cond_rows
         self.num_scans = 1 if batch is None else int(np.max(batch)) + 1
-        self._guided = classifier_free_guidance(self.batched_eps, self.guidance)
+        super().__init__(self._run, cond, layout, guidance, batch, to_numpy=lambda xyz: xyz.detach().cpu().numpy())
 
     @torch.no_grad()
-    def batched_eps(self, y_t: Tensor, t: int, copies: int) -> Tensor:
-        """The net on ``copies`` stacked copies of ``y_t`` (cond, then NULL): ``[copies N, 3 + C]``."""
+    def _run(self, y_t: Tensor, t: int, copies: int, maps: dict[str, np.ndarray]) -> Tensor:
         device = self.cond_rows.device  # the net's device; the sampler's tensors may live elsewhere
-        pts = y_t[:, :3].detach().cpu().numpy()  # [N, 3]
-        maps = maps_to_torch(denoiser_inputs(pts, self.cond, self.layout, self.batch, copies), device)
         tt = torch.full((self.num_scans,), int(t), dtype=torch.int64, device=device)  # [B]
         y_in = y_t.to(device, torch.float32).repeat(copies, 1)  # [copies N, 3 + C]
-        return self.denoiser(y_in, tt, self.cond_rows, maps)  # [copies N, 3 + C]
+        return self.denoiser(y_in, tt, self.cond_rows, maps_to_torch(maps, device))  # [copies N, 3 + C]
 
     @torch.no_grad()
     def __call__(self, y_t: Tensor, t: int) -> Tensor:
-        return self._guided(y_t, t).to(y_t.device, y_t.dtype)
+        return super().__call__(y_t, t).to(y_t.device, y_t.dtype)
 
 
 def make_adapter(
