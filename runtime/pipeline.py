@@ -260,12 +260,7 @@ class Pipeline:
 
     def sampler(self, name: str | None, steps: int | None):  # noqa: ANN201
         """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""
-        cfg = dict(self.manifest["sampler"])
-        if name is not None:
-            cfg["name"] = name
-        if steps is not None:
-            cfg["steps"] = int(steps)
-        return make_sampler(self.schedule, SamplerConfig.from_dict(cfg))
+        return make_sampler(self.schedule, SamplerConfig.from_dict(self.manifest["sampler"]).override(name, steps))
 
     def diffuse(self, anchor: np.ndarray, cond_rows: np.ndarray, cond: ConditionIndex, sampler,  # noqa: ANN001
                 guidance: float, seed: int, timer: dict[str, float] | None = None,

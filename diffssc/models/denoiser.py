@@ -234,10 +234,7 @@ def complete_scan(
     from diffssc.diffusion import LocalAnisotropicDiffusion, seeded_reference_sample
 
     diff = LocalAnisotropicDiffusion(config.diffusion)
-    scfg = config.sampler.to_dict()
-    if steps is not None:
-        scfg["steps"] = int(steps)
-    sampler = diff.make_sampler(scfg)
+    sampler = diff.make_sampler(config.sampler.override(steps=steps))
     with torch.no_grad():
         adapter, _ = make_adapter(model, config, cond_x, guidance)
         return seeded_reference_sample(adapter, anchor, sampler, diff.w_diag, seed)

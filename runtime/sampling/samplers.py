@@ -82,6 +82,12 @@ class SamplerConfig(ConfigSection):
     algorithm: str = "dpmsolver++"
     solver_order: int = 2
 
+    def override(self, name: str | None = None, steps: int | None = None) -> "SamplerConfig":
+        """This config with the deploy-time choices that are given (``--sampler``, ``--steps``),
+        checked like any other."""
+        changes: dict[str, Any] = {"name": name, "steps": None if steps is None else int(steps)}
+        return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
     def __post_init__(self) -> None:
         if self.name not in SAMPLER_NAMES:
             raise InputError(
