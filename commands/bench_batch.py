@@ -20,11 +20,9 @@ from pathlib import Path
 
 from diffssc_runtime.dataset_run import RunSpec, run_scans
 from diffssc_runtime.io.kitti import write_scan
+from diffssc_runtime.model.shipped import shipped_model
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.scans import find_scans
-
-from diffssc_runtime.model.shipped import shipped_model
-
 
 
 def _make_scans(root: Path, n: int) -> Path:

@@ -20,9 +20,9 @@ import time
 
 from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
 from diffssc_runtime.errors import DiffsscError, InputError
-from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.model.shipped import shipped_model
+from diffssc_runtime.options import CompletionOptions
 
 
 def measure(model: str, threads: int, steps: int | None, provider: str = "cpu", precision: str = "fp32",

@@ -19,9 +19,9 @@ from pathlib import Path
 from diffssc_runtime.dataset_run import RunSpec, run_scans
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.files import check_writable_dir
+from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.scans import Shard, check_out_not_input, find_scans
-from diffssc_runtime.model.sessions import SessionOptions
 
 
 def completion_options(args: argparse.Namespace) -> CompletionOptions:

@@ -7,9 +7,9 @@ seconds against the sampler step count.
 
 from __future__ import annotations
 
+import argparse
 import json
 import re
-import argparse
 from pathlib import Path
 
 G = "--support-gate gates/{}.json"  # each row's own gate: `diffssc calibrate` on train seqs 00 01

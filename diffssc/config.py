@@ -27,9 +27,9 @@ from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, me
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS
+from diffssc_runtime.sampling.samplers import SamplerConfig
 from diffssc_runtime.sparse.plan import MAX_PARTS
 from diffssc_runtime.sparse.pyramid import PyramidLayout
-from diffssc_runtime.sampling.samplers import SamplerConfig
 
 from .augment import AugmentConfig
 from .diffusion import DiffusionConfig

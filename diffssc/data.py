@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from diffssc_runtime.io import classes, kitti, npz, ssc
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.sparse.pyramid import build_pyramid
+from diffssc_runtime.io import classes, kitti, npz, ssc
 from diffssc_runtime.logits import labels_to_logits, softmax
+from diffssc_runtime.sparse.pyramid import build_pyramid
 from diffssc_runtime.upsample import subsample, subsample_indices
 
 from .augment import augment_scan

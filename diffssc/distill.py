@@ -26,12 +26,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
-from diffssc_runtime.sampling.distillation import StudentGrid, student_grid, student_targets, teacher_states
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.logits import labels_to_logits
+from diffssc_runtime.sampling.distillation import StudentGrid, student_grid, student_targets, teacher_states
 from diffssc_runtime.sampling.loop import ResidualAdapter, initial_sample
 from diffssc_runtime.sampling.samplers import Sampler
+from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
 from diffssc_runtime.upsample import subsample_indices
 
 from .checkpoint import find_checkpoint, load_checkpoint

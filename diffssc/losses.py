@@ -41,7 +41,6 @@ import torch
 from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
 
-
 __all__ = ["LossConfig", "LossTerms", "moments", "diffusion_loss"]
 
 _STD_FLOOR = 1e-12  # guards skew = m3 / std^3 for a constant prediction

@@ -26,15 +26,14 @@ from torch import Tensor, nn
 
 from diffssc_runtime import metrics
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.refinement import propagate
 
 from .config import TRAIN_TASKS, Config, TrainConfig
 from .data import KittiFrames, diffusion_batch, refiner_batch, segmenter_batch
 from .diffusion import LocalAnisotropicDiffusion
 from .losses import diffusion_loss
-from .tensors import tensorize
-from diffssc_runtime.refinement import propagate
-
 from .models import DiffusionModel, Refiner, Segmenter, class_weights, segmentation_loss, squared_chamfer_distance
+from .tensors import tensorize
 
 __all__ = ["NetTask", "SegmenterTask", "DiffusionTask", "RefinerTask", "DistillTask", "TASKS", "make_task", "build_model"]
 

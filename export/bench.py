@@ -17,11 +17,13 @@ import resource
 import sys
 import tempfile
 from pathlib import Path
+
 import numpy as np
 
 from diffssc_runtime.benchmarks import BENCH_THREADS as THREADS
 from diffssc_runtime.benchmarks import median_ms, paired_ratio, reference_scan, round_robin_ms
 from diffssc_runtime.model.shipped import shipped_model
+
 
 def _session(path: Path | bytes):
     import onnxruntime as ort

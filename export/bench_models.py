@@ -55,7 +55,6 @@ def random_model(config: str, seed: int = 0, cache: Path | None = None, precisio
     from diffssc.checkpoint import save_checkpoint
     from diffssc.config import NETS, load_config
     from diffssc.tasks import build_model
-
     from diffssc_runtime.model.manifest import FORMAT_VERSION, read_manifest
 
     from .onnx_export import export_model

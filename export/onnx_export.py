@@ -18,7 +18,6 @@ from diffssc_runtime.io.files import atomic_path
 
 from .checkpoint_set import check_config_set
 from .graphs import BuiltGraph, build_graphs, manifest_graph
-
 from .onnx_ops import translation_table
 from .specs import GraphSpec
 
@@ -124,9 +123,9 @@ def build_manifest(graphs: dict[str, BuiltGraph], sha: str) -> dict:
     """The manifest (see ``diffssc_runtime.model.manifest``): everything the runtime needs to build
     the graph inputs and run the sampler, without torch."""
     from diffssc_runtime.io import classes
+    from diffssc_runtime.model.manifest import FORMAT_VERSION
     from diffssc_runtime.sparse.plan import CHUNK, MIN_CHUNK
     from diffssc_runtime.sparse.pyramid import BATCH_STRIDE
-    from diffssc_runtime.model.manifest import FORMAT_VERSION
 
     diff_cfg = graphs["denoiser"].config
     seg_cfg, ref_cfg = graphs["segmenter"].config, graphs["refiner"].config

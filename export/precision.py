@@ -41,9 +41,13 @@ from onnx import TensorProto, helper, numpy_helper
 from diffssc_runtime.errors import ModelError
 from diffssc_runtime.io.files import atomic_write_bytes
 from diffssc_runtime.model.manifest import (
-    GRAPHS, VARIANT_PRECISIONS, check_recorded_sha256, file_sha256, read_manifest, variant_file,
+    GRAPHS,
+    VARIANT_PRECISIONS,
+    check_recorded_sha256,
+    file_sha256,
+    read_manifest,
+    variant_file,
 )
-
 
 #: precisions whose variant also lowers the Linear layers (Gemm). int8 keeps them in float32:
 #: quantized alone, the denoiser's input-to-output skip changed its output by 4.4 % RMS and the

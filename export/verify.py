@@ -245,10 +245,9 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
                  precision: str = "fp32", cpu_arena: str = "shared") -> Report:
     """Run every check on the ``precision`` graphs (fp32 or a variant, with its ``VARIANT_BARS``);
     raises ``VerifyError`` listing all failures, else returns the report."""
-    from diffssc_runtime.pipeline import Pipeline
-
     from diffssc.config import NETS
     from diffssc_runtime.benchmarks import reference_scan
+    from diffssc_runtime.pipeline import Pipeline
 
     from .checkpoint_set import check_export_configs, source_mismatch
     from .graphs import build_graphs

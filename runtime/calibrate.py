@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics
-from .io import kitti, ssc
-from .io.classes import NUM_CLASSES
 from .errors import InputError
 from .evaluate import find_gt_frames, load_gt
+from .io import kitti, ssc
+from .io.classes import NUM_CLASSES
 from .io.ssc import Volume
 from .options import CompletionOptions
 from .pipeline import Pipeline

@@ -20,12 +20,13 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from .errors import DiffsscError, InputError
 from .io import kitti
 from .io.disk import DiskFullError, check_free_space
-from .errors import DiffsscError, InputError
 from .io.files import remove_stale_temporaries
 from .journal import Journal, file_identity
-from .lidiff.manifest import FORMAT as LIDIFF_FORMAT, is_lidiff_model
+from .lidiff.manifest import FORMAT as LIDIFF_FORMAT
+from .lidiff.manifest import is_lidiff_model
 from .options import CompletionOptions
 from .outputs import output_kinds, output_paths, remove_outputs, write_outputs
 from .pipeline import Pipeline

@@ -29,8 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics
-from .io import classes, files, npz, ply, ssc
 from .errors import InputError
+from .io import classes, files, npz, ply, ssc
 from .io.classes import NUM_CLASSES
 from .io.ssc import Volume
 from .outputs import OUTPUTS, POINT_KINDS, output_paths

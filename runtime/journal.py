@@ -30,8 +30,8 @@ from pathlib import Path
 from typing import Any
 
 from .config_base import differences
-from .io.disk import disk_full_error, is_disk_full
 from .errors import InputError
+from .io.disk import disk_full_error, is_disk_full
 from .io.files import atomic_write_bytes
 from .run_lock import RunLock, holder, is_locked
 

@@ -30,24 +30,24 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
+from .budget import ScanBudget, check_memory, scan_budget
 from .errors import InputError
 from .io.ssc import V_SPHERE_RADIUS, in_v_sphere
-from .sparse.neighbours import NearestIndex
+from .logits import labels_to_logits, softmax
+from .model.sessions import GraphSession, SessionOptions, load_sessions
 from .options import CompletionOptions
-from .sparse.pyramid import PyramidLayout
 from .refinement import propagate
-from .budget import ScanBudget, check_memory, scan_budget
+from .sampling.distillation import off_distillation
 from .sampling.guided import GuidedDenoiser
 from .sampling.loop import make_w_diag, residual_sample, seeded_noise
 from .sampling.samplers import SamplerConfig, make_sampler
-from .scans import check_distinct, check_scan_array
 from .sampling.schedules import NoiseSchedule, ScheduleConfig
-from .model.sessions import GraphSession, SessionOptions, load_sessions
-from .sampling.distillation import off_distillation
+from .scans import check_distinct, check_scan_array
+from .sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
+from .sparse.neighbours import NearestIndex
+from .sparse.pyramid import PyramidLayout
 from .stage_trace import StageTrace, timed
 from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
-from .logits import labels_to_logits, softmax
 from .upsample import subsample_indices, upsample_scan
 from .visibility import VisibilityConfig, free_space_mask
 

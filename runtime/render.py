@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from .io.classes import CLASS_NAMES, NUM_CLASSES, colors_rgb
 from .errors import DiffsscError, InputError
+from .io.classes import CLASS_NAMES, NUM_CLASSES, colors_rgb
 from .io.files import atomic_path
 
 if TYPE_CHECKING:  # pragma: no cover - typing only

@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from . import metrics
-from .io import classes, kitti
 from .errors import InputError
+from .io import classes, kitti
 from .scan_statistics import dataset_scans
 
 

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from .io.classes import CLASS_NAMES
 from .config_base import ConfigSection, is_number
 from .errors import InputError
+from .io.classes import CLASS_NAMES
 from .io.files import atomic_write_bytes
 
 __all__ = ["SupportGateConfig", "GATE_FILE", "support_mask", "read_gate", "write_gate"]

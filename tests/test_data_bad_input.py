@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from diffssc.cli import main as cli_main
-from diffssc_runtime.io import kitti, ply, ssc
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
+from diffssc_runtime.io import kitti, ply, ssc
 from diffssc_runtime.synth.lidar import LidarConfig
+from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 
 
 @pytest.fixture()

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import journal_records as _journal
 from helpers import output_bytes as _outputs
 from helpers import scan_folder as _folder

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 import torch
 import torch.multiprocessing as mp
+from helpers import small_config, synth_root
 
 from diffssc.checkpoint import latest_checkpoint, load_checkpoint
 from diffssc.train import TrainOptions, train
-from helpers import small_config, synth_root
 
 
 def _free_port() -> int:

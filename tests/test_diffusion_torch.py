@@ -14,7 +14,7 @@ from diffssc.diffusion import DiffusionConfig, LocalAnisotropicDiffusion, LogitM
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.sampling.loop import ResidualAdapter, initial_sample, sample_loop
 from diffssc_runtime.sampling.samplers import SamplerConfig, make_sampler
-from diffssc_runtime.sampling.schedules import NoiseSchedule, SCHEDULE_NAMES, ScheduleConfig
+from diffssc_runtime.sampling.schedules import SCHEDULE_NAMES, NoiseSchedule, ScheduleConfig
 
 C = 20
 

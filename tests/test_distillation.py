@@ -10,10 +10,14 @@ import numpy as np
 import pytest
 import torch
 
-from diffssc_runtime.sampling.distillation import (
-    eps_target, student_grid, student_step, student_targets, teacher_states,
-)
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.sampling.distillation import (
+    eps_target,
+    student_grid,
+    student_step,
+    student_targets,
+    teacher_states,
+)
 from diffssc_runtime.sampling.loop import initial_sample, sample_loop
 from diffssc_runtime.sampling.samplers import make_sampler
 from diffssc_runtime.sampling.schedules import NoiseSchedule, ScheduleConfig
@@ -228,9 +232,10 @@ def student_model(distill_setup, tmp_path_factory: pytest.TempPathFactory) -> Pa
 def test_student_folder_holds_its_own_graphs_and_runs_beside_the_teacher(student_model: Path) -> None:
     import warnings
 
-    from diffssc_runtime.pipeline import CompletionOptions, Pipeline
-    from diffssc_runtime.model.manifest import read_manifest
     from helpers import small_scan
+
+    from diffssc_runtime.model.manifest import read_manifest
+    from diffssc_runtime.pipeline import CompletionOptions, Pipeline
 
     m = read_manifest(student_model)
     assert sorted(m["files"]) == ["condition.onnx", "denoiser.onnx"]  # the segmenter and refiner are the base's
@@ -250,8 +255,9 @@ def test_student_folder_holds_its_own_graphs_and_runs_beside_the_teacher(student
 
 @pytest.mark.slow
 def test_student_verifies_against_its_torch_reference(student_model: Path) -> None:
-    from diffssc_export.verify import verify_model
     from helpers import small_scan
+
+    from diffssc_export.verify import verify_model
 
     report = verify_model(student_model, student_model / "checkpoints", scan=small_scan())
     assert {r["steps"] for r in report.loops} == {2} and report.graphs
@@ -278,9 +284,10 @@ def test_student_of_another_base_export_is_refused(student_model: Path, tmp_path
 def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
     import warnings
 
-    from diffssc_runtime.pipeline import CompletionOptions, Pipeline
-    from diffssc_runtime.model.manifest import read_manifest
     from helpers import small_scan
+
+    from diffssc_runtime.model.manifest import read_manifest
+    from diffssc_runtime.pipeline import CompletionOptions, Pipeline
 
     repo = Path(__file__).resolve().parents[1]
     student, teacher = repo / "models/diffssc-synth-cpu/students/s2", repo / "models/diffssc-synth-cpu"

@@ -8,13 +8,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import small_scan
 
 from diffssc.augment import AugmentConfig, augment_scan, ring_ids
 from diffssc.cli import main
-from diffssc_runtime.io import classes
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.io import classes
 from diffssc_runtime.scan_statistics import ScanStatistics
 from diffssc_runtime.synth.lidar import REMISSION_LUT, LidarConfig, draw_remission
 from diffssc_runtime.synth.scene import RAW
@@ -190,8 +189,9 @@ def test_hdl64e_layout_has_the_two_blocks():
 
 
 def test_a_world_with_curbs_and_hedges(tmp_path):
-    from diffssc_commands.data import synth_main
     import argparse
+
+    from diffssc_commands.data import synth_main
 
     world = tmp_path / "world.json"
     world.write_text(json.dumps({"scene": {"curb_height": 0.12, "hedges_per_100m": 20.0}}))

@@ -7,14 +7,12 @@ import shutil
 
 import onnx
 import pytest
-from safetensors.torch import load_file, save_file
-
 from helpers import small_scan as _scan
+from safetensors.torch import load_file, save_file
 
 from diffssc.cli import main
 from diffssc_export.verify import VerifyError, verify_model
 from diffssc_runtime.model.manifest import FORMAT_VERSION, GRAPHS, MANIFEST_KEY
-
 
 #: The one ONNX opset the project specifies (docs/design.md: torch.onnx.export with opset 20).
 SPECIFIED_OPSET = 20

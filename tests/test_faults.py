@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import journal_records, output_bytes, scan_folder, small_scan
 
 from diffssc.cli import main
@@ -288,9 +287,10 @@ def test_a_truncated_safetensors_is_named_by_export_and_verify(reference, tmp_pa
 def _retrained_segmenter(reference, tmp_path: Path, **segmenter: object) -> Path:
     """A copy of the tiny checkpoints whose segmenter is another 1-step run (``segmenter``:
     config fields changed)."""
+    from helpers import small_config
+
     from diffssc.config import Config
     from diffssc.train import TrainOptions, train
-    from helpers import small_config
 
     ck = _copy_checkpoints(reference, tmp_path)
     shutil.rmtree(ck / "segmenter")
@@ -396,8 +396,9 @@ def test_a_truncated_prediction_is_named_by_evaluate(reference, tmp_path, capsys
 @pytest.fixture()
 def stopped_run(reference, tmp_path) -> dict:
     """A segmenter run stopped at step 1 of 2 (its checkpoint and metrics written)."""
-    from diffssc.train import TrainOptions, train
     from helpers import small_config
+
+    from diffssc.train import TrainOptions, train
 
     cfg = small_config("segmenter", steps=2)
     d = cfg.to_dict()

@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import journal_records, output_bytes, processes_with, scan_folder, small_config
 
 pytestmark = pytest.mark.slow

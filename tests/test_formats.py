@@ -10,7 +10,13 @@ import pytest
 
 from diffssc_runtime.io import classes, kitti, npz, ply, ssc
 from diffssc_runtime.io.poses import (
-    camera_to_lidar_poses, lidar_to_camera_poses, read_poses, read_times, read_tr, write_calib, write_poses,
+    camera_to_lidar_poses,
+    lidar_to_camera_poses,
+    read_poses,
+    read_times,
+    read_tr,
+    write_calib,
+    write_poses,
     write_times,
 )
 from diffssc_runtime.io.ssc import V_KITTI, V_PANO

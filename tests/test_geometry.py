@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from diffssc_runtime.sparse import kernel_map, neighbours, voxelize
-from diffssc_runtime.sparse.keys import CENTER_3, MAX_ABS_COORD, OFFSETS_2, OFFSETS_3, decode_keys, encode_keys
-from diffssc_runtime.sparse import plan as conv_plans
-from diffssc_runtime.sparse.plan import ConvPlan, conv_plan, slot_rows
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.sparse import kernel_map, neighbours, voxelize
+from diffssc_runtime.sparse import plan as conv_plans
+from diffssc_runtime.sparse.keys import CENTER_3, MAX_ABS_COORD, OFFSETS_2, OFFSETS_3, decode_keys, encode_keys
+from diffssc_runtime.sparse.plan import ConvPlan, conv_plan, slot_rows
 from diffssc_runtime.sparse.pyramid import PyramidLayout, build_pyramid, pyramid_names
 
 

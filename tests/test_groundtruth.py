@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from diffssc.cli import main as cli_main
+from diffssc_commands.data import synth_main
 from diffssc_runtime.io import classes, kitti, npz, ssc
 from diffssc_runtime.io.ssc import V_KITTI, V_PANO
-from diffssc_commands.data import synth_main
 
 
 @pytest.fixture(scope="module")

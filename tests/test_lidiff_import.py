@@ -12,18 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from lidiff_helpers import HPARAMS, fabricate
 
 from diffssc.models.lidiff import ME_TO_OURS, LidiffDenoiser, fold_batchnorm
 from diffssc_export.lidiff_checkpoint import read_checkpoint
 from diffssc_export.lidiff_export import load_nets
-from diffssc_runtime.sparse.denoiser_inputs import TIE_BREAK
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.sparse.keys import OFFSETS_2, OFFSETS_3
 from diffssc_runtime.lidiff.inputs import denoiser_inputs, encoder_inputs, lidiff_coords, lidiff_levels, match_rows
 from diffssc_runtime.lidiff.sampler import VPDPMSolver, VPSolverConfig
-
+from diffssc_runtime.sparse.denoiser_inputs import TIE_BREAK
+from diffssc_runtime.sparse.keys import OFFSETS_2, OFFSETS_3
 
 # -- the sampler --------------------------------------------------------------------------------
 

@@ -8,13 +8,13 @@ import torch
 
 from diffssc.checkpoint import load_checkpoint, save_checkpoint
 from diffssc.config import Config, config_names, load_config
-from diffssc.models import DiffusionModel, Refiner, Segmenter, squared_chamfer_distance, maps_to_torch
+from diffssc.models import DiffusionModel, Refiner, Segmenter, maps_to_torch, squared_chamfer_distance
 from diffssc.models.denoiser import DenoiserAdapter
 from diffssc.train import build_model
-from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
-from diffssc_runtime.sparse.pyramid import build_pyramid
 from diffssc_runtime.logits import labels_to_logits
 from diffssc_runtime.refinement import propagate
+from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
+from diffssc_runtime.sparse.pyramid import build_pyramid
 from diffssc_runtime.upsample import upsample_scan
 
 C = 20

@@ -14,7 +14,6 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
-
 from helpers import small_scan
 
 from diffssc.cli import main
@@ -23,16 +22,15 @@ from diffssc_export.onnx_export import export_onnx
 from diffssc_export.precision import WEIGHT_QMAX, variant_model
 from diffssc_export.specs import GraphSpec, pyramid_axes
 from diffssc_export.verify import VARIANT_BARS, verify_model
-
 from diffssc_runtime.errors import ModelError
+from diffssc_runtime.model.manifest import GRAPHS, MANIFEST_KEY, VARIANT_PRECISIONS
+from diffssc_runtime.pipeline import Pipeline
+from diffssc_runtime.sparse import plan as conv_plans
 from diffssc_runtime.sparse.kernel_map import submanifold_map
 from diffssc_runtime.sparse.keys import CENTER_3
-from diffssc_runtime.sparse import plan as conv_plans
 from diffssc_runtime.sparse.plan import conv_plan
-from diffssc_runtime.sparse.voxelize import voxelize_coords
-from diffssc_runtime.pipeline import Pipeline
 from diffssc_runtime.sparse.pyramid import SUBM_GROUP_OFFSETS
-from diffssc_runtime.model.manifest import GRAPHS, MANIFEST_KEY, VARIANT_PRECISIONS
+from diffssc_runtime.sparse.voxelize import voxelize_coords
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,10 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 import pytest
+from helpers import scan_folder
 
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.model.sessions import PROVIDERS, SessionOptions, available_providers
-
-from helpers import scan_folder
 
 MODEL = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
 
@@ -87,9 +86,9 @@ def test_io_binding_is_on_for_gpu_providers_and_gives_the_same_completion(tiny_m
     from helpers import small_scan
 
     from diffssc_runtime.errors import ModelError
+    from diffssc_runtime.model.sessions import DEVICES, IO_BINDING_PROVIDERS
     from diffssc_runtime.options import CompletionOptions
     from diffssc_runtime.pipeline import Pipeline
-    from diffssc_runtime.model.sessions import DEVICES, IO_BINDING_PROVIDERS
 
     assert set(DEVICES) == set(PROVIDERS) and set(IO_BINDING_PROVIDERS) <= set(PROVIDERS)
     assert not SessionOptions(provider="cpu").uses_io_binding and SessionOptions(io_binding=True).uses_io_binding

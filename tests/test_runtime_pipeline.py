@@ -12,13 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from helpers import RecordingSession, small_scan
 
 from diffssc.cli import main
 from diffssc_runtime import pipeline
-from diffssc_runtime.io import kitti
 from diffssc_runtime.errors import InputError, ModelError
+from diffssc_runtime.io import kitti
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
 

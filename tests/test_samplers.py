@@ -13,8 +13,8 @@ import pytest
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.sampling.loop import ResidualAdapter, initial_sample, make_w_diag, sample_loop
 from diffssc_runtime.sampling.samplers import DPM_ALGORITHMS, SamplerConfig, make_sampler
+from diffssc_runtime.sampling.schedules import SCHEDULE_NAMES, NoiseSchedule, ScheduleConfig
 from diffssc_runtime.sampling.timesteps import make_timesteps
-from diffssc_runtime.sampling.schedules import NoiseSchedule, SCHEDULE_NAMES, ScheduleConfig
 
 C = 5  # semantic channels in the toy clouds
 CASES: list[dict[str, Any]] = [

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.sampling.schedules import NoiseSchedule, SCHEDULE_NAMES, ScheduleConfig
+from diffssc_runtime.sampling.schedules import SCHEDULE_NAMES, NoiseSchedule, ScheduleConfig
 
 T, B0, BT = 1000, 3.5e-5, 0.007
 

@@ -8,7 +8,13 @@ import torch
 import torch.nn.functional as F
 
 from diffssc.sparse import (
-    ResBlock, SparseConv3d, SparseUNet, sparse_conv_eager, training_maps, voxel_mean, voxel_to_points,
+    ResBlock,
+    SparseConv3d,
+    SparseUNet,
+    sparse_conv_eager,
+    training_maps,
+    voxel_mean,
+    voxel_to_points,
 )
 from diffssc_runtime.sparse.keys import OFFSETS_2, OFFSETS_3
 from diffssc_runtime.sparse.plan import ConvPlan

@@ -15,10 +15,9 @@ import torch
 
 from diffssc.config import Config, load_config
 from diffssc.models import Segmenter
-from diffssc_export.onnx_export import export_onnx
 from diffssc_export.graphs import segmenter_spec
+from diffssc_export.onnx_export import export_onnx
 from diffssc_runtime.sparse import plan as conv_plans
-
 
 CONFIG = load_config("tiny")
 

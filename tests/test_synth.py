@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from diffssc_runtime.io import classes, kitti, ssc
-from diffssc_runtime.io.poses import lidar_to_camera_poses, write_calib, write_poses
+from diffssc_commands.data import synth_main
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
+from diffssc_runtime.io import classes, kitti, ssc
+from diffssc_runtime.io.poses import lidar_to_camera_poses, write_calib, write_poses
 from diffssc_runtime.synth import SPLIT_SEEDS
-from diffssc_commands.data import synth_main
 from diffssc_runtime.synth.lidar import LidarConfig, raycast, simulate_scan
 from diffssc_runtime.synth.scene import RAW, SYNTH_CLASSES, SceneBuilder
-from diffssc_runtime.synth.street import SceneConfig
 from diffssc_runtime.synth.sequence import SynthConfig, build_sequence, synthetic_tr, write_sequence
+from diffssc_runtime.synth.street import SceneConfig
 
 
 def _args(out: Path, **kw: object) -> argparse.Namespace:

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import small_config, synth_root
 
 from diffssc.checkpoint import latest_checkpoint, load_checkpoint
 from diffssc.config import Config
 from diffssc.train import TrainOptions, train, train_main, with_overrides
-from helpers import small_config, synth_root
 
 
 @pytest.fixture(scope="session")

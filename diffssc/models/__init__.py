@@ -1,7 +1,7 @@
 """The four DiffSSC nets: condition encoder, denoiser, refiner, segmenter (export-safe)."""
 
 from .condition import ConditionEncoder
-from .denoiser import DenoiserAdapter, Denoiser, DiffusionModel, complete_scan, make_adapter, maps_to_torch
+from .denoiser import Denoiser, DenoiserAdapter, DiffusionModel, complete_scan, make_adapter, maps_to_torch
 from .refiner import Refiner, squared_chamfer_distance
 from .segmenter import Segmenter, class_weights, segmentation_loss
 

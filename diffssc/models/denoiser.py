@@ -10,20 +10,19 @@ semantic channel included; see ``diffssc.losses`` for the unit-noise parametrisa
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 from torch import Tensor, nn
 
 from diffssc.config import Config, DenoiserConfig
 from diffssc.diffusion import DiffusionConfig
-from diffssc_runtime.sampling.schedules import NoiseSchedule
 from diffssc.sparse import Maps
 from diffssc.tensors import tensorize
-from diffssc_runtime.sparse.denoiser_inputs import ConditionIndex, condition_inputs, fusion_strides
 from diffssc_runtime.logits import logit_levels
-from diffssc_runtime.sparse.pyramid import PyramidLayout, level_strides
 from diffssc_runtime.sampling.guided import GuidedDenoiser
+from diffssc_runtime.sampling.schedules import NoiseSchedule
+from diffssc_runtime.sparse.denoiser_inputs import ConditionIndex, condition_inputs, fusion_strides
+from diffssc_runtime.sparse.pyramid import PyramidLayout, level_strides
 
 from .blocks import PointVoxelNet
 from .condition import ConditionEncoder

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sparse.denoiser_inputs import TIE_BREAK
 from ..errors import InputError
+from ..sparse.denoiser_inputs import TIE_BREAK
 from ..sparse.keys import MAX_ABS_COORD
 from ..sparse.neighbours import NearestIndex
 from ..sparse.pyramid import Levels, Pyramid, coord_levels, level_strides, pyramid_plans

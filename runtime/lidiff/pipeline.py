@@ -24,17 +24,17 @@ from typing import Any, Callable
 
 import numpy as np
 
-from ..io import classes
 from ..budget import ScanBudget, anchor_budget, check_memory
 from ..errors import InputError
+from ..io import classes
 from ..logits import softmax
-from ..options import CompletionOptions
-from ..pipeline import Completion
-from ..sparse.pyramid import PyramidLayout, pyramid_plans
-from ..sampling.loop import seeded_noise
-from ..scans import check_distinct, check_scan_array
 from ..model.manifest import graph_files
 from ..model.sessions import GraphSession, SessionOptions
+from ..options import CompletionOptions
+from ..pipeline import Completion
+from ..sampling.loop import seeded_noise
+from ..scans import check_distinct, check_scan_array
+from ..sparse.pyramid import PyramidLayout, pyramid_plans
 from .inputs import EncoderIndex, denoiser_inputs, encoder_inputs, lidiff_levels
 from .manifest import read_lidiff_manifest
 from .sampler import VPDPMSolver, VPSolverConfig

@@ -15,8 +15,16 @@ import numpy as np
 
 from ..config_base import is_integer
 from ..errors import InputError, ModelError
-from .manifest import (GRAPHS, MANIFEST_KEY, PRECISIONS, UNEMBEDDED, base_folder, check_recorded_sha256, graph_files,
-                       read_manifest)
+from .manifest import (
+    GRAPHS,
+    MANIFEST_KEY,
+    PRECISIONS,
+    UNEMBEDDED,
+    base_folder,
+    check_recorded_sha256,
+    graph_files,
+    read_manifest,
+)
 
 #: ``--provider`` -> the onnxruntime execution providers a session asks for, in priority order
 #: (nodes a GPU provider cannot run fall back to the next one, the CPU last).

@@ -17,7 +17,6 @@ import numpy as np
 
 from ..config_base import ConfigSection
 from ..errors import InputError
-
 from .scene import RAW, Scene
 
 # mean remission per raw id (rough HDL-64E-like values, reflective signs/markings bright): the

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import kitti, poses
 from ..config_base import ConfigSection
 from ..errors import InputError
+from ..io import kitti, poses
 from ..io.files import atomic_write_bytes
 from .lidar import LidarConfig, simulate_scan
 from .scene import EgoPath, Scene
