@@ -18,11 +18,11 @@ import tempfile
 import time
 from pathlib import Path
 
-from diffssc_runtime.dataset_run import RunSpec, run_scans
 from diffssc_runtime.io.kitti import write_scan
 from diffssc_runtime.model.shipped import shipped_model
 from diffssc_runtime.options import CompletionOptions
-from diffssc_runtime.scans import find_scans
+from diffssc_runtime.runs.dataset import RunSpec, run_scans
+from diffssc_runtime.runs.scans import find_scans
 
 
 def _make_scans(root: Path, n: int) -> Path:
@@ -54,7 +54,7 @@ def bench_batch(model: Path, scans: int, steps: int | None) -> dict:
     """Side-by-side timings of the three runs (see the module docstring)."""
     import ray
 
-    from diffssc_runtime.ray_run import RayOptions, ray_outcomes
+    from diffssc_runtime.runs.ray_cluster import RayOptions, ray_outcomes
 
     cpus = len(os.sched_getaffinity(0))
     options = CompletionOptions(steps=steps)

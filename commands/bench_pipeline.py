@@ -28,7 +28,7 @@ from diffssc_runtime.options import CompletionOptions
 def measure(model: str, threads: int, steps: int | None, provider: str = "cpu", precision: str = "fp32",
             cpu_arena: str = "shared", sampler: str | None = None, guidance: float | None = None) -> dict:
     """One completion of the benchmark scan in this process (the child's job)."""
-    from diffssc_runtime.dataset_run import open_model
+    from diffssc_runtime.runs.dataset import open_model
 
     scan, source = reference_scan()
     pipe = open_model(model, threads, provider, precision=precision, cpu_arena=cpu_arena)

@@ -2,7 +2,7 @@
 
 Completes one scan, a folder of scans or a whole dataset root (``sequences/SS/velodyne/``) and
 writes each scan's outputs (:mod:`diffssc_runtime.outputs`). Folder and dataset runs keep a
-journal in ``--out`` (:mod:`diffssc_runtime.journal`): a rerun resumes where a killed run
+journal in ``--out`` (:mod:`diffssc_runtime.runs.journal`): a rerun resumes where a killed run
 stopped, a rerun with other settings is refused (``--overwrite`` redoes it), and a scan that
 fails is recorded and skipped so the others still complete (``--fail-fast`` stops instead); the
 run ends with a summary and exit code 1 when any scan failed. ``--shard I/N`` completes every
@@ -16,12 +16,12 @@ import signal
 import sys
 from pathlib import Path
 
-from diffssc_runtime.dataset_run import RunSpec, run_scans
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.files import check_writable_dir
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.options import CompletionOptions
-from diffssc_runtime.scans import Shard, check_out_not_input, find_scans
+from diffssc_runtime.runs.dataset import RunSpec, run_scans
+from diffssc_runtime.runs.scans import Shard, check_out_not_input, find_scans
 
 
 def completion_options(args: argparse.Namespace) -> CompletionOptions:
@@ -69,7 +69,7 @@ def complete_main(args: argparse.Namespace) -> int:
     _stop_on_sigterm()
     outcomes = None
     if args.ray is not None:
-        from diffssc_runtime.ray_run import RayOptions, ray_outcomes
+        from diffssc_runtime.runs.ray_cluster import RayOptions, ray_outcomes
 
         outcomes = ray_outcomes(spec, RayOptions(address=args.ray or None, actors=args.actors))
     elif args.actors is not None:

@@ -2,7 +2,7 @@
 truth, and the statistics of a synthetic set against a real one.
 
 ``data synth``: sequence k uses seed S + k and folder ``sequences/{first_sequence + k:02d}``; the
-ground truth (:mod:`diffssc_runtime.groundtruth`) is generated for each unless ``--no-gt``.
+ground truth (:mod:`diffssc_runtime.scoring.groundtruth`) is generated for each unless ``--no-gt``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 from diffssc_runtime.config_base import merge_config
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
+from diffssc_runtime.scoring.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth.lidar import LidarConfig
 from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 
@@ -74,8 +74,8 @@ def gt_main(args: argparse.Namespace) -> int:
 
 def compare_main(args: argparse.Namespace) -> int:
     """``diffssc data compare SYNTH_ROOT REAL_ROOT --out DIR [--scans N] [--no-png]``."""
-    from diffssc_runtime.data_compare import compare_table, write_report
-    from diffssc_runtime.scan_statistics import root_statistics
+    from diffssc_runtime.scoring.data_compare import compare_table, write_report
+    from diffssc_runtime.scoring.scan_statistics import root_statistics
 
     if args.scans < 0:
         raise InputError(f"--scans must be >= 0 (0: every scan), got {args.scans}")

@@ -13,14 +13,14 @@ import json
 import time
 from pathlib import Path
 
-from diffssc_runtime.evaluate import evaluate
-from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.io.files import atomic_write_bytes
 from diffssc_runtime.io.kitti import read_scan
 from diffssc_runtime.model.shipped import shipped_model
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.outputs import output_paths, write_outputs
 from diffssc_runtime.pipeline import Pipeline
+from diffssc_runtime.scoring.evaluate import evaluate
+from diffssc_runtime.scoring.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth import SPLIT_SEEDS
 from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 

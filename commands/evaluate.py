@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from diffssc_runtime.evaluate import evaluate
+from diffssc_runtime.scoring.evaluate import evaluate
 
 
 def format_table(result: dict[str, object]) -> str:
@@ -37,7 +37,7 @@ def evaluate_segmenter_main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from diffssc_runtime.pipeline import Pipeline
-    from diffssc_runtime.segmenter_eval import format_scores, score_segmenter
+    from diffssc_runtime.scoring.segmenter import format_scores, score_segmenter
 
     pipe = Pipeline.from_dir(args.model, args.threads)
     result = score_segmenter(pipe, Path(args.root), args.scans)

@@ -38,7 +38,7 @@ __all__ = ["bench_train", "bench_train_main", "bench_data"]
 
 def bench_data(base: Path) -> Path:
     """A one-sequence synthetic dataset (6 full-resolution frames, GT for frames 0 and 5)."""
-    from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
+    from diffssc_runtime.scoring.groundtruth import GroundTruthConfig, build_ground_truth
     from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 
     write_sequence(base, "00", SynthConfig(seed=0, frames=6))

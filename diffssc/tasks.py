@@ -24,9 +24,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from diffssc_runtime import metrics
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.refinement import propagate
+from diffssc_runtime.scoring import metrics
 
 from .config import TRAIN_TASKS, Config, TrainConfig
 from .data import KittiFrames, diffusion_batch, refiner_batch, segmenter_batch
@@ -45,7 +45,7 @@ def _per_scan(x: Tensor, sizes: list[int]) -> list[Tensor]:
 
 
 def _ssc_scores(points: np.ndarray, labels: np.ndarray, item: dict[str, Any], root: Path) -> dict[str, float]:
-    """Completion IoU / mIoU in V_kitti against the frame's SSC voxels (runtime/metrics.py) and
+    """Completion IoU / mIoU in V_kitti against the frame's SSC voxels (runtime/scoring/metrics.py) and
     the Chamfer distance to its GT points; {} when the frame has no voxel files."""
     from diffssc_runtime.io import classes, ssc
 

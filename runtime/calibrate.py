@@ -23,14 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
-from . import metrics
 from .errors import InputError
-from .evaluate import find_gt_frames, load_gt
 from .io import kitti, ssc
 from .io.classes import NUM_CLASSES
 from .io.ssc import Volume
 from .options import CompletionOptions
 from .pipeline import Pipeline
+from .scoring import metrics
+from .scoring.evaluate import find_gt_frames, load_gt
 from .support_gate import SupportGateConfig
 
 #: Candidate support radii (metres); ``inf`` = unlimited.

@@ -29,7 +29,7 @@ import numpy as np
 
 from .errors import DiffsscError
 from .io import classes, npz, ply, ssc
-from .metrics import voxelize_prediction
+from .scoring.metrics import voxelize_prediction
 
 if TYPE_CHECKING:
     from .pipeline import Completion

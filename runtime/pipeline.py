@@ -37,12 +37,12 @@ from .logits import labels_to_logits, softmax
 from .model.sessions import GraphSession, SessionOptions, load_sessions
 from .options import CompletionOptions
 from .refinement import propagate
+from .runs.scans import check_distinct, check_scan_array
 from .sampling.distillation import off_distillation
 from .sampling.guided import GuidedDenoiser
 from .sampling.loop import make_w_diag, residual_sample, seeded_noise
 from .sampling.samplers import SamplerConfig, make_sampler
 from .sampling.schedules import NoiseSchedule, ScheduleConfig
-from .scans import check_distinct, check_scan_array
 from .sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
 from .sparse.neighbours import NearestIndex
 from .sparse.pyramid import PyramidLayout

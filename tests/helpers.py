@@ -13,7 +13,7 @@ from diffssc.config import Config, load_config
 
 def synth_root(base: Path) -> Path:
     """Two 6-frame synthetic sequences (GT points for frames 0 and 5), generated once."""
-    from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
+    from diffssc_runtime.scoring.groundtruth import GroundTruthConfig, build_ground_truth
     from diffssc_runtime.synth.lidar import LidarConfig
     from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
 

@@ -280,7 +280,7 @@ def test_five_million_point_scan_is_subsampled_before_it_costs_memory(reference,
 
 @pytest.mark.slow
 def test_dataset_root_lists_every_sequence(reference, tmp_path):
-    from diffssc_runtime.scans import find_scans
+    from diffssc_runtime.runs.scans import find_scans
 
     root = tmp_path / "data"
     _folder(root, 2, "00")

@@ -14,7 +14,7 @@ from diffssc.augment import AugmentConfig, augment_scan, ring_ids
 from diffssc.cli import main
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io import classes
-from diffssc_runtime.scan_statistics import ScanStatistics
+from diffssc_runtime.scoring.scan_statistics import ScanStatistics
 from diffssc_runtime.synth.lidar import REMISSION_LUT, LidarConfig, draw_remission
 from diffssc_runtime.synth.scene import RAW
 

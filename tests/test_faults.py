@@ -18,8 +18,8 @@ from helpers import journal_records, output_bytes, scan_folder, small_scan
 
 from diffssc.cli import main
 from diffssc_runtime.io import kitti
-from diffssc_runtime.journal import Journal
-from diffssc_runtime.run_lock import RunLock
+from diffssc_runtime.runs.journal import Journal
+from diffssc_runtime.runs.lock import RunLock
 
 
 def _args(model: Path, src: Path, out: Path, *extra: str) -> list[str]:

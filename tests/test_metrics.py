@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from diffssc_runtime import metrics
 from diffssc_runtime.io.ssc import Volume
+from diffssc_runtime.scoring import metrics
 
 
 def test_known_iou_miou() -> None:

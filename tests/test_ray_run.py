@@ -19,10 +19,10 @@ from helpers import processes_with  # noqa: E402
 from helpers import scan_folder as _folder  # noqa: E402
 from helpers import temporaries as _temporaries  # noqa: E402
 
-from diffssc_runtime.dataset_run import RunSpec, run_scans  # noqa: E402
 from diffssc_runtime.options import CompletionOptions  # noqa: E402
-from diffssc_runtime.ray_run import RayOptions, ray_outcomes  # noqa: E402
-from diffssc_runtime.scans import find_scans  # noqa: E402
+from diffssc_runtime.runs.dataset import RunSpec, run_scans  # noqa: E402
+from diffssc_runtime.runs.ray_cluster import RayOptions, ray_outcomes  # noqa: E402
+from diffssc_runtime.runs.scans import find_scans  # noqa: E402
 
 OPTIONS = CompletionOptions(steps=2, seed=5)
 

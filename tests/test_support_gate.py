@@ -13,12 +13,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import cKDTree
 
-from diffssc_runtime import metrics
 from diffssc_runtime.calibrate import RADIUS_GRID, fit_radii, frame_confusion, gate_frame, gated_scores
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.classes import CLASS_NAMES, NUM_CLASSES
 from diffssc_runtime.io.ssc import Volume
 from diffssc_runtime.options import CompletionOptions
+from diffssc_runtime.scoring import metrics
 from diffssc_runtime.support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask, write_gate
 
 CAR, ROAD, POLE = CLASS_NAMES.index("car"), CLASS_NAMES.index("road"), CLASS_NAMES.index("pole")

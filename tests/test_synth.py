@@ -10,9 +10,9 @@ import pytest
 
 from diffssc_commands.data import synth_main
 from diffssc_runtime.errors import InputError
-from diffssc_runtime.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.io import classes, kitti, ssc
 from diffssc_runtime.io.poses import lidar_to_camera_poses, write_calib, write_poses
+from diffssc_runtime.scoring.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth import SPLIT_SEEDS
 from diffssc_runtime.synth.lidar import LidarConfig, raycast, simulate_scan
 from diffssc_runtime.synth.scene import RAW, SYNTH_CLASSES, SceneBuilder

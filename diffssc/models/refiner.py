@@ -64,6 +64,6 @@ def nearest_sq_dist(a: Tensor, b: Tensor, chunk: int = 2048) -> Tensor:
 def squared_chamfer_distance(a: Tensor, b: Tensor, chunk: int = 2048) -> Tensor:
     """Symmetric Chamfer distance of SQUARED distances, ``mean_a min_b |a-b|^2 + mean_b min_a
     |a-b|^2`` (m^2; pytorch3d's default reduction, without pytorch3d): the refiner's training
-    loss. Not the evaluation metric ``diffssc_runtime.metrics.chamfer_distance`` (LiDiff's
+    loss. Not the evaluation metric ``diffssc_runtime.scoring.metrics.chamfer_distance`` (LiDiff's
     ``0.5 (mean_a min_b |a-b| + mean_b min_a |a-b|)``, metres), hence the name."""
     return nearest_sq_dist(a, b, chunk).mean() + nearest_sq_dist(b, a, chunk).mean()

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io import files, kitti, npz, ply
+from ..errors import InputError
+from ..io import files, kitti, npz, ply
 
 SCAN_SUFFIXES = (".bin", ".ply", ".npz")
 

@@ -16,7 +16,7 @@ redone). A rerun with other settings is refused unless ``overwrite``; a journal 
 completed scan locks nothing (it is replaced). A journal whose first record is not its header is
 refused: the settings its scans were made with are unknown.
 
-One run at a time writes a journal: :mod:`.run_lock` holds ``JOURNAL.lock`` from :meth:`Journal.open`
+One run at a time writes a journal: :mod:`.lock` holds ``JOURNAL.lock`` from :meth:`Journal.open`
 to :meth:`Journal.close`.
 """
 
@@ -29,11 +29,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .config_base import differences
-from .errors import InputError
-from .io.disk import disk_full_error, is_disk_full
-from .io.files import atomic_write_bytes
-from .run_lock import RunLock, holder, is_locked
+from ..config_base import differences
+from ..errors import InputError
+from ..io.disk import disk_full_error, is_disk_full
+from ..io.files import atomic_write_bytes
+from .lock import RunLock, holder, is_locked
 
 FORMAT = 1
 PATTERN = "journal*.jsonl"

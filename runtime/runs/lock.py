@@ -16,8 +16,8 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import InputError
-from .io.disk import disk_full_error, is_disk_full
+from ..errors import InputError
+from ..io.disk import disk_full_error, is_disk_full
 
 try:
     import fcntl

@@ -35,13 +35,13 @@ from typing import Any
 
 import numpy as np
 
-from .config_base import ConfigSection
-from .errors import InputError
-from .io import classes, kitti, npz, ssc
-from .io.files import atomic_write_bytes
-from .io.poses import transform_points
-from .io.ssc import V_KITTI, V_PANO, Volume
-from .sparse.voxelize import grid_cells
+from ..config_base import ConfigSection
+from ..errors import InputError
+from ..io import classes, kitti, npz, ssc
+from ..io.files import atomic_write_bytes
+from ..io.poses import transform_points
+from ..io.ssc import V_KITTI, V_PANO, Volume
+from ..sparse.voxelize import grid_cells
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Scale-out of a dataset run on Ray (the optional ``cluster`` extra; never imported by the base
 runtime).
 
-One :class:`~diffssc_runtime.dataset_run.ScanWorker` per Ray actor: the onnxruntime sessions
+One :class:`~diffssc_runtime.runs.dataset.ScanWorker` per Ray actor: the onnxruntime sessions
 load once per actor and every actor completes scans with ``--threads`` intra-op threads. Actors
 write the outputs (atomically, on a file system the driver shares: the local disk, or NFS /
 Lustre on a cluster); the driver alone writes the journal, so the files and the journal are
@@ -18,9 +18,9 @@ import warnings
 from dataclasses import dataclass
 from typing import Any, Iterator
 
-from .config_base import is_integer
-from .dataset_run import RunSpec, ScanOutcome, ScanWorker
-from .errors import DiffsscError, InputError
+from ..config_base import is_integer
+from ..errors import DiffsscError, InputError
+from .dataset import RunSpec, ScanOutcome, ScanWorker
 from .scans import ScanItem
 
 #: Restarts of a dead actor and retries of its scan before the scan is recorded as failed.

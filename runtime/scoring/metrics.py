@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
-from .io.classes import CLASS_NAMES, NUM_CLASSES, SSC_IGNORE, UNLABELED, learning_map
-from .io.ssc import Volume, voxelize_labels
-from .sparse.neighbours import NearestIndex
+from ..errors import InputError
+from ..io.classes import CLASS_NAMES, NUM_CLASSES, SSC_IGNORE, UNLABELED, learning_map
+from ..io.ssc import Volume, voxelize_labels
+from ..sparse.neighbours import NearestIndex
 
 _EPS = float(np.finfo(np.float32).eps)
 

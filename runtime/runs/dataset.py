@@ -4,7 +4,7 @@
 these settings, removes what a killed run left half-written, completes the others and records
 each outcome, going on past a scan that fails (``keep_going``) so one bad file never stops a
 dataset. Completing is done by a :class:`ScanWorker` (one loaded ``Pipeline``), in this process
-or, with :mod:`.ray_run`, one per Ray actor; both write the same bytes and the same journal.
+or, with :mod:`.ray_cluster`, one per Ray actor; both write the same bytes and the same journal.
 """
 
 from __future__ import annotations
@@ -20,18 +20,18 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from .errors import DiffsscError, InputError
-from .io import kitti
-from .io.disk import DiskFullError, check_free_space
-from .io.files import remove_stale_temporaries
+from ..errors import DiffsscError, InputError
+from ..io import kitti
+from ..io.disk import DiskFullError, check_free_space
+from ..io.files import remove_stale_temporaries
+from ..lidiff.manifest import FORMAT as LIDIFF_FORMAT
+from ..lidiff.manifest import is_lidiff_model
+from ..options import CompletionOptions
+from ..outputs import output_kinds, output_paths, remove_outputs, write_outputs
+from ..pipeline import Pipeline
+from ..support_gate import read_gate
 from .journal import Journal, file_identity
-from .lidiff.manifest import FORMAT as LIDIFF_FORMAT
-from .lidiff.manifest import is_lidiff_model
-from .options import CompletionOptions
-from .outputs import output_kinds, output_paths, remove_outputs, write_outputs
-from .pipeline import Pipeline
 from .scans import ScanItem, read_points
-from .support_gate import read_gate
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,7 @@ def open_model(model_dir: str | Path, threads: int | None = None, provider: str 
     """The pipeline of a model folder: a ``Pipeline`` for a diffssc export, a ``LidiffPipeline``
     (the same interface) for imported LiDiff-family weights (``diffssc import lidiff``)."""
     if is_lidiff_model(model_dir):
-        from .lidiff.pipeline import LidiffPipeline
+        from ..lidiff.pipeline import LidiffPipeline
 
         return LidiffPipeline.from_dir(model_dir, threads, provider, precision=precision,  # type: ignore[return-value]
                                        cpu_arena=cpu_arena)

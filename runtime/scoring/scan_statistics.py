@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .io import classes, kitti
+from ..io import classes, kitti
 
 RANGE_BINS = np.array([0.0, 5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 80.0])  # metres
 REMISSION_BINS = np.linspace(0.0, 1.0, 41)
@@ -166,7 +166,7 @@ def dataset_scans(root: Path, max_scans: int) -> list[tuple[Path, Path | None]]:
 
 def root_statistics(root: Path, max_scans: int = 0) -> ScanStatistics:
     """:class:`ScanStatistics` of (up to ``max_scans``) scans of a dataset root."""
-    from .errors import InputError
+    from ..errors import InputError
 
     items = dataset_scans(Path(root), max_scans)
     if not items:

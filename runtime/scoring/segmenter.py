@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
+from ..io import classes, kitti
 from . import metrics
-from .errors import InputError
-from .io import classes, kitti
 from .scan_statistics import dataset_scans
 
 

@@ -28,12 +28,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
+from ..io import classes, files, npz, ply, ssc
+from ..io.classes import NUM_CLASSES
+from ..io.ssc import Volume
+from ..outputs import OUTPUTS, POINT_KINDS, output_paths
 from . import metrics
-from .errors import InputError
-from .io import classes, files, npz, ply, ssc
-from .io.classes import NUM_CLASSES
-from .io.ssc import Volume
-from .outputs import OUTPUTS, POINT_KINDS, output_paths
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import DiffsscError
-from .io.files import atomic_path, atomic_write_bytes
-from .render import MISSING_MATPLOTLIB
+from ..errors import DiffsscError
+from ..io.files import atomic_path, atomic_write_bytes
+from ..render import MISSING_MATPLOTLIB
 from .scan_statistics import ELEVATION_BINS, REMISSION_BINS
 
 #: The classes the plot draws remission distributions for (the most frequent real ones).
