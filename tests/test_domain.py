@@ -110,6 +110,25 @@ def test_each_augmentation_does_what_it_says():
     assert 0 <= a[:, 3].min() and a[:, 3].max() <= 1
 
 
+def test_tilt_and_translation_move_the_ground_and_keep_distances():
+    scan = small_scan(0)
+    labels = np.arange(len(scan))
+    rng = np.random.default_rng(5)
+    tilted, lab = augment_scan(scan, labels, AugmentConfig(tilt=5.0), rng)
+    np.testing.assert_allclose(np.linalg.norm(tilted[:, :3], axis=1), np.linalg.norm(scan[:, :3], axis=1), rtol=1e-5)
+    np.testing.assert_array_equal(tilted[:, 3], scan[:, 3])
+    # a tilt of at most 5 deg about the sensor moves a point by at most 2 sin(2.5 deg) sqrt(2) of its range
+    moved = np.linalg.norm(tilted[:, :3] - scan[:, :3], axis=1)
+    assert 0 < moved.max() <= 2 * np.sin(np.radians(2.5)) * np.sqrt(2) * np.linalg.norm(scan[:, :3], axis=1).max()
+    shifted, lab = augment_scan(scan, labels, AugmentConfig(translate=0.2), np.random.default_rng(5))
+    delta = shifted[:, :3] - scan[:, :3]  # one shift for the whole scan
+    np.testing.assert_allclose(delta, np.broadcast_to(delta[0], delta.shape), atol=1e-5)
+    assert np.abs(delta[0]).max() > 0 and (lab == labels).all()
+    for bad in ({"tilt": 11.0}, {"tilt": -1.0}, {"translate": 2.5}):
+        with pytest.raises(InputError, match=f"augment.{next(iter(bad))}"):
+            AugmentConfig(**bad)
+
+
 def test_augmentations_are_for_the_segmenter_only():
     from diffssc.config import Config, load_config
 
