@@ -14,17 +14,6 @@ from diffssc_runtime.sparse.pyramid import conv_names
 
 OPSET = 20
 
-# Symbolic axis of each ConvPlan part; `{p}` is the conv prefix.
-_PLAN_AXES = {
-    "gather": "{p}_chunks",
-    "chunks": "{p}_chunks",
-    "pairs": "{p}_pairs",
-    "blocks": None,  # static [B, K + 1]
-    "spans": None,  # static length B + 1
-    "unperm": "{p}_rows",
-}
-
-
 def pyramid_axes(levels: int, points_axis: str = "num_points") -> dict[str, dict[int, str]]:
     """Symbolic axes of every pyramid tensor: ``{name: {axis: symbol}}``."""
     axes: dict[str, dict[int, str]] = {
@@ -34,9 +23,7 @@ def pyramid_axes(levels: int, points_axis: str = "num_points") -> dict[str, dict
     }
     for prefix in conv_names(levels):
         for part in ConvPlan.PARTS:
-            sym = _PLAN_AXES[part]
-            axes[f"{prefix}_{part}"] = {0: sym.format(p=prefix)} if sym else {}
-        axes[f"{prefix}_gather"][1] = f"{prefix}_chunk"
+            axes[f"{prefix}_{part}"] = {i: sym.format(p=prefix) for i, sym in enumerate(ConvPlan.AXES[part]) if sym}
     return axes
 
 

@@ -8,12 +8,14 @@ import pytest
 
 from diffssc.config import NETS, Config
 from diffssc_export.graphs import GRAPH_DEFS
+from diffssc_export.specs import pyramid_axes
 from diffssc_runtime.errors import DiffsscError
 from diffssc_runtime.io import npz
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS, GRAPHS
 from diffssc_runtime.outputs import KINDS, OUTPUTS, OutputKind, output_kinds, output_paths, write_outputs
 from diffssc_runtime.pipeline import Completion
-from diffssc_runtime.sparse.pyramid import PyramidLayout
+from diffssc_runtime.sparse.plan import ConvPlan
+from diffssc_runtime.sparse.pyramid import PyramidLayout, pyramid_names
 
 
 def test_graph_registry_is_the_runtime_schema_and_the_config_sections():
@@ -38,6 +40,24 @@ def _completion(n: int = 50) -> Completion:
     labels = rng.integers(0, 20, n)
     probs = np.eye(20, dtype=np.float32)[labels]
     return Completion(pts, labels, probs, pts, labels, None, settings={"sampler": "ddim", "steps": 1})
+
+
+def test_the_conv_plan_names_its_parts_and_their_axes_once():
+    """``ConvPlan`` is the one list of a conv's tensors: its fields, graph input names and symbolic
+    axes; the export's axes and the pyramid's input names are read from it."""
+    from dataclasses import fields
+
+    assert len(ConvPlan.PARTS) == len(fields(ConvPlan)) and set(ConvPlan.AXES) == set(ConvPlan.PARTS)
+    axes = pyramid_axes(2)
+    names = pyramid_names(2)
+    assert set(axes) == set(names)
+    assert axes["subm_s1_gather"] == {0: "subm_s1_chunks", 1: "subm_s1_chunk"} and axes["subm_s1_blocks"] == {}
+    plan = ConvPlan(*(np.full((2,) * len(ConvPlan.AXES[p]), i, np.int64) for i, p in enumerate(ConvPlan.PARTS)))
+    arrays = plan.as_arrays()
+    assert list(arrays) == list(ConvPlan.PARTS)
+    assert [int(a.flat[0]) for a in arrays.values()] == list(range(len(ConvPlan.PARTS)))  # field order = PARTS order
+    back = ConvPlan.from_arrays({f"c_{k}": v for k, v in arrays.items()}, "c_")
+    assert all(np.array_equal(getattr(back, f.name), getattr(plan, f.name)) for f in fields(ConvPlan))
 
 
 def test_output_paths_follow_the_registry(tmp_path):

@@ -7,7 +7,7 @@ The graphs only Gather, MatMul, ReduceSum, Concat and CumSum over these tensors 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -64,10 +64,23 @@ class ConvPlan:
     spans: np.ndarray
     unperm: np.ndarray
 
+    #: The graph input name of each tensor (``{conv}_{part}``), in the fields' order.
     PARTS = ("gather", "chunks", "pairs", "blocks", "spans", "unperm")
 
+    #: Which axes of each part vary with the cloud, as the exported graphs name them (``{p}``: the
+    #: conv's prefix); ``None`` is a static axis (``blocks`` ``[B, K + 1]``, ``spans`` ``[B + 1]``:
+    #: the part count is fixed at export).
+    AXES = {
+        "gather": ("{p}_chunks", "{p}_chunk"),
+        "chunks": ("{p}_chunks",),
+        "pairs": ("{p}_pairs",),
+        "blocks": (None, None),
+        "spans": (None,),
+        "unperm": ("{p}_rows",),
+    }
+
     def as_arrays(self) -> dict[str, np.ndarray]:
-        return dict(zip(self.PARTS, (self.gather, self.chunk_offset, self.pairs, self.blocks, self.spans, self.unperm)))
+        return dict(zip(self.PARTS, (getattr(self, f.name) for f in fields(self))))
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "") -> "ConvPlan":
