@@ -160,7 +160,7 @@ class _Oracle:
 
 def test_segmenter_scores_by_hand(tmp_path):
     from diffssc_runtime.io import kitti
-    from diffssc_runtime.segmenter_eval import score_segmenter
+    from diffssc_runtime.scoring.segmenter import score_segmenter
 
     seq = tmp_path / "sequences" / "00"
     scan = np.zeros((4, 4), np.float32)
@@ -191,8 +191,9 @@ def test_the_shipped_segmenter_on_the_real_scans(kitti_full, capsys):
         assert s["accuracy"] >= SHIPPED_ACCURACY and s["miou"] >= SHIPPED_MIOU, s
 
 
-#: What the shipped segmenter scores at least on each real scan (README, "The real scan").
-SHIPPED_ACCURACY, SHIPPED_MIOU = 64.0, 28.5
+#: What the shipped segmenter scores at least on each real scan (README, "The real scan"): the
+#: bars of the real-scan issue (1.2 scores 73.8-74.2 % / 39.9-41.7 %).
+SHIPPED_ACCURACY, SHIPPED_MIOU = 70.0, 30.0
 
 
 # -- the world's sensor and street options ---------------------------------------------------
@@ -218,7 +219,7 @@ def test_a_world_with_curbs_and_hedges(tmp_path):
                 azimuth_steps=800, no_gt=True, world=str(world))
     assert synth_main(argparse.Namespace(**args)) == 0
     assert synth_main(argparse.Namespace(**{**args, "out": str(tmp_path / "flat"), "world": None})) == 0
-    from diffssc_runtime.scan_statistics import root_statistics
+    from diffssc_runtime.scoring.scan_statistics import root_statistics
 
     curbs = root_statistics(tmp_path / "w").summary()["classes"]
     flat = root_statistics(tmp_path / "flat").summary()["classes"]

@@ -3,14 +3,19 @@
 # (DATA, sequences 00-05) and the same six seeds in the segmenter's world (world_segmenter.json:
 # the measured remission of real scans, the HDL-64E's two laser blocks, curbs, hedges, trees,
 # vegetation lots, porous foliage; docs/data.md), written as sequences 20-25. Both go into one
-# dataset root of links, RUNS/segmenter_data. Resumable.
+# dataset root of links, RUNS/segmenter_data. Two stages, each resumable, 1 thread:
+#   1. configs/synth-cpu-segmenter.json: 3000 steps from scratch with the light augmentations
+#      (yaw rotation, flips, scale 0.05, remission jitter 0.03 and gain 0.1), about 33 min;
+#   2. configs/synth-cpu-segmenter-tilt.json: 1200 steps from stage 1 (lr 1e-3) with roll / pitch
+#      tilt 2 deg and a global shift of sigma 0.1 m added, about 13 min. The shipped segmenter
+#      (1.2) is stage 2: RUNS/synth-cpu-segmenter-tilt/segmenter.
 # Usage: models/diffssc-synth-cpu/segmenter.sh DATA RUNS   (then export as in the model card)
 set -euo pipefail
 DATA=$(realpath "${1:?dataset root of train.sh}")
 RUNS=$(realpath "${2:?folder for the training runs}")
 HERE=$(dirname "$(realpath "$0")")
 DIFFSSC=${DIFFSSC:-diffssc}
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}  # the shipped runs: 1 thread (float-level differences across counts)
 WORLD=$RUNS/segmenter_world
 MIX=$RUNS/segmenter_data/sequences
 mkdir -p "$MIX"
@@ -20,6 +25,13 @@ for s in 0 1 2 3 4 5; do
   ln -sfn "$DATA/sequences/0$s" "$MIX/0$s"
   ln -sfn "$WORLD/sequences/2$s" "$MIX/2$s"
 done
-out=$RUNS/synth-cpu-segmenter/segmenter resume=()
-[ -f "$out/checkpoints/latest.json" ] && resume=(--resume)
-$DIFFSSC train segmenter --config "$HERE/configs/synth-cpu-segmenter.json" --data "$RUNS/segmenter_data" --out "$out" "${resume[@]}"
+stage() {  # config run-name [train args]: one resumable training run on the two worlds
+  local cfg=$1 out=$RUNS/$2/segmenter resume=()
+  shift 2
+  [ -f "$out/checkpoints/latest.json" ] && resume=(--resume)
+  $DIFFSSC train segmenter --config "$HERE/configs/$cfg.json" --data "$RUNS/segmenter_data" --out "$out" "${resume[@]}" "$@"
+}
+stage synth-cpu-segmenter synth-cpu-segmenter
+init=()
+[ -f "$RUNS/synth-cpu-segmenter-tilt/segmenter/checkpoints/latest.json" ] || init=(--init "$RUNS/synth-cpu-segmenter/segmenter")
+stage synth-cpu-segmenter-tilt synth-cpu-segmenter-tilt "${init[@]}"
