@@ -18,6 +18,7 @@ import numpy as np
 
 from diffssc_runtime.config_base import ConfigSection
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.io.poses import rotation_rpy
 
 #: Width of the elevation bins beam dropout treats as one ring (degrees): HDL-64E rings are
 #: 0.33-0.5 deg apart.
@@ -124,10 +125,7 @@ def _move(scan: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> Non
         scan[:, :3] *= rng.uniform(1.0 - cfg.scale, 1.0 + cfg.scale)
     if cfg.tilt:
         roll, pitch = np.radians(rng.uniform(-cfg.tilt, cfg.tilt, 2))
-        cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-        rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
-        ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
-        scan[:, :3] = scan[:, :3] @ (ry @ rx).T.astype(np.float32)  # [N, 3]
+        scan[:, :3] = scan[:, :3] @ rotation_rpy(roll, pitch, 0.0).T.astype(np.float32)  # [N, 3]
     if cfg.translate:
         scan[:, :3] += rng.normal(0.0, cfg.translate, 3).astype(np.float32)
 

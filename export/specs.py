@@ -14,6 +14,7 @@ from diffssc_runtime.sparse.pyramid import conv_names
 
 OPSET = 20
 
+
 def pyramid_axes(levels: int, points_axis: str = "num_points") -> dict[str, dict[int, str]]:
     """Symbolic axes of every pyramid tensor: ``{name: {axis: symbol}}``."""
     axes: dict[str, dict[int, str]] = {

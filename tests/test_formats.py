@@ -267,3 +267,15 @@ def test_real_files_read_as_the_api_does(kitti_sample: Path) -> None:
     np.testing.assert_array_equal(inst, raw >> 16)
     ids, counts = np.unique(sem, return_counts=True)
     assert dict(zip(ids.tolist(), counts.tolist())) == {0: 2, 50: 25, 52: 1, 70: 17, 71: 3, 80: 2}
+
+
+def test_rotation_rpy_is_a_proper_rotation_and_broadcasts():
+    from diffssc_runtime.io.poses import rotation_rpy
+
+    r = rotation_rpy(np.array([0.1, -0.2]), 0.05, np.array([0.0, 1.0]))  # [2, 3, 3]
+    assert r.shape == (2, 3, 3)
+    np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0)
+    a = 0.3
+    np.testing.assert_allclose(rotation_rpy(0.0, 0.0, a), [[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    np.testing.assert_allclose(rotation_rpy(a, 0.0, 0.0) @ [0, 1, 0], [0, np.cos(a), np.sin(a)])  # roll about x

@@ -14,6 +14,18 @@ from ..errors import InputError
 from .files import PathLike, atomic_write_bytes, read_bytes
 
 
+def rotation_rpy(roll: np.ndarray | float, pitch: np.ndarray | float, yaw: np.ndarray | float) -> np.ndarray:
+    """``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)`` ``[..., 3, 3]`` float64 (radians; the arguments
+    broadcast): a sensor's roll about x, pitch about y and yaw about z, as poses compose them."""
+    roll, pitch, yaw = np.broadcast_arrays(*(np.asarray(v, np.float64) for v in (roll, pitch, yaw)))
+    cy, sy, cr, sr, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
+    shape = roll.shape + (3, 3)
+    rz = np.zeros(shape); rz[..., 0, 0] = cy; rz[..., 0, 1] = -sy; rz[..., 1, 0] = sy; rz[..., 1, 1] = cy; rz[..., 2, 2] = 1
+    ry = np.zeros(shape); ry[..., 0, 0] = cp; ry[..., 0, 2] = sp; ry[..., 2, 0] = -sp; ry[..., 2, 2] = cp; ry[..., 1, 1] = 1
+    rx = np.zeros(shape); rx[..., 1, 1] = cr; rx[..., 1, 2] = -sr; rx[..., 2, 1] = sr; rx[..., 2, 2] = cr; rx[..., 0, 0] = 1
+    return rz @ ry @ rx
+
+
 def read_calib(path: PathLike) -> dict[str, np.ndarray]:
     """Parse `calib.txt` -> {key: [12] float64} (P0..P3, Tr)."""
     text = read_bytes(path, "calibration").decode("ascii", errors="replace")

@@ -16,6 +16,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..io.poses import rotation_rpy
+
 # raw SemanticKITTI ids used by the generator
 RAW = {
     "car": 10, "bicycle": 11, "motorcycle": 15, "truck": 18, "other-vehicle": 20, "person": 30,
@@ -148,12 +150,7 @@ class EgoPath:
         phase = rng.uniform(0, 2 * np.pi, 2)
         roll = np.deg2rad(tilt_deg) * np.sin(0.9 * t + phase[0])
         pitch = np.deg2rad(tilt_deg) * np.sin(0.7 * t + phase[1])
-        cy, sy, cr, sr, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-        m = len(t)
-        rz = np.zeros((m, 3, 3)); rz[:, 0, 0] = cy; rz[:, 0, 1] = -sy; rz[:, 1, 0] = sy; rz[:, 1, 1] = cy; rz[:, 2, 2] = 1
-        ry = np.zeros((m, 3, 3)); ry[:, 0, 0] = cp; ry[:, 0, 2] = sp; ry[:, 2, 0] = -sp; ry[:, 2, 2] = cp; ry[:, 1, 1] = 1
-        rx = np.zeros((m, 3, 3)); rx[:, 1, 1] = cr; rx[:, 1, 2] = -sr; rx[:, 2, 1] = sr; rx[:, 2, 2] = cr; rx[:, 0, 0] = 1
-        poses = np.tile(np.eye(4), (m, 1, 1))  # [M, 4, 4]
-        poses[:, :3, :3] = rz @ ry @ rx
+        poses = np.tile(np.eye(4), (len(t), 1, 1))  # [M, 4, 4]
+        poses[:, :3, :3] = rotation_rpy(roll, pitch, yaw)
         poses[:, 0, 3], poses[:, 1, 3], poses[:, 2, 3] = x, y, self.height
         return poses
