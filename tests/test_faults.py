@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from helpers import journal_records, output_bytes, scan_folder, small_scan
 
 from diffssc.cli import main
 from diffssc_runtime.io import kitti
+from diffssc_runtime.io.files import check_writable_dir
 from diffssc_runtime.runs.journal import Journal
 from diffssc_runtime.runs.lock import RunLock
 
@@ -63,6 +65,27 @@ def test_a_second_run_into_a_held_journal_is_refused_naming_the_holder(reference
         held.release()
     assert main(_args(reference["model"], reference["src"], out)) == 0  # the lock is free again
     assert output_bytes(out) == reference["files"]
+
+
+def test_runs_probing_one_out_at_once_never_call_it_unwritable(tmp_path):
+    # Two runs started at once into one --out: each proves the folder writable before the lock
+    # decides who runs; a probe shared by name let one run delete the other's and exit "not writable".
+    errors: list[Exception] = []
+
+    def probe() -> None:
+        for _ in range(200):
+            try:
+                check_writable_dir(tmp_path / "out", "--out")
+            except Exception as exc:  # noqa: BLE001 - any failure is the defect
+                errors.append(exc)
+
+    threads = [threading.Thread(target=probe) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert list((tmp_path / "out").iterdir()) == []
 
 
 @pytest.mark.slow

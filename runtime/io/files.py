@@ -12,6 +12,7 @@ import contextlib
 import os
 import re
 import secrets
+import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
 
@@ -67,9 +68,10 @@ def check_writable_dir(folder: str | os.PathLike, flag: str) -> None:
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / ".diffssc_write_test"
-        probe.write_bytes(b"")
-        probe.unlink()
+        # A name of this process's own: two runs started at once into one folder must not
+        # remove each other's probe (the loser would read "not writable" instead of the lock's refusal).
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".diffssc_write_test.", delete=True):
+            pass
     except OSError as exc:
         raise InputError(f"{flag} {folder} is not writable ({exc.strerror}); choose another {flag}") from exc
 
