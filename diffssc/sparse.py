@@ -14,6 +14,7 @@ Functional code first (docs/design.md, habit 4), thin modules after. Weights are
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
@@ -34,20 +35,22 @@ def _bounds(blocks: Tensor) -> list[int]:
 def sparse_conv_eager(
     x: Tensor,  # [N_in, C_in]
     weight: Tensor,  # [K, C_in, C_out]
-    gather: Tensor,  # [S / chunk, chunk] padded pair slots -> input row, part after part
-    chunks: Tensor,  # [S / chunk] kernel offset per chunk
-    pairs: Tensor,  # [P] pair slots (from the part's first) grouped by output row, in block order
-    blocks: Tensor,  # [B, K + 1] block boundaries in `pairs` of each part
-    spans: Tensor,  # [B + 1] part boundaries in the chunks
-    unperm: Tensor,  # [N_out] block position of each output row
+    plan: Sequence[Tensor],  # the conv's ConvPlan tensors, in ConvPlan.PARTS order
 ) -> Tensor:
     """Sparse convolution ``out[o] = sum_(i, k) W_k x[i]`` over the pairs of a ``ConvPlan``.
+
+    ``plan`` holds, in ``ConvPlan.PARTS`` order: ``gather`` [S / chunk, chunk] (padded pair slots
+    -> input row, part after part), ``chunks`` [S / chunk] (kernel offset per chunk), ``pairs``
+    [P] (pair slots from the part's first, grouped by output row, in block order), ``blocks``
+    [B, K + 1] (block boundaries in ``pairs`` of each part), ``spans`` [B + 1] (part boundaries
+    in the chunks), ``unperm`` [N_out] (block position of each output row).
 
     Part by part: gather -> one batched GEMM (a chunk of pairs per kernel offset) -> per
     pair-count block, gather the contributions and ReduceSum; then restore row order. No
     scatter at all, so the result is deterministic on any thread count; one part's products
     are alive at a time (``diffssc_runtime.sparse.plan.ConvPlan``).
     """
+    gather, chunks, pairs, blocks, spans, unperm = plan
     cin, cout = weight.shape[1], weight.shape[2]
     spans_at = _bounds(spans)
     parts = []
@@ -70,30 +73,25 @@ def sparse_conv_eager(
 
 
 @torch.library.custom_op("diffssc::sparse_conv", mutates_args=())
-def _sparse_conv_op(
-    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, spans: Tensor,
-    unperm: Tensor,
-) -> Tensor:
+def _sparse_conv_op(x: Tensor, weight: Tensor, plan: list[Tensor]) -> Tensor:
     """One opaque node per conv for ``torch.export``; ``diffssc_export.onnx_ops`` translates it
     into standard ONNX ops (Gather, MatMul, Slice, ReduceSum, Concat)."""
-    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, spans, unperm)
+    return sparse_conv_eager(x, weight, plan)
 
 
 @_sparse_conv_op.register_fake
-def _sparse_conv_fake(x, weight, gather, chunks, pairs, blocks, spans, unperm):  # noqa: ANN001, ANN202
+def _sparse_conv_fake(x, weight, plan):  # noqa: ANN001, ANN202
+    unperm = plan[ConvPlan.PARTS.index("unperm")]  # [N_out]
     return x.new_empty((unperm.shape[0], weight.shape[2]))
 
 
-def sparse_conv(
-    x: Tensor, weight: Tensor, gather: Tensor, chunks: Tensor, pairs: Tensor, blocks: Tensor, spans: Tensor,
-    unperm: Tensor,
-) -> Tensor:
+def sparse_conv(x: Tensor, weight: Tensor, plan: Sequence[Tensor]) -> Tensor:
     """``sparse_conv_eager`` (differentiable) in eager mode; under ``torch.export`` the opaque op
     ``diffssc::sparse_conv``, which keeps the data-dependent block slicing out of the tracer and
     exports in seconds instead of minutes."""
     if torch.compiler.is_exporting():
-        return _sparse_conv_op(x, weight, gather, chunks, pairs, blocks, spans, unperm)
-    return sparse_conv_eager(x, weight, gather, chunks, pairs, blocks, spans, unperm)
+        return _sparse_conv_op(x, weight, list(plan))
+    return sparse_conv_eager(x, weight, plan)
 
 
 def sparse_conv_train(
@@ -126,13 +124,13 @@ def sparse_conv_train(
 def conv_with_plan(x: Tensor, weight: Tensor, maps: Maps, prefix: str) -> Tensor:
     """The conv ``prefix`` over ``maps``: :func:`sparse_conv_train` when the maps carry the
     training index ``{prefix}_slots`` (``diffssc.data`` adds it), else :func:`sparse_conv` with
-    the plan tensors ``{prefix}_{gather,chunks,pairs,blocks,unperm}`` (export, inference,
+    the plan tensors ``ConvPlan.input_name(prefix, part)`` (export, inference,
     reference sampler)."""
     slots = maps.get(f"{prefix}_slots")
     if slots is not None and not torch.compiler.is_exporting():
-        gather, chunks, unperm = (maps[f"{prefix}_{part}"] for part in ("gather", "chunks", "unperm"))
+        gather, chunks, unperm = (maps[ConvPlan.input_name(prefix, part)] for part in ("gather", "chunks", "unperm"))
         return sparse_conv_train(x, weight, gather, chunks, slots, unperm.shape[0])
-    return sparse_conv(x, weight, *(maps[f"{prefix}_{part}"] for part in ConvPlan.PARTS))
+    return sparse_conv(x, weight, [maps[ConvPlan.input_name(prefix, part)] for part in ConvPlan.PARTS])
 
 
 def training_maps(maps: dict, levels: int) -> dict:
@@ -143,7 +141,7 @@ def training_maps(maps: dict, levels: int) -> dict:
 
     out = dict(maps)
     for prefix in conv_names(levels):
-        out[f"{prefix}_slots"] = slot_rows(ConvPlan.from_arrays(maps, f"{prefix}_"))
+        out[f"{prefix}_slots"] = slot_rows(ConvPlan.from_inputs(maps, prefix))
     return out
 
 

@@ -21,9 +21,11 @@ def _at(flat, i: int):  # noqa: ANN001, ANN202
     return op.Slice(flat, op.Constant(value_ints=[i]), op.Constant(value_ints=[i + 1]))
 
 
-def sparse_conv_onnx(x, weight, gather, chunks, pairs, blocks, spans, unperm):  # noqa: ANN001, ANN201
-    """Translation of ``diffssc::sparse_conv`` (onnxscript traced function); the part count
-    ``B`` is the static first axis of ``blocks`` (one part: the slices of ``gather`` are left out)."""
+def sparse_conv_onnx(x, weight, plan):  # noqa: ANN001, ANN201
+    """Translation of ``diffssc::sparse_conv`` (onnxscript traced function); ``plan``: the conv's
+    plan inputs in ``ConvPlan.PARTS`` order. The part count ``B`` is the static first axis of
+    ``blocks`` (one part: the slices of ``gather`` are left out)."""
+    gather, chunks, pairs, blocks, spans, unperm = plan
     num_k, cin, cout = (int(d) for d in weight.shape)
     num_parts = int(blocks.shape[0])
     flat_blocks = op.Reshape(blocks, op.Constant(value_ints=[-1]))  # [B (K + 1)]

@@ -48,6 +48,7 @@ from diffssc_runtime.model.manifest import (
     read_manifest,
     variant_file,
 )
+from diffssc_runtime.sparse.plan import ConvPlan
 
 #: precisions whose variant also lowers the Linear layers (Gemm). int8 keeps them in float32:
 #: quantized alone, the denoiser's input-to-output skip changed its output by 4.4 % RMS and the
@@ -127,23 +128,25 @@ class _Rewriter:
         return names
 
     def _output_gather(self, mm: onnx.NodeProto, plan: str) -> onnx.NodeProto:
-        """The conv's last node, ``Gather(blocks, {plan}_unperm)``, found downstream of its MatMul."""
+        """The conv's last node, ``Gather(blocks, unperm)`` with its plan's ``unperm`` input, found
+        downstream of its MatMul."""
+        unperm = ConvPlan.input_name(plan, "unperm")
         todo, seen = list(mm.output), set(mm.output)
         while todo:
             for n in self.consumers.get(todo.pop(), []):
-                if n.op_type == "Gather" and n.input[1] == f"{plan}_unperm":
+                if n.op_type == "Gather" and n.input[1] == unperm:
                     return n
                 todo += [o for o in n.output if o not in seen]
                 seen.update(n.output)
-        raise ModelError(f"int8 variant: no Gather({plan}_unperm) after {mm.name}; was the graph exported by diffssc?")
+        raise ModelError(f"int8 variant: no Gather({unperm}) after {mm.name}; was the graph exported by diffssc?")
 
-    def _plan_gather(self, name: str) -> str | None:
-        """The plan input ``{conv}_gather`` that ``name`` is (one part) or slices (a part of a
+    def _plan_conv(self, name: str) -> str | None:
+        """The conv whose plan input ``gather`` ``name`` is (one part) or slices (a part of a
         plan in parts), else None."""
         node = self.producer.get(name)
         if node is not None and node.op_type == "Slice":
             name = node.input[0]
-        return name if name.endswith("_gather") else None
+        return ConvPlan.conv_of(name, "gather")
 
     def conv(self, mm: onnx.NodeProto, out: list[onnx.NodeProto]) -> bool:
         """Rewrite a sparse conv's ``MatMul(Gather(x, gather), Gather(W, chunks))`` (per part of
@@ -153,8 +156,8 @@ class _Rewriter:
         if a is None or b is None or a.op_type != "Gather" or b.op_type != "Gather" or b.input[0] not in self.inits:
             return False
         w = numpy_helper.to_array(self.inits[b.input[0]])  # [K, C_in, C_out]
-        plan_gather = self._plan_gather(a.input[1])
-        if w.ndim != 3 or plan_gather is None:
+        conv = self._plan_conv(a.input[1])
+        if w.ndim != 3 or conv is None:
             return False
         x, p, gather, chunks = self.activation(a.input[0], out), mm.name or mm.output[0], a.input[1], b.input[1]
         out.append(helper.make_node("Gather", [x[0], gather], [f"{p}__x"], axis=0))  # [S/ch, ch, C_in]
@@ -174,7 +177,7 @@ class _Rewriter:
                 helper.make_node("Reshape", [gather, flat], [f"{p}__slots"]),
                 helper.make_node("Gather", [x[1], f"{p}__slots"], [f"{p}__xs"], axis=0),  # [S] row scale per pair
                 helper.make_node("DequantizeLinear", [f"{p}__acc2", f"{p}__xs"], [mm.output[0]], axis=0)]
-        last = self._output_gather(mm, plan_gather[: -len("_gather")])
+        last = self._output_gather(mm, conv)
         self.rescale[last.output[0]] = self.constant(f"{b.input[0]}__scale", scale)
         return True
 

@@ -24,7 +24,7 @@ def pyramid_axes(levels: int, points_axis: str = "num_points") -> dict[str, dict
     }
     for prefix in conv_names(levels):
         for part in ConvPlan.PARTS:
-            axes[f"{prefix}_{part}"] = {i: sym.format(p=prefix) for i, sym in enumerate(ConvPlan.AXES[part]) if sym}
+            axes[ConvPlan.input_name(prefix, part)] = {i: sym.format(p=prefix) for i, sym in enumerate(ConvPlan.AXES[part]) if sym}
     return axes
 
 

@@ -56,7 +56,11 @@ def test_the_conv_plan_names_its_parts_and_their_axes_once():
     arrays = plan.as_arrays()
     assert list(arrays) == list(ConvPlan.PARTS)
     assert [int(a.flat[0]) for a in arrays.values()] == list(range(len(ConvPlan.PARTS)))  # field order = PARTS order
-    back = ConvPlan.from_arrays({f"c_{k}": v for k, v in arrays.items()}, "c_")
+    inputs = plan.as_inputs("down_s1s2")
+    assert list(inputs) == [ConvPlan.input_name("down_s1s2", p) for p in ConvPlan.PARTS] == names[3 + 6 * 2: 3 + 6 * 3]
+    assert [ConvPlan.conv_of(n, p) for n, p in zip(inputs, ConvPlan.PARTS)] == ["down_s1s2"] * len(ConvPlan.PARTS)
+    assert ConvPlan.conv_of("subm_s1_chunks", "gather") is None and ConvPlan.conv_of("_gather", "gather") is None
+    back = ConvPlan.from_inputs(inputs, "down_s1s2")
     assert all(np.array_equal(getattr(back, f.name), getattr(plan, f.name)) for f in fields(ConvPlan))
 
 

@@ -100,7 +100,7 @@ def test_gradients_match_finite_differences():
         w = module.weight.detach().clone().requires_grad_(True)
         prefix = module.key
         parts = [maps[f"{prefix}_{p}"] for p in ConvPlan.PARTS]
-        assert torch.autograd.gradcheck(lambda a, b: sparse_conv_eager(a, b, *parts), (x, w))
+        assert torch.autograd.gradcheck(lambda a, b: sparse_conv_eager(a, b, parts), (x, w))
     up = SparseConv3d(2, 3, "up_s2s1").double()
     xc = torch.randn(coords[1].shape[0], 2, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda a: up(a, maps), (xc,))

@@ -64,7 +64,7 @@ class ConvPlan:
     spans: np.ndarray
     unperm: np.ndarray
 
-    #: The graph input name of each tensor (``{conv}_{part}``), in the fields' order.
+    #: The part names of the fields, in order; the graph inputs are ``input_name(conv, part)``.
     PARTS = ("gather", "chunks", "pairs", "blocks", "spans", "unperm")
 
     #: Which axes of each part vary with the cloud, as the exported graphs name them (``{p}``: the
@@ -79,13 +79,28 @@ class ConvPlan:
         "unperm": ("{p}_rows",),
     }
 
+    @classmethod
+    def input_name(cls, conv: str, part: str) -> str:
+        """The graph input (and pyramid key) that holds ``part`` of conv ``conv``'s plan."""
+        return f"{conv}_{part}"
+
+    @classmethod
+    def conv_of(cls, name: str, part: str) -> str | None:
+        """The conv whose ``part`` the graph input ``name`` is, else None (``input_name`` inverted)."""
+        suffix = cls.input_name("", part)
+        return name[: -len(suffix)] if name.endswith(suffix) and len(name) > len(suffix) else None
+
     def as_arrays(self) -> dict[str, np.ndarray]:
         return dict(zip(self.PARTS, (getattr(self, f.name) for f in fields(self))))
 
+    def as_inputs(self, conv: str) -> dict[str, np.ndarray]:
+        """The plan as graph inputs of conv ``conv`` (``input_name`` -> tensor)."""
+        return {self.input_name(conv, part): arr for part, arr in self.as_arrays().items()}
+
     @classmethod
-    def from_arrays(cls, arrays: dict[str, np.ndarray], prefix: str = "") -> "ConvPlan":
-        """The plan of ``as_arrays`` (keys ``{prefix}{part}``)."""
-        return cls(*(np.asarray(arrays[f"{prefix}{part}"]) for part in cls.PARTS))
+    def from_inputs(cls, inputs: dict[str, np.ndarray], conv: str) -> "ConvPlan":
+        """Conv ``conv``'s plan out of a dict of graph inputs (``as_inputs`` inverted)."""
+        return cls(*(np.asarray(inputs[cls.input_name(conv, part)]) for part in cls.PARTS))
 
 
 def slot_rows(plan: ConvPlan) -> np.ndarray:

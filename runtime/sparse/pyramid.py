@@ -52,7 +52,7 @@ def pyramid_names(levels: int) -> list[str]:
     """Names of every graph input tensor ``build_pyramid`` returns, in a fixed order."""
     names = ["p2v_order", "p2v_offsets", "p2v_index"]
     for prefix in conv_names(levels):
-        names += [f"{prefix}_{part}" for part in ConvPlan.PARTS]
+        names += [ConvPlan.input_name(prefix, part) for part in ConvPlan.PARTS]
     return names
 
 
@@ -78,8 +78,7 @@ class Pyramid:
 
 
 def _put(out: dict[str, np.ndarray], prefix: str, plan: ConvPlan) -> None:
-    for part, arr in plan.as_arrays().items():
-        out[f"{prefix}_{part}"] = arr
+    out.update(plan.as_inputs(prefix))
 
 
 @dataclass(frozen=True)
