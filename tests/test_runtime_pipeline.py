@@ -20,6 +20,7 @@ from diffssc_runtime.errors import InputError, ModelError
 from diffssc_runtime.io import kitti
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
+from diffssc_runtime.sampling.schedules import NoiseSchedule, ScheduleConfig
 
 
 @pytest.fixture(scope="module")
@@ -67,8 +68,13 @@ def test_full_chain_s_equals_t(pipe: Pipeline, monkeypatch: pytest.MonkeyPatch) 
     ancestral step, written here in absolute coordinates (the anchor cancels):
     ``y_s = y_t - (sigma_t^2 - sigma_s^2) / sigma_t W eps + sigma_s sqrt(sigma_t^2 - sigma_s^2)
     / sigma_t W z_i`` (sigma_s = 0 after t = 0), with the documented noise ``z_i =
-    default_rng([seed, i + 1])`` and start ``y_T = anchor + sigma_{T-1} W default_rng(seed)``."""
-    T, seed, scan = pipe.manifest["diffusion"]["schedule"]["num_train_timesteps"], 5, small_scan()
+    default_rng([seed, i + 1])`` and start ``y_T = anchor + sigma_{T-1} W default_rng(seed)``.
+    The tiny model's 1000-step table truncated to its first 40 steps keeps the loop short (a
+    truncated table is a schedule with K steps to every sampler)."""
+    truncated = {**pipe.manifest["diffusion"]["schedule"], "truncation": 40}
+    monkeypatch.setattr(pipe, "schedule", NoiseSchedule(ScheduleConfig.from_dict(truncated)))
+    T, seed, scan = pipe.schedule.num_timesteps, 5, small_scan()
+    assert T == 40
     rec = RecordingSession(pipe.sessions["denoiser"], inputs=("t", "y_t"))
     monkeypatch.setitem(pipe.sessions, "denoiser", rec)
     opts = CompletionOptions(steps=T, sampler="ddpm", seed=seed, stages="no-refine", merge_input=False, carve=False)
