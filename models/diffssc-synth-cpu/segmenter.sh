@@ -3,12 +3,15 @@
 # (DATA, sequences 00-05) and the same six seeds in the segmenter's world (world_segmenter.json:
 # the measured remission of real scans, the HDL-64E's two laser blocks, curbs, hedges, trees,
 # vegetation lots, porous foliage; docs/data.md), written as sequences 20-25. Both go into one
-# dataset root of links, RUNS/segmenter_data. Two stages, each resumable, 1 thread:
+# dataset root of links, RUNS/segmenter_data. Three stages, each resumable, 1 thread:
 #   1. configs/synth-cpu-segmenter.json: 3000 steps from scratch with the light augmentations
 #      (yaw rotation, flips, scale 0.05, remission jitter 0.03 and gain 0.1), about 33 min;
 #   2. configs/synth-cpu-segmenter-tilt.json: 1200 steps from stage 1 (lr 1e-3) with roll / pitch
-#      tilt 2 deg and a global shift of sigma 0.1 m added, about 13 min. The shipped segmenter
-#      (1.2) is stage 2: RUNS/synth-cpu-segmenter-tilt/segmenter.
+#      tilt 2 deg and a global shift of sigma 0.1 m added, about 13 min;
+#   3. configs/synth-cpu-segmenter-plain.json: 400 steps from stage 2 (lr 2e-4) on the scans as
+#      they are, no augmentation, about 4 min: the augmented stages leave the classes of the
+#      unaugmented geometry (ego height, level ground) a little worse; this stage wins them back.
+# The shipped segmenter (1.3) is stage 3: RUNS/synth-cpu-segmenter-plain/segmenter.
 # Usage: models/diffssc-synth-cpu/segmenter.sh DATA RUNS   (then export as in the model card)
 set -euo pipefail
 DATA=$(realpath "${1:?dataset root of train.sh}")
@@ -35,3 +38,6 @@ stage synth-cpu-segmenter synth-cpu-segmenter
 init=()
 [ -f "$RUNS/synth-cpu-segmenter-tilt/segmenter/checkpoints/latest.json" ] || init=(--init "$RUNS/synth-cpu-segmenter/segmenter")
 stage synth-cpu-segmenter-tilt synth-cpu-segmenter-tilt "${init[@]}"
+init=()
+[ -f "$RUNS/synth-cpu-segmenter-plain/segmenter/checkpoints/latest.json" ] || init=(--init "$RUNS/synth-cpu-segmenter-tilt/segmenter")
+stage synth-cpu-segmenter-plain synth-cpu-segmenter-plain "${init[@]}"
