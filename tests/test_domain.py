@@ -192,7 +192,7 @@ def test_the_shipped_segmenter_on_the_real_scans(kitti_full, capsys):
 
 
 #: What the shipped segmenter scores at least on each real scan (README, "The real scan"): the
-#: bars of the real-scan issue (1.2 scores 73.8-74.2 % / 39.9-41.7 %).
+#: bars of the real-scan issue (1.3 scores 75.0-75.5 % / 41.0-42.0 %).
 SHIPPED_ACCURACY, SHIPPED_MIOU = 70.0, 30.0
 
 
