@@ -25,7 +25,6 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -34,20 +33,17 @@ from .budget import ScanBudget, check_memory, scan_budget
 from .errors import InputError
 from .io.ssc import V_SPHERE_RADIUS, in_v_sphere
 from .logits import labels_to_logits, softmax
-from .model.sessions import GraphSession, SessionOptions, load_sessions
+from .model.bundle import ModelBundle
 from .options import CompletionOptions
 from .refinement import propagate
 from .runs.scans import check_distinct, check_scan_array
 from .sampling.distillation import off_distillation
 from .sampling.guided import GuidedDenoiser
-from .sampling.loop import make_w_diag, residual_sample, seeded_noise
-from .sampling.samplers import SamplerConfig, make_sampler
-from .sampling.schedules import NoiseSchedule, ScheduleConfig
+from .sampling.loop import residual_sample, seeded_noise
 from .sparse.denoiser_inputs import ConditionIndex, condition_inputs, denoiser_inputs
 from .sparse.neighbours import NearestIndex
-from .sparse.pyramid import PyramidLayout
 from .stage_trace import StageTrace, timed
-from .support_gate import GATE_FILE, SupportGateConfig, read_gate, support_mask
+from .support_gate import support_mask
 from .upsample import subsample_indices, upsample_scan
 from .visibility import VisibilityConfig, free_space_mask
 
@@ -80,49 +76,10 @@ class Completion:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
-class Pipeline:
-    """Scan completion with an exported model folder (``diffssc export``)."""
-
-    def __init__(self, manifest: dict[str, Any], sessions: dict[str, GraphSession],
-                 support_gate: SupportGateConfig | None = None, threads: int | None = None,
-                 precision: str = "fp32") -> None:
-        self.manifest = manifest
-        #: threads of the numpy side's parallel parts (the condition queries of every step)
-        self.threads = int(threads or 1)
-        #: the calibrated per-class support gate (``support_gate.json`` of the model folder)
-        self.support_gate = support_gate
-        self.sessions = sessions
-        self.num_classes = int(manifest["num_classes"])
-        diff = manifest["diffusion"]
-        self.schedule = NoiseSchedule(ScheduleConfig.from_dict(diff["schedule"]))
-        self.w_diag = make_w_diag(self.num_classes, diff["sigma_p"], diff["sigma_s"])  # [3 + C]
-        self.logit_map = diff["logit_map"]
-        self.graphs = manifest["graphs"]
-        #: each graph's voxel size, levels and conv plan parts, as exported
-        self.layouts = {name: PyramidLayout.from_manifest(g) for name, g in self.graphs.items()}
-        #: which graph files the sessions run (``sessions.PRECISIONS``)
-        self.precision = precision
-
-    @classmethod
-    def from_dir(cls, model_dir: str | Path, threads: int | None = None, provider: str = "cpu",
-                 load_gate: bool = True, precision: str = "fp32", cpu_arena: str = "shared",
-                 io_binding: bool | None = None) -> "Pipeline":
-        """Load ``model_dir`` (checks files, format version, manifest and class counts) and, with
-        ``load_gate``, its support gate when the folder has one (``diffssc calibrate``; a gate
-        of another export is refused). ``load_gate=False`` ignores the file (calibration, or
-        runs that bring their own gate or none). ``provider``: ``--provider`` (``sessions.PROVIDERS``);
-        ``precision``: the graph files, fp32 or a variant (``sessions.PRECISIONS``); ``cpu_arena``:
-        ``SessionOptions.cpu_arena`` (memory against speed; no output byte changes); ``io_binding``:
-        ``SessionOptions.io_binding`` (default: on for the GPU providers)."""
-        import scipy.spatial  # noqa: F401 - the KD-trees of every completion (0.3-0.5 s): loaded with the model, not in the first scan
-
-        options = SessionOptions(threads, provider, cpu_arena, precision, io_binding)
-        manifest, sessions = load_sessions(model_dir, options)
-        gate_path = Path(model_dir) / GATE_FILE
-        gate = None
-        if load_gate and gate_path.is_file():
-            gate = read_gate(gate_path, str(manifest.get("weights_sha256", "")))
-        return cls(manifest, sessions, gate, threads, precision)
+class Pipeline(ModelBundle):
+    """Scan completion with an exported model folder (``diffssc export``): the loaded model
+    (:class:`~diffssc_runtime.model.bundle.ModelBundle`, ``Pipeline.from_dir``) plus the stage
+    runners below, each one graph or one numpy step of paper Fig. 2."""
 
     # -- stages --------------------------------------------------------------------------
 
@@ -149,11 +106,6 @@ class Pipeline:
         out = np.zeros((rows.size, 4), np.float32)  # [N', 4]; a scan without remission gets 0
         out[:, : min(scan.shape[1], 4)] = scan[rows, :4]
         return out, rows
-
-    def pyramid(self, graph: str, points: np.ndarray) -> dict[str, np.ndarray]:
-        """The pyramid tensors of ``graph`` (``segmenter`` or ``refiner``) over ``points``: its
-        layout (voxel size, levels and conv plan parts), as exported."""
-        return self.layouts[graph].build(points).tensors
 
     def segment(self, scan: np.ndarray) -> np.ndarray:
         """Segmenter graph: ``[N, 4]`` -> logits ``[N, C]``."""
@@ -196,12 +148,6 @@ class Pipeline:
         sem = self.semantic_scan(scan, logits)  # [N, 3 + C]
         n, r = self.upsample_size(num_points, repeats)
         return upsample_scan(sem, n, r, seed), self.condition_points(sem, seed)
-
-    def upsample_size(self, num_points: int | None = None, repeats: int | None = None) -> tuple[int, int]:
-        """``(num_points, repeats)`` of the anchor: the arguments, else the manifest's (as trained)."""
-        up = self.manifest["upsample"]
-        return (int(up["num_points"] if num_points is None else num_points),
-                int(up["repeats"] if repeats is None else repeats))
 
     def encode_condition(self, cond_x: np.ndarray) -> tuple[np.ndarray, ConditionIndex]:
         """Condition graph (once per scan): ``[N_c, 3 + C]`` -> the denoiser's condition rows
@@ -254,13 +200,9 @@ class Pipeline:
         sampler and step count this model cannot run and an anchor beyond the memory available."""
         if opts.diffusion:
             self.sampler(opts.sampler, opts.steps)
-        w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
+        w = self.guidance_weight(opts.guidance)
         copies = 2 if opts.diffusion and w != 1.0 else 1
         return check_memory(scan_budget(self.manifest, *self.upsample_size(opts.num_points, opts.repeats), copies))
-
-    def sampler(self, name: str | None, steps: int | None):  # noqa: ANN201
-        """A sampler from the manifest's defaults, overridden by ``name`` / ``steps``."""
-        return make_sampler(self.schedule, SamplerConfig.from_dict(self.manifest["sampler"]).override(name, steps))
 
     def diffuse(self, anchor: np.ndarray, cond_rows: np.ndarray, cond: ConditionIndex, sampler,  # noqa: ANN001
                 guidance: float, seed: int, timer: dict[str, float] | None = None,
@@ -347,7 +289,7 @@ class Pipeline:
         if not opts.diffusion:
             return anchor[:, :3], anchor[:, 3:], None
         smp = self.sampler(opts.sampler, opts.steps)
-        w = float(self.manifest["guidance"]["weight"] if opts.guidance is None else opts.guidance)
+        w = self.guidance_weight(opts.guidance)
         settings.update({"sampler": smp.config.name, "steps": smp.num_steps, "guidance": w})
         if (why := off_distillation(self.manifest, smp, w)) is not None:
             warnings.warn(why, stacklevel=2)

@@ -1,7 +1,10 @@
 """The registries that make a change one entry: graphs (export) against the runtime's manifest
-schema and the config sections, and the output kinds every writer and reader takes."""
+schema and the config sections, and the output kinds every writer and reader takes; the loaded
+model bundle that the pipeline's stages read."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +16,8 @@ from diffssc_runtime.errors import DiffsscError
 from diffssc_runtime.io import npz
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS, GRAPHS
 from diffssc_runtime.outputs import KINDS, OUTPUTS, OutputKind, output_kinds, output_paths, write_outputs
-from diffssc_runtime.pipeline import Completion
+from diffssc_runtime.model.bundle import ModelBundle
+from diffssc_runtime.pipeline import Completion, Pipeline
 from diffssc_runtime.sparse.plan import ConvPlan
 from diffssc_runtime.sparse.pyramid import PyramidLayout, pyramid_names
 
@@ -93,3 +97,24 @@ def test_an_optional_output_that_fails_is_a_warning_and_a_required_one_raises(tm
         assert write_outputs(_completion(), output_paths(tmp_path, "00", "000000", ("ply", "opt"))) == ["ply"]
     with pytest.raises(DiffsscError):
         write_outputs(_completion(), output_paths(tmp_path, "00", "000000", ("req",)))
+
+
+SHIPPED = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
+
+
+def test_the_model_bundle_holds_what_the_stages_read_and_the_pipeline_adds_the_stages():
+    bundle = ModelBundle.from_dir(SHIPPED)
+    m = bundle.manifest
+    assert set(bundle.sessions) == set(GRAPHS) == set(bundle.layouts)
+    assert bundle.support_gate is not None  # the folder's support_gate.json
+    assert ModelBundle.from_dir(SHIPPED, load_gate=False).support_gate is None
+    assert bundle.upsample_size() == (m["upsample"]["num_points"], m["upsample"]["repeats"])
+    assert bundle.upsample_size(100, 2) == (100, 2)
+    assert bundle.guidance_weight() == m["guidance"]["weight"] and bundle.guidance_weight(3.0) == 3.0
+    smp = bundle.sampler(None, None)
+    assert (smp.config.name, smp.num_steps) == (m["sampler"]["name"], m["sampler"]["steps"])
+    assert bundle.sampler("ddpm", 7).num_steps == 7
+    assert bundle.w_diag.shape == (3 + bundle.num_classes,) and bundle.schedule.num_timesteps == 50
+    assert not hasattr(bundle, "complete") and not hasattr(bundle, "segment")  # loading, not running
+    pipe = Pipeline.from_dir(SHIPPED, load_gate=False)
+    assert isinstance(pipe, ModelBundle) and callable(pipe.complete)

@@ -1,2 +1,3 @@
 """An exported model folder: its manifest (``manifest``), its onnxruntime sessions
-(``sessions``) and the model that ships with the package (``shipped``)."""
+(``sessions``), the folder loaded for the stages (``bundle``) and the model that ships with the
+package (``shipped``)."""
