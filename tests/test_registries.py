@@ -14,9 +14,9 @@ from diffssc_export.graphs import GRAPH_DEFS
 from diffssc_export.specs import pyramid_axes
 from diffssc_runtime.errors import DiffsscError
 from diffssc_runtime.io import npz
+from diffssc_runtime.model.bundle import ModelBundle
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS, GRAPHS
 from diffssc_runtime.outputs import KINDS, OUTPUTS, OutputKind, output_kinds, output_paths, write_outputs
-from diffssc_runtime.model.bundle import ModelBundle
 from diffssc_runtime.pipeline import Completion, Pipeline
 from diffssc_runtime.sparse.plan import ConvPlan
 from diffssc_runtime.sparse.pyramid import PyramidLayout, pyramid_names
