@@ -24,7 +24,8 @@ def pyramid_axes(levels: int, points_axis: str = "num_points") -> dict[str, dict
     }
     for prefix in conv_names(levels):
         for part in ConvPlan.PARTS:
-            axes[ConvPlan.input_name(prefix, part)] = {i: sym.format(p=prefix) for i, sym in enumerate(ConvPlan.AXES[part]) if sym}
+            named = enumerate(ConvPlan.AXES[part])
+            axes[ConvPlan.input_name(prefix, part)] = {i: sym.format(p=prefix) for i, sym in named if sym}
     return axes
 
 
