@@ -28,16 +28,13 @@ for s in 0 1 2 3 4 5; do
   ln -sfn "$DATA/sequences/0$s" "$MIX/0$s"
   ln -sfn "$WORLD/sequences/2$s" "$MIX/2$s"
 done
-stage() {  # config run-name [train args]: one resumable training run on the two worlds
-  local cfg=$1 out=$RUNS/$2/segmenter resume=()
-  shift 2
-  [ -f "$out/checkpoints/latest.json" ] && resume=(--resume)
-  $DIFFSSC train segmenter --config "$HERE/configs/$cfg.json" --data "$RUNS/segmenter_data" --out "$out" "${resume[@]}" "$@"
+stage() {  # name [previous-stage]: one resumable training run of configs/NAME.json on the two worlds,
+  # into RUNS/NAME, started from the previous stage's segmenter (--init) unless it resumes
+  local name=$1 out=$RUNS/$1/segmenter start=()
+  if [ -f "$out/checkpoints/latest.json" ]; then start=(--resume)
+  elif [ -n "${2:-}" ]; then start=(--init "$RUNS/$2/segmenter"); fi
+  $DIFFSSC train segmenter --config "$HERE/configs/$name.json" --data "$RUNS/segmenter_data" --out "$out" "${start[@]}"
 }
-stage synth-cpu-segmenter synth-cpu-segmenter
-init=()
-[ -f "$RUNS/synth-cpu-segmenter-tilt/segmenter/checkpoints/latest.json" ] || init=(--init "$RUNS/synth-cpu-segmenter/segmenter")
-stage synth-cpu-segmenter-tilt synth-cpu-segmenter-tilt "${init[@]}"
-init=()
-[ -f "$RUNS/synth-cpu-segmenter-plain/segmenter/checkpoints/latest.json" ] || init=(--init "$RUNS/synth-cpu-segmenter-tilt/segmenter")
-stage synth-cpu-segmenter-plain synth-cpu-segmenter-plain "${init[@]}"
+stage synth-cpu-segmenter
+stage synth-cpu-segmenter-tilt synth-cpu-segmenter
+stage synth-cpu-segmenter-plain synth-cpu-segmenter-tilt

@@ -63,8 +63,6 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 def check_writable_dir(folder: str | os.PathLike, flag: str) -> None:
     """Create ``folder`` if needed and prove it writable, before any long job writes there;
     raises ``InputError`` naming ``flag`` (the option that chose the folder) otherwise."""
-    from ..errors import InputError
-
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
