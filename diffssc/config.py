@@ -27,6 +27,7 @@ from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, me
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS
+from diffssc_runtime.sampling.distillation import CHANNEL_WEIGHTS, STEP_WEIGHTS
 from diffssc_runtime.sampling.samplers import SamplerConfig
 from diffssc_runtime.sparse.plan import MAX_PARTS
 from diffssc_runtime.sparse.pyramid import PyramidLayout
@@ -313,15 +314,29 @@ class DistillConfig(_Section):
         teacher_sampler: the deterministic teacher chain the student learns to shortcut.
         teacher_guidance: the guidance weight w the teacher's chain runs with (LiDiff 6; 1 = one
             conditioned pass); folded into the student, which runs with ``guidance.weight`` 1.
+        step_weight: how the loss weighs the student's steps: ``noise`` (each step's unit-noise
+            error alike) or ``landing`` (the error of the state each step lands on).
+        channel_weight: how it weighs the channels: ``uniform`` (each of the 3 + C alike) or
+            ``balanced`` (the 3 point channels and the C semantic channels one half each).
+        all_scans: train on every scan of the training sequences, not only the frames with
+            ground truth (the teacher makes the targets; the condition uses the point labels).
     """
 
     teacher: str = ""
     teacher_sampler: SamplerConfig = field(default_factory=lambda: SamplerConfig(name="ddim", steps=20))
     teacher_guidance: float = 1.0
+    step_weight: str = "noise"
+    channel_weight: str = "uniform"
+    all_scans: bool = False
 
     def __post_init__(self) -> None:
         if not is_number(self.teacher_guidance):
             raise InputError(f"distill.teacher_guidance must be a number, got {self.teacher_guidance!r}")
+        if not isinstance(self.all_scans, bool):
+            raise InputError(f"distill.all_scans must be true or false, got {self.all_scans!r}")
+        for name, choices in (("step_weight", STEP_WEIGHTS), ("channel_weight", CHANNEL_WEIGHTS)):
+            if getattr(self, name) not in choices:
+                raise InputError(f"distill.{name} must be one of {', '.join(choices)}, got {getattr(self, name)!r}")
 
 
 #: Keys that older configs still hold (checkpoints, the shipped model's ``manifest.json``,

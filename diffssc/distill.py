@@ -28,7 +28,13 @@ from torch import Tensor
 
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.logits import labels_to_logits
-from diffssc_runtime.sampling.distillation import StudentGrid, student_grid, student_targets, teacher_states
+from diffssc_runtime.sampling.distillation import (
+    StudentGrid,
+    step_weights,
+    student_grid,
+    student_targets,
+    teacher_states,
+)
 from diffssc_runtime.sampling.loop import ResidualAdapter, initial_sample
 from diffssc_runtime.sampling.samplers import Sampler
 from diffssc_runtime.sparse.denoiser_inputs import condition_inputs, denoiser_inputs
@@ -117,8 +123,9 @@ def distill_example(item: dict[str, Any], rng: np.random.Generator, config: Conf
 def distill_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], config: Config,
                   teacher: Teacher) -> dict[str, Any]:
     """The student's batch: every student step of every scene's teacher chain is one scan
-    (scene-major), with ``y_t`` = the teacher's state in absolute coordinates, its timestep
-    and ``eps`` = Eq. (D1)'s target. The condition of a scene is repeated for each of its steps."""
+    (scene-major), with ``y_t`` = the teacher's state in absolute coordinates, its timestep,
+    ``eps`` = Eq. (D1)'s target and ``step_weight`` = its loss weight (``distill.step_weight``).
+    The condition of a scene is repeated for each of its steps."""
     ex = [distill_example(it, rng, config) for it, rng in zip(items, rngs)]
     cat = np.concatenate
     cond_x, anchor, z = (cat([e[k] for e in ex]) for k in ("cond_x", "anchor", "z"))
@@ -126,6 +133,7 @@ def distill_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
     states = teacher.states(cond_x, batch_ids(cond_sizes), anchor, batch_ids(sizes), z)
     steps = student_targets(states, teacher.grid)  # [(t, x_t, eps)] over the batch
     w = teacher.w_diag.numpy()
+    weights = step_weights(teacher.grid, config.distill.step_weight)  # [S]
     y_t, eps, ts, conds, scan_sizes, cond_scan_sizes = [], [], [], [], [], []
     starts = np.cumsum([0, *sizes])
     cstarts = np.cumsum([0, *cond_sizes])
@@ -148,4 +156,5 @@ def distill_batch(items: list[dict[str, Any]], rngs: list[np.random.Generator], 
         "cond_x": cond_all, "cond_maps": training_maps(cond.pyramid.tensors, config.condition.unet.levels),
         "y_t": y_all, "eps": cat(eps).astype(np.float32), "t": np.asarray(ts, np.int64), "drop": drop,
         "batch": batch, "maps": training_maps(maps, config.denoiser.unet.levels), "sizes": scan_sizes,
+        "step_weight": np.tile(weights, len(ex)).astype(np.float32),  # [B S], scene-major as the scans
     }

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.refinement import propagate
+from diffssc_runtime.sampling.distillation import channel_weights
 from diffssc_runtime.scoring import metrics
 
 from .config import TRAIN_TASKS, Config, TrainConfig
@@ -84,7 +85,7 @@ class NetTask:
     def __init__(self, config: Config, data_root: str | Path) -> None:
         self.config, self.root = config, Path(data_root)
         dc = config.data
-        self.train_set = KittiFrames(data_root, dc.train_sequences, dc.max_range, require_gt=self.needs_gt)
+        self.train_set = KittiFrames(data_root, dc.train_sequences, dc.max_range, require_gt=self.trains_on_gt_frames())
         self.val_set: KittiFrames | None = None
         have = [s for s in dc.val_sequences if (self.root / "sequences" / s).is_dir()]
         if have:
@@ -93,6 +94,10 @@ class NetTask:
             except InputError:
                 self.val_set = None
         self.extra: dict[str, Any] = {}
+
+    def trains_on_gt_frames(self) -> bool:
+        """Whether the training set is only the frames with ground truth (``needs_gt``)."""
+        return self.needs_gt
 
     @property
     def train_config(self) -> TrainConfig:
@@ -247,6 +252,8 @@ class DistillTask(DiffusionTask):
     Sec. 7): the teacher's architecture started from the teacher's weights, saved as a
     ``diffusion`` checkpoint. Loss: the mean over the batch's student steps of the per-point
     squared error to Eq. (D1)'s target unit noise, over every channel (whitened coordinates).
+    Each step's term is weighted by ``distill.step_weight`` and each channel by
+    ``distill.channel_weight`` (``diffssc_runtime.sampling.distillation``; both 1 by default).
     Validation, as the diffusion net's, runs the student's own sampler (``sampler.steps``)."""
 
     net = "distill"
@@ -260,6 +267,9 @@ class DistillTask(DiffusionTask):
         self.extra = {"teacher_sampler": self.teacher.sampler.config.to_dict(), "student": self.teacher.grid.to_dict(),
                       "teacher_guidance": self.teacher.guidance}
 
+    def trains_on_gt_frames(self) -> bool:
+        return not self.config.distill.all_scans  # the teacher makes the targets: any scan can serve
+
     def initial_weights(self) -> dict[str, Tensor]:
         return self.teacher.model.state_dict()
 
@@ -269,8 +279,10 @@ class DistillTask(DiffusionTask):
         return distill_batch(items, rngs, self.config, self.teacher)
 
     def criterion(self, out: Tensor, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        per = [((p - e) ** 2).mean() for p, e in zip(_per_scan(out, b["sizes"]), _per_scan(b["eps"], b["sizes"]))]
-        total = torch.stack(per).mean()
+        cw = torch.from_numpy(channel_weights(self.config.num_classes, self.config.distill.channel_weight))
+        cw = cw.to(out.device, out.dtype)  # [3 + C], mean 1
+        per = [((p - e) ** 2 * cw).mean() for p, e in zip(_per_scan(out, b["sizes"]), _per_scan(b["eps"], b["sizes"]))]
+        total = (torch.stack(per) * b["step_weight"].to(out.device, out.dtype)).mean()  # over the B S scans
         return total, {"distill_mse": total}
 
     @torch.no_grad()

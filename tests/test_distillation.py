@@ -12,7 +12,9 @@ import torch
 
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.sampling.distillation import (
+    channel_weights,
     eps_target,
+    step_weights,
     student_grid,
     student_step,
     student_targets,
@@ -62,6 +64,32 @@ def test_eps_target_inverts_the_student_step() -> None:
         assert np.allclose(student_step(eps, x_t, sig_t, sig_s), x_s, atol=1e-12)
     with pytest.raises(InputError):
         eps_target(x_t, x_s, 0.3, 0.3)
+
+
+def test_step_weights_are_one_or_the_squared_landing_gap() -> None:
+    grid = student_grid(teacher(20), 4)
+    assert np.array_equal(step_weights(grid, "noise"), np.ones(4))
+    w = step_weights(grid, "landing")
+    gap = grid.sigmas[:-1] - grid.sigmas[1:]  # sigma_i - sigma_{i+1} > 0
+    assert np.isclose(w.mean(), 1.0) and np.allclose(w / w[0], (gap / gap[0]) ** 2)
+    # the landing error of a step is (sigma_i - sigma_{i+1}) times its unit-noise error (Eq. D1)
+    rng = np.random.default_rng(0)
+    x_t, x_s, d = rng.standard_normal((3, 40, 5))
+    for i in range(4):
+        eps = eps_target(x_t, x_s, grid.sigmas[i], grid.sigmas[i + 1])
+        landed = student_step(eps + d, x_t, grid.sigmas[i], grid.sigmas[i + 1])
+        assert np.allclose(((landed - x_s) ** 2).mean(), gap[i] ** 2 * (d**2).mean())
+    with pytest.raises(InputError, match="step_weight"):
+        step_weights(grid, "snr")
+
+
+def test_channel_weights_balance_points_and_classes() -> None:
+    assert np.array_equal(channel_weights(20, "uniform"), np.ones(23))
+    w = channel_weights(20, "balanced")
+    assert w.shape == (23,) and np.isclose(w.mean(), 1.0)
+    assert np.isclose(w[:3].sum(), w[3:].sum()) and np.all(w[:3] == w[0]) and np.all(w[3:] == w[3])
+    with pytest.raises(InputError, match="channel_weight"):
+        channel_weights(20, "xyz")
 
 
 @pytest.mark.parametrize("s", [1, 2, 4, 10])
@@ -169,6 +197,25 @@ def test_distill_batch_holds_the_teachers_chain(distill_setup, tmp_path: Path) -
     # ... and a student that outputs the targets has none
     loss0, _ = task.criterion(bt["eps"].clone(), bt)
     assert float(loss0) == 0.0
+    # an error of 1 in the point channels of the last student step only: each weighting counts it as it says
+    assert np.array_equal(b["step_weight"], np.ones(4, np.float32))
+    off = bt["eps"].clone()
+    last = np.repeat(np.array([0, 1, 0, 1]), b["sizes"]).astype(bool)  # [N] rows of each scene's last step
+    off[torch.from_numpy(last), :3] += 1.0
+    c = 3 + task.config.num_classes
+    loss1, _ = task.criterion(off, bt)
+    assert np.isclose(float(loss1), 0.5 * 3 / c, rtol=1e-5)  # two of four scans, 3 of 3 + C channels
+    for step_weight, channel_weight in (("landing", "uniform"), ("noise", "balanced"), ("landing", "balanced")):
+        dw = json.loads(json.dumps(d))
+        dw["distill"].update(step_weight=step_weight, channel_weight=channel_weight)
+        tw = make_task("distill", Config.from_dict(dw), tm["data"])
+        bw = tensorize(tw.make_batch(items, [np.random.default_rng(0), np.random.default_rng(1)]), "cpu")
+        sw = step_weights(tw.teacher.grid, step_weight)  # [2]
+        cw = channel_weights(task.config.num_classes, channel_weight)
+        offw = bw["eps"].clone()
+        offw[torch.from_numpy(last), :3] += 1.0
+        lw, _ = tw.criterion(offw, bw)
+        assert np.isclose(float(lw), sw[1] * 2 / 4 * cw[:3].sum() / c, rtol=1e-5), (step_weight, channel_weight)
 
 
 @pytest.mark.slow
@@ -210,6 +257,25 @@ def test_distill_refuses_a_guided_student_and_a_stochastic_teacher(distill_setup
     bad["distill"]["teacher"] = ""
     with pytest.raises(InputError, match="distill.teacher is not set"):
         _task(bad, tm["data"])
+    for key in ("step_weight", "channel_weight"):
+        bad = json.loads(json.dumps(d))
+        bad["distill"][key] = "snr"
+        with pytest.raises(InputError, match=f"distill.{key} must be one of"):
+            _task(bad, tm["data"])
+
+
+@pytest.mark.slow
+def test_distill_all_scans_trains_on_the_frames_without_ground_truth(distill_setup) -> None:  # noqa: ANN001
+    d, tm = distill_setup
+    gt_only = _task(d, tm["data"])
+    every = json.loads(json.dumps(d))
+    every["distill"]["all_scans"] = True
+    task = _task(every, tm["data"])
+    assert {f.frame for f in gt_only.train_set.frames} == {"000000", "000005"}  # the GT frames of helpers.synth_root
+    assert len(task.train_set) == 3 * len(gt_only.train_set)  # all six frames of each training sequence
+    assert [f.frame for f in task.val_set.frames] == [f.frame for f in gt_only.val_set.frames]  # validation scores against GT
+    b = task.make_batch([task.train_set[1]], [np.random.default_rng(0)])  # frame 000001 has no gt_points
+    assert len(b["sizes"]) == 2 and np.isfinite(b["eps"]).all()
 
 
 # -- export and deploy: a student folder beside its teacher -------------------------------------

@@ -34,7 +34,12 @@ from .samplers import Sampler
 from .timesteps import make_timesteps
 
 __all__ = ["StudentGrid", "student_grid", "teacher_states", "eps_target", "student_step", "student_targets",
-           "off_distillation"]
+           "STEP_WEIGHTS", "CHANNEL_WEIGHTS", "step_weights", "channel_weights", "off_distillation"]
+
+#: How the distillation loss weighs the student's steps (:func:`step_weights`).
+STEP_WEIGHTS = ("noise", "landing")
+#: How it weighs the point and semantic channels (:func:`channel_weights`).
+CHANNEL_WEIGHTS = ("uniform", "balanced")
 
 A = TypeVar("A")  # numpy.ndarray or torch.Tensor
 
@@ -141,6 +146,35 @@ def student_targets(states: list[A], grid: StudentGrid) -> list[tuple[int, A, A]
         raise InputError(f"need {grid.steps + 1} teacher states, got {len(states)}")
     return [(int(grid.timesteps[i]), states[i], eps_target(states[i], states[i + 1], grid.sigmas[i], grid.sigmas[i + 1]))
             for i in range(grid.steps)]
+
+
+def step_weights(grid: StudentGrid, mode: str) -> np.ndarray:
+    """The loss weight of each student step, ``[S]``, mean 1 (docs/sampler_derivation.md Sec. 7).
+
+    - ``noise``: 1 each, the squared error of Eq. (D1)'s unit noise.
+    - ``landing``: ``(sigma_i - sigma_{i+1})^2``: the squared error of where the step lands
+      (``x_{i+1} = x_i - (sigma_i - sigma_{i+1}) eps``), so a step counts by its effect on the state.
+    """
+    if mode not in STEP_WEIGHTS:
+        raise InputError(f"distill.step_weight must be one of {', '.join(STEP_WEIGHTS)}, got {mode!r}")
+    if mode == "noise":
+        return np.ones(grid.steps, dtype=np.float64)
+    w = np.diff(grid.sigmas) ** 2  # [S]
+    return w / w.mean()
+
+
+def channel_weights(num_classes: int, mode: str) -> np.ndarray:
+    """The loss weight of each of the ``3 + C`` channels, ``[3 + C]``, mean 1.
+
+    - ``uniform``: 1 each (the 3 point channels count 3 / (3 + C) of the loss).
+    - ``balanced``: the point channels and the C semantic channels count one half each.
+    """
+    if mode not in CHANNEL_WEIGHTS:
+        raise InputError(f"distill.channel_weight must be one of {', '.join(CHANNEL_WEIGHTS)}, got {mode!r}")
+    n = 3 + int(num_classes)
+    if mode == "uniform":
+        return np.ones(n, dtype=np.float64)
+    return np.concatenate([np.full(3, n / 6.0), np.full(n - 3, n / (2.0 * (n - 3)))])
 
 
 def off_distillation(manifest: dict[str, Any], sampler: Sampler, guidance: float) -> str | None:
