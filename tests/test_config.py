@@ -49,6 +49,16 @@ def test_shipped_model_configs_load() -> None:
         assert load_checkpoint(MODEL / "checkpoints" / net, with_state=False).config.to_dict() == Config.from_dict(d).to_dict()
 
 
+def test_shipped_student_is_the_config_of_its_last_round() -> None:
+    """students/s2 holds the weights of distill.sh's round 3 and that round's config file,
+    inside the checkpoint as beside it, with the teacher named by the repository path."""
+    student = MODEL / "students" / "s2"
+    ck = load_checkpoint(student / "checkpoints" / "diffusion", with_state=False)
+    cfg = load_config(MODEL / "configs" / "synth-cpu-s2-refine.json")
+    assert ck.config.to_dict() == cfg.to_dict() == load_config(student / "config_diffusion.json").to_dict()
+    assert cfg.distill.teacher == "models/diffssc-synth-cpu/checkpoints" and cfg.sampler.steps == 2
+
+
 def test_retired_key_follows_the_diffusion_section() -> None:
     d = _old_style(sigma_p=0.5, sigma_s=0.3)
     d["diffusion"].update({"sigma_p": 0.5, "sigma_s": 0.3})

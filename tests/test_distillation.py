@@ -359,7 +359,7 @@ def test_shipped_student_runs_beside_the_shipped_teacher() -> None:
     student, teacher = repo / "models/diffssc-synth-cpu/students/s2", repo / "models/diffssc-synth-cpu"
     m = read_manifest(student)
     assert m["distilled"]["steps"] == 2 and m["distilled"]["timesteps"] == [49, 24]
-    assert m["distilled"]["teacher_sampler"]["steps"] == 4  # round 2: from the 4-step student
+    assert m["distilled"]["teacher_sampler"]["steps"] == 20  # round 3: refined on the teacher's own DDIM 20 chain
     assert m["base_weights_sha256"] == read_manifest(teacher)["weights_sha256"]
     pipe = Pipeline.from_dir(student, threads=1)
     assert pipe.support_gate is not None  # its own gate, fitted for its weights (read_gate checks the hash)

@@ -3,13 +3,15 @@
 # (docs/sampler_derivation.md Sec. 7): s4 = 20 -> 4 steps from the teacher
 # (configs/synth-cpu-s4.json, 400 optimiser steps), then progressive rounds s2 = 4 -> 2 from s4
 # and s1 = 2 -> 1 from s2 (configs/synth-cpu-s2.json, synth-cpu-s1.json; their distill.teacher
-# is set here to the previous round's run). s2 is the shipped student (students/s2). The
+# is set here to the previous round's run), then s2r: s2 refined against the teacher's own DDIM
+# 20 chain (configs/synth-cpu-s2-refine.json: the landing step weights and balanced channels,
+# every training scan, 100 optimiser steps from s2). s2r is the shipped student (students/s2). The
 # progressive rounds stop at step ROUND_STEPS (default 100, as shipped and measured; the lr
 # schedule follows the configs' 150). After each round the student is exported beside the
 # teacher, its support gate is fitted on the training sequences 00 01 (as the teacher's) and it
 # is scored on the synthetic val sequence 08 (12 GT frames): A with its gate, A without the
 # gate, the generated points alone without the gate, plus the learning curve of s4 at the listed
-# optimiser steps (ungated rows). s4 and s1 are written under OUT/models. ROUNDS="s2" (default
+# optimiser steps (ungated rows). s4, s2 and s1 are written under OUT/models. ROUNDS="s2" (default
 # "s2 s1") limits the progressive rounds. Resumable: each round continues from its last
 # checkpoint (--resume), finished rows are kept (use a fresh OUT after a student changed, or
 # stale rows are reused).
@@ -77,12 +79,14 @@ done
 score s4 "$OUT/models/s4"
 prev="$RUNS/synth-cpu-s4/distill"
 for round in ${ROUNDS:-s2 s1}; do
-  dest="$OUT/models/$round" extra=()
-  [ "$round" = s2 ] && dest="$HERE/students/s2"
-  extra=(--max-steps "${ROUND_STEPS:-100}")  # as measured: 100 of the configs' 150 steps
-  train_round $round "$prev" "${extra[@]}"
+  dest="$OUT/models/$round"
+  train_round $round "$prev" --max-steps "${ROUND_STEPS:-100}"  # as measured: 100 of the configs' 150 steps
   [ -f "$dest/manifest.json" ] || export_student $round "$(latest "$RUNS/synth-cpu-$round/distill")" "$dest"
   score $round "$dest"
   prev="$RUNS/synth-cpu-$round/distill"
 done
+# s2r: s2 refined against the teacher's DDIM 20 (its config names the teacher); --init is ignored on --resume
+train_round s2-refine "" --init "$(latest "$RUNS/synth-cpu-s2/distill")"
+[ -f "$HERE/students/s2/manifest.json" ] || export_student s2r "$(latest "$RUNS/synth-cpu-s2-refine/distill")" "$HERE/students/s2"
+score s2r "$HERE/students/s2"
 cat "$OUT/curve.jsonl"
