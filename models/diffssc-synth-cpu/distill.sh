@@ -5,7 +5,7 @@
 # and s1 = 2 -> 1 from s2 (configs/synth-cpu-s2.json, synth-cpu-s1.json; their distill.teacher
 # is set here to the previous round's run), then s2r: s2 refined against the teacher's own DDIM
 # 20 chain (configs/synth-cpu-s2-refine.json: the landing step weights and balanced channels,
-# every training scan, 100 optimiser steps from s2). s2r is the shipped student (students/s2). The
+# every training scan, 300 optimiser steps from s2). s2r is the shipped student (students/s2). The
 # progressive rounds stop at step ROUND_STEPS (default 100, as shipped and measured; the lr
 # schedule follows the configs' 150). After each round the student is exported beside the
 # teacher, its support gate is fitted on the training sequences 00 01 (as the teacher's) and it
