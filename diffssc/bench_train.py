@@ -27,9 +27,12 @@ from typing import Any
 import numpy as np
 import torch
 
+from diffssc_runtime.sparse.plan import ConvPlan
+
 from .config import Config, load_config
 from .data import sample_rng
 from .devices import resolve_device
+from .sparse import SLOTS
 from .tasks import DiffusionTask, build_model
 from .tensors import tensorize
 
@@ -50,7 +53,7 @@ def _plan_only(batch: dict[str, Any]) -> dict[str, Any]:
     """The batch as the previous trainer saw it: no training-conv slot index."""
     out = dict(batch)
     for key in ("maps", "cond_maps"):
-        out[key] = {k: v for k, v in batch[key].items() if not k.endswith("_slots")}
+        out[key] = {k: v for k, v in batch[key].items() if ConvPlan.conv_of(k, SLOTS) is None}
     return out
 
 

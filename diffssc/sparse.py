@@ -23,6 +23,9 @@ from diffssc_runtime.sparse.plan import ConvPlan
 
 Maps = dict[str, Tensor]
 
+#: The training index's part (``ConvPlan.input_name(conv, SLOTS)``), which only training maps carry.
+SLOTS = "slots"
+
 
 def _bounds(blocks: Tensor) -> list[int]:
     """Block boundaries as Python ints (data-dependent sizes under torch.export)."""
@@ -126,7 +129,7 @@ def conv_with_plan(x: Tensor, weight: Tensor, maps: Maps, prefix: str) -> Tensor
     training index ``{prefix}_slots`` (``diffssc.data`` adds it), else :func:`sparse_conv` with
     the plan tensors ``ConvPlan.input_name(prefix, part)`` (export, inference,
     reference sampler)."""
-    slots = maps.get(f"{prefix}_slots")
+    slots = maps.get(ConvPlan.input_name(prefix, SLOTS))
     if slots is not None and not torch.compiler.is_exporting():
         gather, chunks, unperm = (maps[ConvPlan.input_name(prefix, part)] for part in ("gather", "chunks", "unperm"))
         return sparse_conv_train(x, weight, gather, chunks, slots, unperm.shape[0])
@@ -141,7 +144,7 @@ def training_maps(maps: dict, levels: int) -> dict:
 
     out = dict(maps)
     for prefix in conv_names(levels):
-        out[f"{prefix}_slots"] = slot_rows(ConvPlan.from_inputs(maps, prefix))
+        out[ConvPlan.input_name(prefix, SLOTS)] = slot_rows(ConvPlan.from_inputs(maps, prefix))
     return out
 
 

@@ -266,6 +266,8 @@ class DistillTask(DiffusionTask):
         self.teacher = load_teacher(config)
         self.extra = {"teacher_sampler": self.teacher.sampler.config.to_dict(), "student": self.teacher.grid.to_dict(),
                       "teacher_guidance": self.teacher.guidance}
+        #: the loss weight of each channel, [3 + C], mean 1 (``distill.channel_weight``)
+        self.channel_weight = torch.from_numpy(channel_weights(config.num_classes, config.distill.channel_weight))
 
     def trains_on_gt_frames(self) -> bool:
         return not self.config.distill.all_scans  # the teacher makes the targets: any scan can serve
@@ -279,8 +281,7 @@ class DistillTask(DiffusionTask):
         return distill_batch(items, rngs, self.config, self.teacher)
 
     def criterion(self, out: Tensor, b: Batch) -> tuple[Tensor, dict[str, Tensor]]:
-        cw = torch.from_numpy(channel_weights(self.config.num_classes, self.config.distill.channel_weight))
-        cw = cw.to(out.device, out.dtype)  # [3 + C], mean 1
+        cw = self.channel_weight.to(out.device, out.dtype)  # [3 + C]
         per = [((p - e) ** 2 * cw).mean() for p, e in zip(_per_scan(out, b["sizes"]), _per_scan(b["eps"], b["sizes"]))]
         total = (torch.stack(per) * b["step_weight"].to(out.device, out.dtype)).mean()  # over the B S scans
         return total, {"distill_mse": total}
