@@ -16,30 +16,17 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import files, kitti, npz, ply
-
-SCAN_SUFFIXES = (".bin", ".ply", ".npz")
-
+from ..io import readers
+from ..io.readers import SCAN_SUFFIXES, scan_suffix
 
 def read_points(path: Path) -> np.ndarray:
-    """A scan ``[N, 4]`` (or ``[N, 3]``) float32 from ``.bin``, ``.ply`` or ``.npz`` (key ``points``)."""
+    """A scan ``[N, 4]`` (x, y, z, remission; ``[N, 3]`` when the file has no intensity) float32
+    from any format of the reader registry (``io.readers``), the intensity scaled to KITTI's
+    remission in [0, 1] by its stored type (``io.cloud.remission_scale``)."""
     if path.is_symlink() and not path.exists():
         raise InputError(f"{path}: a symbolic link that does not resolve (-> {os.readlink(path)}: missing, "
                          "or a loop of links); point it at the scan or remove it")
-    if path.suffix == ".bin":
-        return kitti.read_scan(path)
-    if path.suffix == ".ply":
-        pts = ply.read_ply(path)["points"]
-    elif path.suffix == ".npz":
-        pts = npz.read_npz(path, required=("points",))["points"]
-        if pts.dtype.kind not in "fiu" or pts.ndim != 2 or pts.shape[1] not in (3, 4):
-            raise InputError(f"{path}: 'points' must be a numeric [N, 3] or [N, 4] array (x, y, z[, remission]), "
-                             f"got {pts.dtype} {pts.shape}; save it with np.savez(path, points=xyz.astype('float32'))")
-        pts = pts.astype(np.float32)
-    else:
-        raise InputError(f"{path}: unsupported scan format (use .bin, .ply or .npz)")
-    files.check_finite(pts[:, :3], path)
-    return pts
+    return readers.read_scan(path).as_array()
 
 
 #: A scan with fewer distinct point positions than this is refused: it is not a LiDAR sweep (all
@@ -103,7 +90,8 @@ def scan_item(path: Path) -> ScanItem:
         i = len(parts) - 1 - parts[::-1].index("sequences")
         if i + 1 < len(parts) - 1:
             seq = parts[i + 1]
-    return ScanItem(path, seq, path.stem)
+    suffix = scan_suffix(path)
+    return ScanItem(path, seq, path.name[: -len(suffix)] if suffix else path.stem)
 
 
 def scan_folder(folder: Path) -> Path:
@@ -115,7 +103,7 @@ def _folder_scans(folder: Path) -> list[Path]:
     """The scan files of a folder; a link that does not resolve is listed too (the run records it
     as a failed scan, naming it, instead of skipping it silently)."""
     return sorted(p for p in scan_folder(folder).iterdir()
-                  if p.suffix in SCAN_SUFFIXES and (p.is_file() or (p.is_symlink() and not p.exists())))
+                  if scan_suffix(p) is not None and (p.is_file() or (p.is_symlink() and not p.exists())))
 
 
 def check_out_not_input(src: Path, out: Path) -> None:
@@ -151,7 +139,7 @@ def find_scans(src: Path, sequences: tuple[str, ...] = ()) -> list[ScanItem]:
     else:
         paths = _folder_scans(src)
     if not paths:
-        raise InputError(f"{src}: no scans (.bin, .ply, .npz) found")
+        raise InputError(f"{src}: no scans ({', '.join(SCAN_SUFFIXES)}) found")
     items = sorted((scan_item(p) for p in paths), key=lambda it: (it.sequence, it.frame, it.path.suffix))
     _refuse_shared_outputs(items)
     return items
