@@ -9,7 +9,9 @@ import struct
 import sys
 from pathlib import Path
 
+import laspy  # the formats extra; in the dev extra
 import numpy as np
+import pypcd4  # test-only: an independent PCD writer
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -37,21 +39,18 @@ def _bits(a: np.ndarray) -> np.ndarray:
 
 @pytest.mark.parametrize("encoding", ["binary", "binary_compressed"])
 def test_pcd_from_pypcd4_reads_back_bit_exact(real, tmp_path, encoding):
-    pypcd4 = pytest.importorskip("pypcd4")
     path = tmp_path / "scan.pcd"
     pypcd4.PointCloud.from_xyzi_points(real).save(path, encoding=pypcd4.Encoding(encoding))
     assert np.array_equal(_bits(read_points(path)), _bits(real))
 
 
 def test_pcd_ascii_from_pypcd4_reads_back_within_its_printed_digits(real, tmp_path):
-    pypcd4 = pytest.importorskip("pypcd4")
     path = tmp_path / "scan.pcd"
     pypcd4.PointCloud.from_xyzi_points(real).save(path, encoding=pypcd4.Encoding.ASCII)  # %.10f
     assert np.abs(read_points(path) - real).max() <= 1e-9 + 1e-7 * np.abs(real).max()
 
 
 def test_pcd_binary_compressed_python_lzf_fallback_equals_the_c_decoder(real, tmp_path, monkeypatch):
-    pypcd4 = pytest.importorskip("pypcd4")
     path = tmp_path / "scan.pcd"
     pypcd4.PointCloud.from_xyzi_points(real).save(path, encoding=pypcd4.Encoding.BINARY_COMPRESSED)
     monkeypatch.setitem(sys.modules, "lzf", None)  # the base install: no python-lzf
@@ -70,7 +69,6 @@ def test_npy_and_nuscenes_pcd_bin_read_back_bit_exact(real, tmp_path):
 
 
 def test_las_and_laz_from_laspy_read_back_within_the_file_scale(real, tmp_path):
-    laspy = pytest.importorskip("laspy")
     for name in ("scan.las", "scan.laz"):
         header = laspy.LasHeader(point_format=0, version="1.2")
         header.scales = np.array([1e-4, 1e-4, 1e-4])
@@ -216,7 +214,6 @@ def test_malformed_pointcloud2_is_refused_naming_the_cause(case):
 
 
 def test_bad_las_header_and_content_mismatch_are_refused(tmp_path):
-    pytest.importorskip("laspy")
     (tmp_path / "bad.las").write_bytes(b"LASF" + b"\x00" * 50)
     (tmp_path / "cloud.pcd").write_bytes(b"ply\nformat ascii 1.0\n")
     (tmp_path / "cloud.npy").write_bytes(b"VERSION 0.7\nFIELDS x y z\n")
@@ -301,7 +298,6 @@ def test_completion_of_every_float32_format_equals_the_bin_completion(real, kitt
 
     from diffssc.cli import main
 
-    pypcd4 = pytest.importorskip("pypcd4")
     model = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu" / "students" / "s2"
     flags = ["--model", str(model), "--points", "20000", "--no-png", "--threads", "2"]
     assert main(["complete", str(kitti_full.joinpath(*REAL)), *flags, "--out", str(tmp_path / "bin")]) == 0
