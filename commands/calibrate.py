@@ -8,6 +8,7 @@ from pathlib import Path
 
 from diffssc_runtime.calibrate import calibrate
 from diffssc_runtime.io.files import check_writable_dir
+from diffssc_runtime.model.folder import DIFFSSC_KINDS, EXAMPLE, model_folder
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.pipeline import Pipeline
 from diffssc_runtime.support_gate import GATE_FILE, write_gate
@@ -15,6 +16,9 @@ from diffssc_runtime.support_gate import GATE_FILE, write_gate
 
 def calibrate_main(args: argparse.Namespace) -> int:
     """Entry point of ``diffssc calibrate``."""
+    model_folder(args.model_dir, DIFFSSC_KINDS, "MODEL_DIR",
+                 "`diffssc calibrate` fits the support gate of a diffssc model folder (an imported LiDiff-family model "
+                 f"has none: its pipeline keeps every generated point); name one, e.g. {EXAMPLE}")
     out = Path(args.out) if args.out else Path(args.model_dir) / GATE_FILE
     check_writable_dir(out.parent, "--out" if args.out else "MODEL_DIR")  # before the long run
     pipe = Pipeline.from_dir(args.model_dir, threads=args.threads, load_gate=False)  # it fits a new one

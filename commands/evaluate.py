@@ -36,9 +36,13 @@ def evaluate_segmenter_main(args: argparse.Namespace) -> int:
     """``diffssc evaluate-segmenter ROOT --model MODEL [--scans N] [--json]``."""
     from pathlib import Path
 
+    from diffssc_runtime.model.folder import DIFFSSC_KINDS, EXAMPLE, model_folder
     from diffssc_runtime.pipeline import Pipeline
     from diffssc_runtime.scoring.segmenter import format_scores, score_segmenter
 
+    model_folder(args.model, DIFFSSC_KINDS, "--model",
+                 f"`diffssc evaluate-segmenter` scores the segmenter of a diffssc model folder: name one, e.g. {EXAMPLE} "
+                 "(an imported folder's segmenter is a copy of one, the same weights: score that folder)")
     pipe = Pipeline.from_dir(args.model, args.threads)
     result = score_segmenter(pipe, Path(args.root), args.scans)
     print(json.dumps(result) if args.json else format_scores(result))

@@ -254,12 +254,15 @@ def bench_step(model_dir: str | None, repeats: int = 10, config: str | None = No
     import onnx
     import torch
 
+    from diffssc_runtime.model.folder import DIFFSSC_KINDS, EXAMPLE, model_folder
     from diffssc_runtime.pipeline import Pipeline
 
     from .bench_models import random_model
 
     torch.set_num_threads(THREADS)
     model = random_model(config, precision=precision) if config else shipped_model(model_dir)
+    model_folder(model, DIFFSSC_KINDS, "--model", "`diffssc bench step` times a step of the diffssc denoiser: name a "
+                 f"diffssc model folder, e.g. {EXAMPLE}; time an imported model with `diffssc bench pipeline --model {model}`")
     pipe = Pipeline.from_dir(model, THREADS, provider, precision=precision, cpu_arena=cpu_arena)
     scan, source = reference_scan()
     feeds = pipe.graph_feeds(scan, num_points=points, repeats=1 if points else None)

@@ -230,9 +230,10 @@ def _segmenter_source(segmenter: str | Path | None) -> Path | None:
         folder = Path(segmenter) if segmenter is not None else shipped_model()
     except InputError:
         return None
-    from diffssc_runtime.model.manifest import read_manifest
+    from diffssc_runtime.model.folder import DIFFSSC_KINDS, EXAMPLE, model_folder
 
-    manifest = read_manifest(folder)
+    manifest = model_folder(folder, DIFFSSC_KINDS, "--segmenter",
+                            f"name a diffssc model folder with its own segmenter, e.g. {EXAMPLE}").manifest
     if not (folder / manifest["graphs"]["segmenter"]["file"]).is_file():
         raise InputError(f"--segmenter {folder}: the folder has no segmenter graph of its own (a distilled student "
                          "borrows it); name its base model folder")

@@ -37,8 +37,14 @@ import numpy as np
 import torch
 
 from diffssc_runtime.errors import DiffsscError
+from diffssc_runtime.model.folder import DIFFSSC_KINDS, model_folder
 from diffssc_runtime.sampling.samplers import SAMPLER_NAMES
 
+#: what ``verify`` says of a folder it cannot check (``model_folder``)
+VERIFY_NEEDS = ("`diffssc verify` holds a diffssc export equal to the torch checkpoints it was exported from "
+                "(--checkpoints); imported folders are checked at import (`diffssc import lidiff`: the checkpoint's "
+                "key table and shapes, onnx.checker on every graph) and the nets' parity with MinkowskiEngine by "
+                "tests/test_lidiff_minkowski.py (docs/lidiff.md)")
 LOOP_STEPS = (1, 10, 50)
 EPS_ATOL = 1e-4
 #: teacher-forced eps bar, elementwise as numpy.allclose: |eps_ort - eps_torch| <= EPS_ATOL + EPS_RTOL |eps_torch|
@@ -269,6 +275,7 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
     from .onnx_export import load_trained, weights_sha256
 
     torch.set_num_threads(threads)
+    model_folder(model_dir, DIFFSSC_KINDS, needs=VERIFY_NEEDS)
     pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
     bars = VARIANT_BARS.get(precision)
     trained = load_trained(checkpoints, borrowed_checkpoints(model_dir))

@@ -106,14 +106,14 @@ class LidiffPipeline:
                  load_gate: bool = True, precision: str = "fp32", cpu_arena: str = "shared",
                  io_binding: bool | None = None) -> "LidiffPipeline":
         """Load the folder's graphs at ``precision`` (fp32, or a variant written by ``diffssc
-        export --model DIR --precision int8``; sha256 and embedded manifest checked);
+        export --model DIR --precision int8``; sha256, weight types and embedded manifest checked);
         ``load_gate`` is accepted for the interface (these models have no support gate)."""
         del load_gate
         model_dir = Path(model_dir)
         manifest = read_lidiff_manifest(model_dir)
         options = SessionOptions(threads, provider, cpu_arena, precision, io_binding)
         files = graph_files(manifest, model_dir, precision, tuple(manifest["graphs"]))
-        sessions = {name: GraphSession(model_dir / f, manifest, options) for name, f in files.items()}
+        sessions = {name: GraphSession(model_dir / f, manifest, options, precision) for name, f in files.items()}
         seg = None
         if manifest.get("segmenter"):
             from ..model.manifest import read_manifest

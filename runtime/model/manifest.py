@@ -6,14 +6,17 @@ A model folder holds ``segmenter.onnx``, ``condition.onnx``, ``denoiser.onnx``,
 metadata (key ``diffssc_manifest``), so a single file still says what it is. ``manifest.json``
 adds ``files``: the sha256 of every ONNX file. Loading checks the manifest's structure and
 format version, that every file exists with its recorded sha256 (a changed or corrupt file is
-refused, not run), parses as ONNX and carries this very manifest (an edited ``manifest.json``
-is refused), and that the graphs agree on the class count (``sessions.load_sessions``).
+refused, not run), holds the weights of its precision (``onnx_file.graph_precision``), parses as
+ONNX and carries this very manifest (an edited ``manifest.json`` is refused), and that the graphs
+agree on the class count (``sessions.load_sessions``). What kind of folder a manifest belongs to
+(an export, a distilled student, an imported LiDiff-family folder) is ``folder.model_folder``'s.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +54,11 @@ REQUIRED: dict[str, type] = {
     "guidance": dict, "upsample": dict, "refiner": dict, "configs": dict, "graphs": dict, "files": dict,
 }
 
+#: What to do about a damaged manifest of a diffssc export.
+FIX = "restore it or re-export the model with `diffssc export`"
+
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
 
 def variant_file(fp32_file: str, precision: str) -> str:
     """File name of the ``precision`` variant of a graph file (``denoiser.onnx`` -> ``denoiser.int8.onnx``)."""
@@ -63,10 +71,10 @@ def graph_files(manifest: dict[str, Any], model_dir: Path, precision: str,
     ``SessionOptions`` checks it); refuses a precision the folder has no variant of."""
     if precision == "fp32":
         return {g: manifest["graphs"][g]["file"] for g in graphs}
-    variants = manifest.get("variants", {})
-    entry = variants.get(precision) if isinstance(variants, dict) else None
-    if not isinstance(entry, dict) or any(not isinstance(entry.get(g), str) for g in graphs):
-        have = ", ".join(["fp32", *sorted(variants)]) if isinstance(variants, dict) else "fp32"
+    variants = manifest.get("variants") or {}  # its structure checked on reading (``graph_table_errors``)
+    entry = variants.get(precision)
+    if entry is None:
+        have = ", ".join(["fp32", *sorted(variants)])
         raise ModelError(f"{model_dir} has no {precision} variant (it has: {have}); write it with "
                          f"`diffssc export --model {model_dir} --precision {precision}`")
     return {g: entry[g] for g in graphs}
@@ -91,29 +99,119 @@ def check_recorded_sha256(path: Path, manifest: dict[str, Any]) -> None:
                          "changed or is corrupt; restore it or re-export the model folder")
 
 
-def _check_structure(manifest: object, path: Path) -> None:
-    fix = "restore it or re-export the model with `diffssc export`"
-    if not isinstance(manifest, dict):
-        raise ModelError(f"{path}: a manifest is a JSON object, got {type(manifest).__name__}; {fix}")
+def json_type(value: object) -> str:
+    """The type of a parsed JSON value, by its Python name (``dict``, ``list``, ``str``, ...)."""
+    return type(value).__name__
+
+
+def _shown(value: object) -> str:
+    """A value as its JSON text, cut to 40 characters."""
+    text = json.dumps(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def is_folder_file(value: object, suffix: str = "") -> bool:
+    """Whether ``value`` is the name of a file in the model folder itself (no folder part) ending
+    in ``suffix``."""
+    return (isinstance(value, str) and value not in ("", ".", "..") and "/" not in value and "\\" not in value
+            and value.endswith(suffix))
+
+
+def type_errors(manifest: dict[str, Any], table: dict[str, type | tuple[type, ...]]) -> list[str]:
+    """The entries of ``table`` that ``manifest`` lacks or holds with another JSON type (a
+    boolean is no number)."""
+    def names(tp: type | tuple[type, ...]) -> str:
+        return " or ".join(t.__name__ for t in (tp if isinstance(tp, tuple) else (tp,)))
+
+    return [f"{k} (expected a JSON {names(tp)}, got {json_type(manifest.get(k))})" for k, tp in table.items()
+            if not isinstance(manifest.get(k), tp) or isinstance(manifest.get(k), bool)]
+
+
+def _graph_entry_errors(graphs: dict[str, Any], known: tuple[str, ...], required: tuple[str, ...]) -> list[str]:
+    """``graphs``: every graph of ``required`` present, each an object naming its ``.onnx`` file."""
+    bad = [f"graphs.{g} (missing)" for g in required if g not in graphs]
+    for name, entry in graphs.items():
+        if name not in known:
+            bad.append(f"graphs.{name} (not a graph of this model; its graphs are {', '.join(known)})")
+        elif not isinstance(entry, dict):
+            bad.append(f"graphs.{name} (expected an object with the graph's file, got {json_type(entry)})")
+        elif not is_folder_file(entry.get("file"), ".onnx"):
+            bad.append(f"graphs.{name}.file (expected the name of an .onnx file in the folder, got "
+                       f"{_shown(entry.get('file'))})")
+    return bad
+
+
+def _files_errors(files: dict[str, Any]) -> list[str]:
+    """``files``: file names of the folder, each with its sha256 (64 hex digits)."""
+    bad = []
+    for name, sha in files.items():
+        if not is_folder_file(name):
+            bad.append(f"files.{name} (not a file name in the folder)")
+        elif not isinstance(sha, str) or not _SHA256.fullmatch(sha):
+            bad.append(f"files.{name} (expected its sha256, 64 hex digits, got {_shown(sha)})")
+    return bad
+
+
+def _variant_errors(variants: object, graphs: tuple[str, ...]) -> list[str]:
+    """``variants`` (optional): per ``VARIANT_PRECISIONS`` name, the ``.onnx`` file of every graph."""
+    if variants is None:
+        return []
+    if not isinstance(variants, dict):
+        return [f"variants (expected an object: precision -> the file of each graph, got {json_type(variants)})"]
+    bad = []
+    for precision, entry in variants.items():
+        if precision not in VARIANT_PRECISIONS:
+            bad.append(f"variants.{precision} (not a variant precision; they are {', '.join(VARIANT_PRECISIONS)})")
+        elif not isinstance(entry, dict):
+            bad.append(f"variants.{precision} (expected an object: graph -> file, got {json_type(entry)})")
+        else:
+            bad += [f"variants.{precision}.{g} (expected the name of an .onnx file in the folder, got "
+                    f"{_shown(entry.get(g))})" for g in graphs if not is_folder_file(entry.get(g), ".onnx")]
+            bad += [f"variants.{precision}.{g} (not a graph of this model)" for g in entry if g not in graphs]
+    return bad
+
+
+def graph_table_errors(manifest: dict[str, Any], known: tuple[str, ...], required: tuple[str, ...]) -> list[str]:
+    """What is wrong with the ``graphs``, ``files`` and ``variants`` entries of a manifest whose
+    ``graphs`` and ``files`` are objects (``type_errors``): graphs from ``known``, those of
+    ``required`` present, each naming its ``.onnx`` file in the folder; ``files`` a sha256 per
+    file; ``variants`` (optional) a file for every graph per precision."""
+    graphs = manifest["graphs"]
+    expected = tuple(g for g in known if g in graphs or g in required)  # the graphs a variant has a file of
+    return [*_graph_entry_errors(graphs, known, required), *_files_errors(manifest["files"]),
+            *_variant_errors(manifest.get("variants"), expected)]
+
+
+def _student_errors(manifest: dict[str, Any]) -> list[str]:
+    """A distilled student's ``base`` (its teacher's folder, relative to its own) and ``base_graphs``."""
+    if "base" not in manifest:
+        return []
+    borrowed = manifest.get("base_graphs")
+    bad = [] if isinstance(manifest["base"], str) else [f"base (expected the relative folder of the base model, "
+                                                         f"got {json_type(manifest['base'])})"]
+    if not isinstance(borrowed, list) or any(g not in GRAPHS for g in borrowed):
+        bad.append(f"base_graphs (expected a list of graphs from {', '.join(GRAPHS)}, got {_shown(borrowed)})")
+    return bad
+
+
+def check_structure(manifest: dict[str, Any], path: Path) -> None:
+    """Refuse a diffssc manifest (``path``) the runtime cannot read as it is: its format version,
+    the entries of ``REQUIRED`` and their types, the graph table (``graph_table_errors``), a
+    student's base, ``configs.diffusion``. Each wrong entry is named."""
     if manifest.get("format_version") != FORMAT_VERSION:
         raise ModelError(
             f"{path}: manifest format version {manifest.get('format_version')!r}, this runtime reads version "
             f"{FORMAT_VERSION}; re-export the model with this diffssc version"
         )
-    bad = [f"{k} (expected a JSON {tp.__name__}, got {type(manifest.get(k)).__name__})"
-           for k, tp in REQUIRED.items() if not isinstance(manifest.get(k), tp) or isinstance(manifest.get(k), bool)]
+    bad = type_errors(manifest, REQUIRED) or [*graph_table_errors(manifest, GRAPHS, GRAPHS), *_student_errors(manifest)]
+    if not bad and not isinstance(manifest["configs"].get("diffusion"), dict):
+        bad = ["configs.diffusion (missing)"]
     if bad:
-        raise ModelError(f"{path}: entries missing or of the wrong type: {', '.join(bad)}; {fix}")
-    graphs = manifest["graphs"]
-    missing = [g for g in GRAPHS if not isinstance(graphs.get(g), dict) or not isinstance(graphs[g].get("file"), str)]
-    if missing:
-        raise ModelError(f"{path}: graphs {missing} missing from the manifest (each needs a 'file'); {fix}")
-    if not isinstance(manifest["configs"].get("diffusion"), dict):
-        raise ModelError(f"{path}: configs.diffusion missing from the manifest; {fix}")
+        raise ModelError(f"{path}: entries missing or of the wrong type: {'; '.join(bad)}; {FIX}")
 
 
-def read_manifest(model_dir: str | Path) -> dict[str, Any]:
-    """``manifest.json`` of a model folder, validated (format version, graph list)."""
+def load_manifest_json(model_dir: str | Path) -> dict[str, Any]:
+    """``model_dir/manifest.json`` parsed, a JSON object; its structure is not checked here."""
     path = Path(model_dir) / "manifest.json"
     if not Path(model_dir).is_dir():
         raise ModelError(f"model folder not found: {model_dir} (export one with `diffssc export`)")
@@ -123,22 +221,29 @@ def read_manifest(model_dir: str | Path) -> dict[str, Any]:
         manifest = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ModelError(f"{path} is not valid JSON ({exc}); re-export the model") from exc
-    _check_structure(manifest, path)
+    if not isinstance(manifest, dict):
+        raise ModelError(f"{path}: a manifest is a JSON object, got {json_type(manifest)}; {FIX}")
     return manifest
+
+
+def read_manifest(model_dir: str | Path) -> dict[str, Any]:
+    """``manifest.json`` of a diffssc model folder (an export or a distilled student), its
+    structure checked; any other folder is refused saying what it is (``folder.model_folder``)."""
+    from .folder import DIFFSSC_KINDS, model_folder  # folder.py reads manifests with this module's checks
+
+    return model_folder(model_dir, DIFFSSC_KINDS).manifest
 
 
 def base_folder(manifest: dict[str, Any], model_dir: str | Path) -> tuple[Path, dict[str, Any]] | None:
     """The base model folder of a folder that borrows graphs (a distilled student, whose
     ``manifest["base"]`` names the teacher's folder relative to its own and ``base_graphs`` the
-    graphs it runs from there), with the base's manifest; None for a self-contained folder. The
+    graphs it runs from there), with the base's manifest; None for a self-contained folder.
+    ``manifest``: as ``read_manifest`` returns it (``base`` and ``base_graphs`` checked). The
     base must be the export the student was made beside (``base_weights_sha256``)."""
     rel = manifest.get("base")
     if rel is None:
         return None
     where = Path(model_dir) / "manifest.json"
-    borrowed = manifest.get("base_graphs")
-    if not isinstance(rel, str) or not isinstance(borrowed, list) or any(g not in GRAPHS for g in borrowed):
-        raise ModelError(f"{where}: 'base' must be a relative folder and 'base_graphs' a list of {GRAPHS}; re-export it")
     base = (Path(model_dir) / rel).resolve()
     base_manifest = read_manifest(base)
     if base_manifest.get("weights_sha256") != manifest.get("base_weights_sha256"):

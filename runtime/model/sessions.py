@@ -25,6 +25,7 @@ from .manifest import (
     graph_files,
     read_manifest,
 )
+from .onnx_file import graph_precision
 
 #: ``--provider`` -> the onnxruntime execution providers a session asks for, in priority order
 #: (nodes a GPU provider cannot run fall back to the next one, the CPU last).
@@ -125,15 +126,41 @@ class SessionOptions:
         return self.provider in IO_BINDING_PROVIDERS if self.io_binding is None else bool(self.io_binding)
 
 
+#: the weights of each precision, in words
+_WEIGHTS = {"fp32": "float32", "int8": "int8", "fp16": "float16"}
+
+
+def check_graph_precision(path: Path, precision: str) -> None:
+    """Refuse a graph file whose weights are not of ``precision`` (``onnx_file.graph_precision``):
+    a ``variants`` entry naming the fp32 files, or a variant copied over an fp32 file, would
+    otherwise run at another precision than the one asked for, silently."""
+    try:
+        held = graph_precision(path)
+    except (ValueError, IndexError):
+        raise ModelError(f"cannot load {path}: not an ONNX model (file corrupt? re-export it)") from None
+    if held == precision:
+        return
+    manifest = path.parent / "manifest.json"
+    if precision == "fp32":
+        raise ModelError(f"{path} is listed as the fp32 graph in {manifest} but holds {_WEIGHTS[held]} weights (a "
+                         "variant copied over it?); restore the file or re-export the model folder")
+    raise ModelError(f"{path} is listed as the {precision} variant in {manifest} but holds {_WEIGHTS[held]} weights: "
+                     f"`--precision {precision}` would not run {precision}; restore {manifest} or rewrite the variant "
+                     f"with `diffssc export --model {path.parent} --precision {precision}`")
+
+
 class GraphSession:
     """One ONNX graph: ``run(feed) -> dict`` of named outputs, inputs checked by name."""
 
-    def __init__(self, path: Path, manifest: dict[str, Any], options: SessionOptions) -> None:
+    def __init__(self, path: Path, manifest: dict[str, Any], options: SessionOptions, precision: str = "fp32") -> None:
+        """Load ``path`` after its checks: the sha256 ``manifest`` records, weights of ``precision``
+        (a ``PRECISIONS`` name: the file's role in the folder), the embedded manifest."""
         import onnxruntime as ort
 
         if not path.is_file():
             raise ModelError(f"ONNX file missing: {path} (re-export the model folder)")
         check_recorded_sha256(path, manifest)
+        check_graph_precision(path, precision)
         opts = ort.SessionOptions()
         if options.threads is not None:
             opts.intra_op_num_threads = int(options.threads)
@@ -213,7 +240,7 @@ def load_sessions(model_dir: str | Path, options: SessionOptions | None = None) 
         base_files = graph_files(base[1], base[0], options.precision)
         for g in manifest["base_graphs"]:
             files[g], where[g] = base_files[g], base
-    sessions = {g: GraphSession(where[g][0] / files[g], where[g][1], options) for g in GRAPHS}
+    sessions = {g: GraphSession(where[g][0] / files[g], where[g][1], options, options.precision) for g in GRAPHS}
     classes = {g: manifest["graphs"][g].get("num_classes") for g in GRAPHS}
     classes["manifest"] = manifest["num_classes"]
     if len(set(classes.values())) != 1:
