@@ -18,27 +18,29 @@ import argparse
 import copy
 import hashlib
 import json
-import math
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 from torch import nn
 
-from diffssc.models.lidiff import LidiffDenoiser, LidiffEncoder, LidiffRefiner, fold_batchnorm, lidiff_widths
+from diffssc.models.lidiff import (BASE_WIDTHS, LidiffDenoiser, LidiffEncoder, LidiffRefiner, fold_batchnorm,
+                                  lidiff_widths)
 from diffssc_runtime.config_base import is_integer
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.files import atomic_write_bytes
 from diffssc_runtime.lidiff.inputs import LEVELS, denoiser_inputs, encoder_inputs, lidiff_levels, match_names
 from diffssc_runtime.lidiff.manifest import FORMAT, FORMAT_VERSION, GRAPH_LEADING
 from diffssc_runtime.lidiff.sampler import VPSolverConfig
-from diffssc_runtime.options import MAX_GUIDANCE
+from diffssc_runtime.sparse.keys import MAX_ABS_COORD
 from diffssc_runtime.sparse.pyramid import pyramid_names, pyramid_plans
 
-from .lidiff_checkpoint import LAYOUTS, REFINE_PREFIX, check_prefixes, detect_layout, load_state, read_checkpoint
+from .lidiff_checkpoint import (LAYOUTS, REFINE_PREFIX, LidiffCheckpoint, check_prefixes, checked_state,
+                                detect_layout, read_checkpoint)
+from .lidiff_hparams import HPARAMS, RESAVE, hparam, sentence
 from .onnx_export import export_onnx
 from .specs import GraphSpec, pyramid_axes, random_cloud
 
@@ -109,42 +111,116 @@ class ImportedNets:
         return out
 
 
-def _get(hp: dict, section: str, key: str, default: Any) -> Any:
-    value = (hp.get(section) or {}).get(key) if isinstance(hp.get(section), dict) else None
-    return default if value is None else value
+def _steps(hp: dict, layout: str, steps: int | None, t_steps: int, path: Path) -> int:
+    """Solver steps S: ``--steps``, else the checkpoint's ``diff.s_steps`` (LiDiff) or the
+    layout's default; ``1 <= S <= T`` as ``diffssc complete --steps``."""
+    default = LAYOUT_SAMPLING[layout]["steps"]
+    if steps is None and layout != "scorelidar":
+        steps = hparam(hp, "diff.s_steps", path, default, high=t_steps)
+    note = f" (at most T = hyper_parameters.diff.t_steps = {t_steps} of {path})"
+    return HPARAMS["diff.s_steps"].within(high=t_steps).check_flag(default if steps is None else steps, "--steps", note)
+
+
+def _guidance(hp: dict, layout: str, guidance: float | None, path: Path) -> float:
+    """Guidance weight w: ``--guidance``, else the checkpoint's ``train.uncond_w`` (LiDiff) or
+    the layout's default; finite, ``0 <= w <= MAX_GUIDANCE`` as ``diffssc complete --guidance``."""
+    if guidance is not None:
+        return float(HPARAMS["train.uncond_w"].check_flag(guidance, "--guidance", " (1 = no guidance)"))
+    default = LAYOUT_SAMPLING[layout]["guidance"]
+    return float(default if layout == "scorelidar" else hparam(hp, "train.uncond_w", path, default))
+
+
+def _betas(hp: dict, path: Path) -> tuple[float, float]:
+    """The linear schedule's ends, ``0 < beta_start <= beta_end < 1``."""
+    start = float(hparam(hp, "diff.beta_start", path, DEFAULTS["beta_start"]))
+    end = float(hparam(hp, "diff.beta_end", path, DEFAULTS["beta_end"]))
+    if start > end:
+        raise InputError(f"{path}: hyper_parameters.diff.beta_start = {start!r} exceeds diff.beta_end = {end!r}; "
+                         "the betas rise linearly from beta_start to beta_end. "
+                         + sentence(RESAVE.format(what=f"LiDiff's {DEFAULTS['beta_start']} and {DEFAULTS['beta_end']}")))
+    return start, end
 
 
 def _settings(hp: dict, layout: str, steps: int | None, guidance: float | None, path: Path) -> dict[str, Any]:
     """Schedule, solver, guidance and data settings from the hyper-parameters (``diff``,
-    ``train``, ``data``, ``model``), published defaults where absent, overrides applied."""
-    beta_func = _get(hp, "diff", "beta_func", "linear")
-    sampling = LAYOUT_SAMPLING[layout]
-    t_steps = int(_get(hp, "diff", "t_steps", DEFAULTS["t_steps"]))
-    s_default = sampling["steps"] if layout == "scorelidar" else int(_get(hp, "diff", "s_steps", sampling["steps"]))
-    solver = VPSolverConfig(
-        num_train_timesteps=t_steps, beta_start=float(_get(hp, "diff", "beta_start", DEFAULTS["beta_start"])),
-        beta_end=float(_get(hp, "diff", "beta_end", DEFAULTS["beta_end"])),
-        steps=int(steps if steps is not None else s_default),
-    )
-    if guidance is not None and not (math.isfinite(guidance) and 0.0 <= guidance <= MAX_GUIDANCE):
-        raise InputError(f"--guidance must be a finite number in [0, {MAX_GUIDANCE:g}], got {guidance}")
-    w = guidance if guidance is not None else (
-        sampling["guidance"] if layout == "scorelidar" else float(_get(hp, "train", "uncond_w", sampling["guidance"])))
-    resolution = float(_get(hp, "data", "resolution", DEFAULTS["resolution"]))
-    if abs(resolution - RESOLUTION) > 1e-12:
-        raise InputError(f"{path}: data.resolution = {resolution}; the import supports LiDiff's {RESOLUTION} m")
+    ``train``, ``data``), published defaults where absent, overrides applied; every value
+    checked against its range (``lidiff_hparams.HPARAMS``) before it is used."""
+    t_steps = hparam(hp, "diff.t_steps", path, DEFAULTS["t_steps"])
+    beta_start, beta_end = _betas(hp, path)
+    solver = VPSolverConfig(num_train_timesteps=t_steps, beta_start=beta_start, beta_end=beta_end,
+                            steps=_steps(hp, layout, steps, t_steps, path))
+    resolution = hparam(hp, "data.resolution", path, DEFAULTS["resolution"], low=RESOLUTION, high=RESOLUTION)
     return {
-        "layout": layout, "solver": solver.to_dict(), "guidance": float(w),
-        "training_beta_func": str(beta_func),
-        "resolution": resolution, "num_points": int(_get(hp, "data", "num_points", DEFAULTS["num_points"])),
-        "max_range": float(_get(hp, "data", "max_range", DEFAULTS["max_range"])),
-        "min_range": DEFAULTS["min_range"], "out_dim": int(_get(hp, "model", "out_dim", DEFAULTS["out_dim"])),
+        "layout": layout, "solver": solver.to_dict(), "guidance": _guidance(hp, layout, guidance, path),
+        "training_beta_func": hparam(hp, "diff.beta_func", path, "linear"),
+        "resolution": float(resolution), "num_points": hparam(hp, "data.num_points", path, DEFAULTS["num_points"]),
+        "max_range": float(hparam(hp, "data.max_range", path, DEFAULTS["max_range"], low=DEFAULTS["min_range"],
+                                  high=MAX_ABS_COORD * RESOLUTION)),  # beyond it no point has a voxel key
+        "min_range": DEFAULTS["min_range"],
     }
+
+
+#: LiDiff's refinement: 6 points per point (``train.up_factor``).
+_UP_FACTOR = 6
+
+
+def _head(ckpt: LidiffCheckpoint, key: str, axis: int) -> int | None:
+    """Size ``axis`` of the 2-D tensor ``key`` of the state dict (None: absent or not 2-D; the
+    key table then names it)."""
+    value = ckpt.state.get(key)
+    return int(value.shape[axis]) if value is not None and value.ndim == 2 else None
+
+
+def _out_dim(ckpt: LidiffCheckpoint, den_prefix: str) -> int:
+    """``model.out_dim``, checked against the width of the denoiser's head in the state dict
+    (``last.0.weight`` ``[20, cs8]``, ``cs8 = out_dim``); that width where the hyper-parameters
+    are silent."""
+    key = f"{den_prefix}last.0.weight"
+    width = _head(ckpt, key, 1)
+    out_dim = hparam(ckpt.hparams, "model.out_dim", ckpt.path)
+    if out_dim is None:
+        return width or DEFAULTS["out_dim"]
+    if width is not None and lidiff_widths(out_dim)[8] != width:
+        raise InputError(f"{ckpt.path}: hyper_parameters.model.out_dim = {out_dim} does not match the state dict: {key} "
+                         f"is {list(ckpt.state[key].shape)}, the head of out_dim {width}. "
+                         + sentence(RESAVE.format(what=f"model.out_dim = {width}, the width of its weights")))
+    return out_dim
+
+
+def _up_factor(rck: LidiffCheckpoint) -> int:
+    """The refinement checkpoint's ``train.up_factor`` k, checked against its head in the state
+    dict (``last.2.weight`` ``[3 k, 20]``); k of the head where the hyper-parameters are silent."""
+    key = f"{REFINE_PREFIX}last.2.weight"
+    rows = _head(rck, key, 0)
+    up = hparam(rck.hparams, "train.up_factor", rck.path)
+    if up is None:
+        return rows // 3 if rows and rows % 3 == 0 else _UP_FACTOR
+    if rows is not None and rows != 3 * up:
+        fix = (sentence(RESAVE.format(what=f"train.up_factor = {rows // 3}")) if rows and rows % 3 == 0 else
+               "The refinement net is not of the published architecture (3 offsets per refined point).")
+        raise InputError(f"{rck.path}: hyper_parameters.train.up_factor = {up} does not match the state dict: {key} has "
+                         f"{rows} rows, 3 offsets per refined point for up_factor {rows / 3:g}. {fix}")
+    return up
+
+
+def _refiner_ratio(rck: LidiffCheckpoint) -> float:
+    """MinkUNet's width ratio ``cr``: the stem's output channels over LiDiff's 32 (1 where the
+    stem kernel is absent or not 3-D: the key table then names it)."""
+    key = f"{REFINE_PREFIX}stem.0.kernel"
+    stem = rck.state.get(key)
+    if stem is None or stem.ndim != 3:
+        return 1.0
+    if stem.shape[-1] < 1:
+        raise InputError(f"{rck.path}: {key} is {list(stem.shape)}, a net without channels; the refinement net is "
+                         "not of the published architecture")
+    return float(stem.shape[-1]) / BASE_WIDTHS[0]
 
 
 def load_nets(diffusion: str | Path, refine: str | Path | None = None, layout: str = "auto",
               steps: int | None = None, guidance: float | None = None) -> ImportedNets:
-    """Read the checkpoints and load the nets (strict key table, ``load_state``)."""
+    """Read the checkpoints and load the nets. Every hyper-parameter (``lidiff_hparams``) and
+    every key, shape, dtype and value of the state dicts (``checked_state``, against the nets on
+    the meta device) is checked before the first net is built."""
     ckpt = read_checkpoint(diffusion)
     layout = detect_layout(ckpt) if layout == "auto" else layout
     if layout not in LAYOUTS:
@@ -153,20 +229,26 @@ def load_nets(diffusion: str | Path, refine: str | Path | None = None, layout: s
     skipped = check_prefixes(ckpt, (enc_prefix, den_prefix), refuse)
     settings = _settings(ckpt.hparams, layout, steps, guidance, ckpt.path)
     settings["skipped_nets"] = skipped
-    encoder, denoiser = LidiffEncoder(3, settings["out_dim"]).eval(), LidiffDenoiser(3, settings["out_dim"]).eval()
-    load_state(encoder, ckpt, enc_prefix, "partial encoder (MinkGlobalEnc)")
-    load_state(denoiser, ckpt, den_prefix, "denoiser (MinkUNetDiff)")
-    refiner = None
+    out_dim = settings["out_dim"] = _out_dim(ckpt, den_prefix)
+    fix = f"The checkpoint is not of the published architecture at model.out_dim = {out_dim}."
+    parts: list[tuple[Callable[[], nn.Module], LidiffCheckpoint, str, str, str]] = [
+        (lambda: LidiffEncoder(3, out_dim), ckpt, enc_prefix, "partial encoder (MinkGlobalEnc)", fix),
+        (lambda: LidiffDenoiser(3, out_dim), ckpt, den_prefix, "denoiser (MinkUNetDiff)", fix)]
     if refine is not None:
         rck = read_checkpoint(refine)
         check_prefixes(rck, (REFINE_PREFIX,), True)
-        up = int(_get(rck.hparams, "train", "up_factor", 6))
-        stem = rck.state.get(f"{REFINE_PREFIX}stem.0.kernel")
-        cr = float(stem.shape[-1]) / 32 if stem is not None and stem.ndim == 3 else 1.0  # MinkUNet's width ratio
-        refiner = LidiffRefiner(3, 3 * up, cr).eval()
-        load_state(refiner, rck, REFINE_PREFIX, "refinement net (MinkUNet)")
+        up, cr = _up_factor(rck), _refiner_ratio(rck)
         settings["up_factor"], settings["refiner_cr"] = up, cr
-    return ImportedNets(encoder, denoiser, refiner, settings)
+        parts.append((lambda: LidiffRefiner(3, 3 * up, cr), rck, REFINE_PREFIX, "refinement net (MinkUNet)",
+                      f"Its widths follow {REFINE_PREFIX}stem.0.kernel ({cr:g} x LiDiff's) and its head "
+                      f"train.up_factor = {up}: the checkpoint is not of the published architecture at that width."))
+    states = [checked_state(*part) for part in parts]  # every refusal before any net exists
+    nets = []
+    for (build, *_), state in zip(parts, states):
+        net = build().eval()
+        net.load_state_dict(state)
+        nets.append(net)
+    return ImportedNets(nets[0], nets[1], nets[2] if refine is not None else None, settings)
 
 
 @dataclass(frozen=True)
