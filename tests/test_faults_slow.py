@@ -1,6 +1,10 @@
-"""The slow part of the fault suite (``make test-slow``, run by CI): seeded loops of ``kill -9`` at
-random instants of a completion run and of a training run, each resumed to the bytes of an
-uninterrupted run, and two runs started at once into one ``--out``."""
+"""The slow part of the fault suite (``make test-slow``, run by CI): loops of ``kill -9`` of a
+completion run and of a training run, each run killed as soon as it reaches a stage seen in its
+``--out`` (a journal record, an output's temporary, a checkpoint), then resumed to the bytes of
+an uninterrupted run; and two runs started at once into one ``--out``.
+
+The kills wait for events, not for a fraction of a reference run's duration: on a loaded machine
+a timed kill lands after the run ended, and nothing is tested."""
 
 from __future__ import annotations
 
@@ -10,15 +14,16 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
 import pytest
 from helpers import journal_records, output_bytes, processes_with, scan_folder, small_config
 
 pytestmark = pytest.mark.slow
 
-KILLS = 6
+#: How often a killed run's ``--out`` is looked at for its stage (seconds).
+POLL_S = 0.005
 
 
 def _complete_argv(model: Path, src: Path, out: Path) -> list[str]:
@@ -26,27 +31,87 @@ def _complete_argv(model: Path, src: Path, out: Path) -> list[str]:
             "--seed", "5", "--out", str(out)]
 
 
-def _run_killed_at(argv: list[str], delay: float) -> int:
-    proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        proc.wait(timeout=delay)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-    return proc.returncode
+def _run_killed_on(argv: list[str], reached: Callable[[], bool], log: Path) -> tuple[int, str]:
+    """Run ``argv``, SIGKILL it as soon as ``reached()`` holds; its return code (``-SIGKILL``
+    when it was killed) and its stderr."""
+    with open(log, "wb") as err:
+        proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err)
+        while proc.poll() is None:
+            if reached():
+                proc.send_signal(signal.SIGKILL)
+                break
+            time.sleep(POLL_S)
+        rc = proc.wait()
+    return rc, log.read_text(errors="replace")[-2000:]
 
 
-def test_kill9_at_random_instants_of_a_completion_run_resumes_to_the_same_bytes(tiny_model, tmp_path):
+def _kill_loop(stages: tuple[str, ...], argv: Callable[[], list[str]],
+               event: Callable[[str], Callable[[], bool]], logs: Path) -> None:
+    """One run per stage, each killed at its stage (``event(stage)``, made from the state the
+    folder is in when the run starts); every run must really be killed."""
+    runs = []
+    for i, stage in enumerate(stages):
+        rc, err = _run_killed_on(argv(), event(stage), logs / f"run{i}.err")
+        runs.append((stage, rc, err))
+    assert [rc for _, rc, _ in runs] == [-signal.SIGKILL] * len(stages), runs
+
+
+def _inodes(folder: Path) -> dict[str, int]:
+    """``{path: inode}`` of every file under ``folder`` (a file replaced by a rename gets a new inode)."""
+    found = {}
+    for root, _, files in os.walk(folder):
+        for name in files:
+            try:
+                found[os.path.join(root, name)] = os.stat(os.path.join(root, name)).st_ino
+            except FileNotFoundError:
+                continue  # renamed or removed between the listing and the stat
+    return found
+
+
+def _something_new(folder: Path) -> Callable[[], bool]:
+    """Whether a file under ``folder`` (a temporary included) appeared or was replaced since this call."""
+    before = _inodes(folder)
+    return lambda: any(before.get(p) != ino for p, ino in _inodes(folder).items())
+
+
+def _json_lines(path: Path) -> list[dict]:
+    """The records of a JSON-lines file (a line torn mid-append skipped; none when missing)."""
+    records = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return records
+
+
+def _done_records(out: Path) -> int:
+    return sum(r.get("kind") == "done" for r in _json_lines(out / "journal.jsonl"))
+
+
+#: Where each killed completion run (4 scans) dies, in turn: once its journal's header is
+#: written (the model loaded, the first scan under way), at the first new output or temporary of
+#: a scan (its outputs half written, no record), once one more scan is recorded done (the next
+#: under way). The last run resumes from there.
+COMPLETION_STAGES = ("journal", "output", "record")
+
+
+def _completion_event(out: Path, stage: str) -> Callable[[], bool]:
+    if stage == "journal":
+        return (out / "journal.jsonl").is_file
+    if stage == "output":
+        return _something_new(out / "sequences")
+    done = _done_records(out)
+    return lambda: _done_records(out) > done
+
+
+def test_kill9_at_each_stage_of_a_completion_run_resumes_to_the_same_bytes(tiny_model, tmp_path):
     src = scan_folder(tmp_path / "data", 4)
     ref = tmp_path / "ref"
-    t0 = time.monotonic()
     assert subprocess.run(_complete_argv(tiny_model["model"], src, ref), capture_output=True).returncode == 0
-    full = time.monotonic() - t0
-    rng = np.random.default_rng(29)
     out = tmp_path / "out"
-    codes = [_run_killed_at(_complete_argv(tiny_model["model"], src, out), float(rng.uniform(0.2, 1.0) * full))
-             for _ in range(KILLS)]
-    assert -signal.SIGKILL in codes  # at least one run was really killed
+    _kill_loop(COMPLETION_STAGES, lambda: _complete_argv(tiny_model["model"], src, out),
+               lambda stage: _completion_event(out, stage), tmp_path)
     final = subprocess.run(_complete_argv(tiny_model["model"], src, out), capture_output=True, text=True)
     assert final.returncode == 0, final.stderr
     assert output_bytes(out) == output_bytes(ref)
@@ -60,7 +125,30 @@ def _train_argv(cfg: Path, data: Path, out: Path, resume: bool) -> list[str]:
             "--out", str(out), *(["--resume"] if resume else [])]
 
 
-def test_kill9_at_random_instants_of_a_training_run_resumes_to_the_same_weights(tiny_model, tmp_path):
+#: Where each killed training run (8 steps, a checkpoint after each) dies, in turn: at the first
+#: new file (or temporary) of a checkpoint (written halfway, ``latest.json`` not yet moved: the
+#: next run starts afresh), once ``latest.json`` names a newer checkpoint (the next run resumes),
+#: once a step newer than any logged or saved is logged (trained, not yet saved). The last run
+#: resumes from there.
+TRAINING_STAGES = ("checkpoint", "latest", "logged")
+
+
+def _latest_step(out: Path) -> int:
+    records = _json_lines(out / "checkpoints" / "latest.json")
+    return int(records[0]["step"]) if records else 0
+
+
+def _training_event(out: Path, stage: str) -> Callable[[], bool]:
+    if stage == "checkpoint":
+        return _something_new(out / "checkpoints")
+    if stage == "latest":
+        saved = _latest_step(out)
+        return lambda: _latest_step(out) > saved
+    seen = max([_latest_step(out)] + [int(r.get("step", 0)) for r in _json_lines(out / "metrics.jsonl")])
+    return lambda: any(int(r.get("step", 0)) > seen for r in _json_lines(out / "metrics.jsonl"))
+
+
+def test_kill9_at_each_stage_of_a_training_run_resumes_to_the_same_weights(tiny_model, tmp_path):
     from diffssc.checkpoint import latest_checkpoint, load_checkpoint
 
     d = small_config("segmenter", steps=8).to_dict()
@@ -69,14 +157,10 @@ def test_kill9_at_random_instants_of_a_training_run_resumes_to_the_same_weights(
     cfg.write_text(json.dumps(d))
     data = tiny_model["data"]
     ref = tmp_path / "ref"
-    t0 = time.monotonic()
     assert subprocess.run(_train_argv(cfg, data, ref, False), capture_output=True).returncode == 0
-    full = time.monotonic() - t0
-    rng = np.random.default_rng(29)
     out = tmp_path / "out"
-    codes = [_run_killed_at(_train_argv(cfg, data, out, latest_checkpoint(out) is not None),
-                            float(rng.uniform(0.3, 1.0) * full)) for _ in range(KILLS)]
-    assert -signal.SIGKILL in codes
+    _kill_loop(TRAINING_STAGES, lambda: _train_argv(cfg, data, out, latest_checkpoint(out) is not None),
+               lambda stage: _training_event(out, stage), tmp_path)
     final = subprocess.run(_train_argv(cfg, data, out, latest_checkpoint(out) is not None), capture_output=True, text=True)
     assert final.returncode == 0, final.stderr
     a = load_checkpoint(latest_checkpoint(ref), with_state=False)
