@@ -19,10 +19,11 @@ import time
 from pathlib import Path
 
 from diffssc_runtime.io.kitti import write_scan
-from diffssc_runtime.model.shipped import shipped_model
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.runs.dataset import RunSpec, run_scans
 from diffssc_runtime.runs.scans import find_scans
+
+from .bench_pipeline import bench_model_dir
 
 
 def _make_scans(root: Path, n: int) -> Path:
@@ -84,7 +85,7 @@ def bench_batch(model: Path, scans: int, steps: int | None) -> dict:
 
 
 def bench_batch_main(args: argparse.Namespace) -> int:
-    model = shipped_model(args.model)
+    model = bench_model_dir(args.model)  # checked before the scans are made
     result = bench_batch(model, args.scans, args.steps)
     print(json.dumps(result, indent=None if args.json else 2))
     return 0 if result["same_bytes"] else 1

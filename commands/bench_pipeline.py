@@ -17,12 +17,16 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from diffssc_runtime.benchmarks import BENCH_THREADS, reference_scan
 from diffssc_runtime.errors import DiffsscError, InputError
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.model.shipped import shipped_model
 from diffssc_runtime.options import CompletionOptions
+
+#: the child's exit code when it refused with a ``DiffsscError`` (its message alone on stderr)
+CHILD_REFUSED = 2
 
 
 def measure(model: str, threads: int, steps: int | None, provider: str = "cpu", precision: str = "fp32",
@@ -46,14 +50,38 @@ def measure(model: str, threads: int, steps: int | None, provider: str = "cpu", 
             "cpu_arena": cpu_arena, "model": model}
 
 
+def bench_model_dir(model: str | None) -> Path:
+    """``--model`` (default: the shipped model) as a model folder of any kind, its manifest
+    checked (``model_folder``); refused naming the flag before a benchmark does any work (the
+    graph files are checked when the model loads)."""
+    from diffssc_runtime.model.folder import model_folder
+
+    folder = shipped_model(model)
+    if not folder.exists():
+        what = "does not exist"
+    elif not folder.is_dir():
+        what = "is not a folder"
+    elif not (folder / "manifest.json").is_file():
+        what = "holds no manifest.json: not a model folder"
+    else:
+        model_folder(folder, flag="--model")
+        return folder
+    raise InputError(f"--model {folder}: {what}; pass a model folder (`diffssc export` or `diffssc import lidiff` "
+                     "writes one), or leave --model out for the shipped model")
+
+
 def bench_pipeline(model_dir: str | None, steps: int | None = None, threads: int = BENCH_THREADS, **settings: object) -> dict:
-    """:func:`measure` in a fresh process (``settings``: its keyword arguments); its JSON line."""
-    kwargs = {"model": str(shipped_model(model_dir)), "threads": threads, "steps": steps, **settings}
+    """:func:`measure` in a fresh process (``settings``: its keyword arguments); its JSON line.
+    The model folder is checked here, before the process starts; an error the child refuses
+    with (a ``DiffsscError``) comes back as its one message line, exit code 2."""
+    kwargs = {"model": str(bench_model_dir(model_dir)), "threads": threads, "steps": steps, **settings}
     out = subprocess.run([sys.executable, "-m", "diffssc_commands.bench_pipeline", json.dumps(kwargs)],
                          capture_output=True, text=True)
     if out.returncode < 0:
         raise DiffsscError(f"bench pipeline: the completion process was killed by signal {-out.returncode} "
                            "(SIGKILL: most likely out of memory; try fewer --steps or a smaller model)")
+    if out.returncode == CHILD_REFUSED:
+        raise DiffsscError(f"bench pipeline: {out.stderr.strip()}")
     if out.returncode != 0:
         raise DiffsscError(f"bench pipeline: the completion process failed (exit {out.returncode}):\n{out.stderr.strip()}")
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -88,5 +116,15 @@ def bench_pipeline_main(args: argparse.Namespace) -> int:
     return 0
 
 
+def _child_main(argv: list[str]) -> int:
+    """The child process: :func:`measure`, its JSON on stdout; a refusal as one line on stderr."""
+    try:
+        print(json.dumps(measure(**json.loads(argv[0]))))
+    except DiffsscError as exc:
+        print(exc, file=sys.stderr)
+        return CHILD_REFUSED
+    return 0
+
+
 if __name__ == "__main__":
-    print(json.dumps(measure(**json.loads(sys.argv[1]))))
+    sys.exit(_child_main(sys.argv[1:]))

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from diffssc_runtime.config_base import merge_config
 from diffssc_runtime.errors import InputError
+from diffssc_runtime.io.files import check_writable_dir
 from diffssc_runtime.scoring.groundtruth import GroundTruthConfig, build_ground_truth
 from diffssc_runtime.synth.lidar import LidarConfig
 from diffssc_runtime.synth.sequence import SynthConfig, write_sequence
@@ -77,8 +78,7 @@ def compare_main(args: argparse.Namespace) -> int:
     from diffssc_runtime.scoring.data_compare import compare_table, write_report
     from diffssc_runtime.scoring.scan_statistics import root_statistics
 
-    if args.scans < 0:
-        raise InputError(f"--scans must be >= 0 (0: every scan), got {args.scans}")
+    check_writable_dir(args.out, "--out")  # an --out that cannot be written is refused before the scans are read
     synth = root_statistics(Path(args.synth), args.scans).summary()
     real = root_statistics(Path(args.real), args.scans).summary()
     written = write_report(Path(args.out), synth, real, png=not args.no_png)

@@ -44,6 +44,6 @@ def evaluate_segmenter_main(args: argparse.Namespace) -> int:
                  f"`diffssc evaluate-segmenter` scores the segmenter of a diffssc model folder: name one, e.g. {EXAMPLE} "
                  "(an imported folder's segmenter is a copy of one, the same weights: score that folder)")
     pipe = Pipeline.from_dir(args.model, args.threads)
-    result = score_segmenter(pipe, Path(args.root), args.scans)
+    result = score_segmenter(pipe, Path(args.root), args.scans or 0)  # --scans: a positive count; absent = all (0)
     print(json.dumps(result) if args.json else format_scores(result))
     return 0

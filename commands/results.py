@@ -8,9 +8,14 @@ seconds against the sampler step count.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import re
 from pathlib import Path
+
+from diffssc_runtime.config_base import is_number
+from diffssc_runtime.errors import InputError
+from diffssc_runtime.io.files import atomic_path, check_writable_dir
 
 G = "--support-gate gates/{}.json"  # each row's own gate: `diffssc calibrate` on train seqs 00 01
 ROWS = [
@@ -45,20 +50,41 @@ STEP_ROWS = [
 STEP_COUNTS = (1, 2, 4, 8, 20, 50)
 
 
+#: what a row's score file must hold: each key a number (``chamfer`` may be null: no points)
+SCORE_KEYS = ("iou", "miou")
+
+
+def _not_a_score(path: Path, why: str) -> InputError:
+    return InputError(f"{path} is not a `diffssc evaluate --json` output ({why}): its evaluation was interrupted, "
+                      "is still running or the file was edited; rerun evaluate.sh (it redoes the row)")
+
+
+def _score(path: Path) -> dict | None:
+    """One ``diffssc evaluate --json`` output, checked; None when the file is absent."""
+    try:
+        score = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise _not_a_score(path, str(exc)) from None
+    if not isinstance(score, dict):
+        raise _not_a_score(path, f"a JSON {type(score).__name__}, not an object")
+    bad = [k for k in SCORE_KEYS if not is_number(score.get(k))]
+    if score.get("chamfer") is not None and not is_number(score["chamfer"]):
+        bad.append("chamfer")
+    if bad:
+        raise _not_a_score(path, f"{', '.join(bad)} missing or not a number")
+    return score
+
+
 def _load(out: Path, name: str) -> dict | None:
     """The row's two scores, None when it was not run; a file that is not a score is named."""
-    from diffssc_runtime.errors import InputError
-
     rows = {}
     for v in ("kitti", "pano"):
-        path = out / f"{name}.{v}.json"
-        try:
-            rows[v] = json.loads(path.read_text())
-        except FileNotFoundError:
+        score = _score(out / f"{name}.{v}.json")
+        if score is None:
             return None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise InputError(f"{path} is not a `diffssc evaluate --json` output ({exc}): its evaluation was "
-                             "interrupted or is still running; rerun evaluate.sh (it redoes the row)") from None
+        rows[v] = score
     return rows
 
 
@@ -70,6 +96,23 @@ def _seconds(out: Path, name: str) -> float | None:
     return sum(times) / len(times) if times else None
 
 
+def _seconds_text(s: float | None) -> str:
+    return "-" if s is None else f"{s:.1f}"
+
+
+def row_names() -> list[str]:
+    """Every row either table can show."""
+    return [name for name, *_ in ROWS] + [name for name, *_ in STEP_ROWS]
+
+
+def check_rows(out: Path) -> None:
+    """Refuse a folder with no row at all (or a row whose score is not one), before printing."""
+    present = [name for name in row_names() if _load(out, name) is not None]
+    if not present:
+        raise InputError(f"{out}: no evaluation rows (NAME.kitti.json and NAME.pano.json of evaluate.sh, e.g. "
+                         "A_full.kitti.json); pass the output folder of a finished evaluate.sh run")
+
+
 def main(out: Path) -> None:
     """Print the ablation table and the step table (rows whose files are present)."""
     print("| row | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | Chamfer V_pano (m) | s / scan | `diffssc complete` flags |")
@@ -78,11 +121,10 @@ def main(out: Path) -> None:
         r = _load(out, name)
         if r is None:
             continue
-        s = _seconds(out, name)
         cd = r["pano"].get("chamfer")
         cd_text = "-" if cd is None else f"{cd:.2f}"
         print(f"| {label} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
-              f"{r['kitti']['miou']:.1f} | {cd_text} | {s:.1f} | `{flags}` |" if s is not None else "")
+              f"{r['kitti']['miou']:.1f} | {cd_text} | {_seconds_text(_seconds(out, name))} | `{flags}` |")
     print()
     print("| model, sampler | S (net passes) | V_pano IoU | V_pano mIoU | V_kitti IoU | V_kitti mIoU | s / scan | rows |")
     print("|---|---|---|---|---|---|---|---|")
@@ -90,9 +132,8 @@ def main(out: Path) -> None:
         r = _load(out, name)
         if r is None:
             continue
-        s = _seconds(out, name)
         print(f"| {label} | {n} | {r['pano']['iou']:.1f} | {r['pano']['miou']:.1f} | {r['kitti']['iou']:.1f} | "
-              f"{r['kitti']['miou']:.1f} | {'-' if s is None else f'{s:.1f}'} | {rows} |")
+              f"{r['kitti']['miou']:.1f} | {_seconds_text(_seconds(out, name))} | {rows} |")
 
 
 def plot(out: Path, path: Path) -> None:
@@ -128,16 +169,27 @@ def plot(out: Path, path: Path) -> None:
         ax.grid(alpha=0.3)
     axes[0].legend()
     fig.tight_layout()
-    fig.savefig(path, format="png", metadata={"Software": None})
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", metadata={"Software": None})
+
+
+def check_plot(path: Path) -> None:
+    """Refuse a ``--plot`` path that cannot be written (or matplotlib missing) before any output."""
+    if importlib.util.find_spec("matplotlib") is None:
+        raise InputError("--plot draws with matplotlib, which is not installed: pip install 'diffssc[viz]'")
+    if path.is_dir():
+        raise InputError(f"--plot {path} is a folder; name the PNG file to write, e.g. {path / 'steps.png'}")
+    check_writable_dir(path.parent, "--plot")
 
 
 def results_main(args: argparse.Namespace) -> int:
     """Print the tables; draw the step plot with ``--plot``."""
-    from diffssc_runtime.errors import InputError
-
     out = Path(args.out)
     if not out.is_dir():
         raise InputError(f"{out}: not a folder; pass the output folder of evaluate.sh")
+    check_rows(out)
+    if args.plot:
+        check_plot(Path(args.plot))
     main(out)
     if args.plot:
         plot(out, Path(args.plot))

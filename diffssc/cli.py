@@ -58,14 +58,26 @@ def _resolve(name: str) -> Callable[[argparse.Namespace], int | None]:
     return getattr(mod, func)
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+def int_at_least(low: int) -> Callable[[str], int]:
+    """An argparse ``type``: an integer >= ``low``, refused naming the flag otherwise (argparse
+    prefixes ``argument --FLAG:``). Counts are positive (``int_at_least(1)``): "all" or the
+    default is the flag's absence, never 0 or a negative number."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r} (leave the flag out for "
+                                             "its default)")
+        return value
+
+    return parse
+
+
+_nonneg_int = int_at_least(0)
+_count = int_at_least(1)
 
 
 def provider_names() -> tuple[str, ...]:
@@ -131,7 +143,8 @@ def _add_data(sub: argparse._SubParsersAction) -> None:
     c.add_argument("synth", help="synthetic dataset root (sequences/SS/velodyne, labels)")
     c.add_argument("real", help="real dataset root (e.g. SemanticKITTI; labels used where present)")
     c.add_argument("--out", required=True, help="folder for compare.json, compare.md, compare.png")
-    c.add_argument("--scans", type=int, default=30, help="scans per root, evenly spaced (0: every scan)")
+    c.add_argument("--scans", type=_count, default=30,
+                   help="scans per root, evenly spaced (default 30; a count above a root's scans takes every scan)")
     c.add_argument("--no-png", action="store_true")
     c.set_defaults(target="data compare")
 
@@ -145,7 +158,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--data", required=True, help="dataset root (SemanticKITTI layout)")
     t.add_argument("--out", required=True, help="run folder: checkpoints, config, metrics.jsonl")
     t.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
-    t.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps")
+    t.add_argument("--max-steps", type=_count, default=None, help="stop after this many optimiser steps")
     t.add_argument("--init", default=None, metavar="DIR",
                    help="fine-tune: start from these weights (checkpoint, run folder, or MODEL_DIR/checkpoints)")
     t.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: the config's, auto)")
@@ -271,7 +284,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                                                    "labelled scans (e.g. real SemanticKITTI)")
     es.add_argument("root", help="dataset root with sequences/SS/velodyne and labels/")
     es.add_argument("--model", required=True)
-    es.add_argument("--scans", type=int, default=0, help="at most this many scans, evenly spaced (0: all)")
+    es.add_argument("--scans", type=_count, default=None, help="at most this many scans, evenly spaced (default: all)")
     es.add_argument("--threads", type=int, default=None)
     es.add_argument("--json", action="store_true")
     es.set_defaults(target="evaluate-segmenter")
@@ -305,7 +318,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     tr = what.add_parser("train", help="training steps per second")
     ba = what.add_parser("batch", help="a dataset run: local against Ray")
     for p in (sp, st, tr):
-        p.add_argument("--repeats", type=int, default=None)
+        p.add_argument("--repeats", type=_count, default=None)
     for p in (sp, st, pl, tr, ba):
         p.add_argument("--json", action="store_true")
     for p in (st, pl, ba):
@@ -313,7 +326,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     for p in (st, pl):
         _add_session_flags(p)
     st.add_argument("--config", default=None, help=config_help)
-    st.add_argument("--points", type=int, default=None, help="denoiser points (default: the model's anchor)")
+    st.add_argument("--points", type=_count, default=None, help="denoiser points (default: the model's anchor)")
     st.add_argument("--profile", action="store_true", help="add onnxruntime's profile of the denoiser (time by op type)")
     pl.add_argument("--config", default=None,
                     help=config_help + "; also lidiff / scorelidar (the imported architecture, random weights)")
@@ -328,7 +341,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--device", default=None, help="auto | cpu | cuda | cuda:N (default: cpu)")
     tr.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     tr.add_argument("--curve", type=_nonneg_int, default=None, help="also N training steps along both paths")
-    ba.add_argument("--scans", type=int, default=4, help="synthetic scans per run (default 4)")
+    ba.add_argument("--scans", type=_count, default=4, help="synthetic scans per run (default 4)")
     b.set_defaults(target="bench")
 
 

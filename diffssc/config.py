@@ -19,6 +19,7 @@ one former value, in :data:`RETIRED_KEYS`.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -27,6 +28,7 @@ from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, me
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS
+from diffssc_runtime.options import MAX_GUIDANCE
 from diffssc_runtime.sampling.distillation import CHANNEL_WEIGHTS, STEP_WEIGHTS
 from diffssc_runtime.sampling.samplers import SamplerConfig
 from diffssc_runtime.sparse.plan import MAX_PARTS
@@ -330,8 +332,10 @@ class DistillConfig(_Section):
     all_scans: bool = False
 
     def __post_init__(self) -> None:
-        if not is_number(self.teacher_guidance):
-            raise InputError(f"distill.teacher_guidance must be a number, got {self.teacher_guidance!r}")
+        g = self.teacher_guidance
+        if not is_number(g) or not math.isfinite(g) or not 0.0 <= g <= MAX_GUIDANCE:  # the range of --guidance
+            raise InputError(f"distill.teacher_guidance must be a finite number in [0, {MAX_GUIDANCE:g}] "
+                             f"(1 = no guidance), got {g!r}")
         if not isinstance(self.all_scans, bool):
             raise InputError(f"distill.all_scans must be true or false, got {self.all_scans!r}")
         for name, choices in (("step_weight", STEP_WEIGHTS), ("channel_weight", CHANNEL_WEIGHTS)):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -34,7 +35,7 @@ import torch
 from torch import nn
 
 from diffssc_runtime.config_base import differences
-from diffssc_runtime.errors import InputError
+from diffssc_runtime.errors import DiffsscError, InputError
 from diffssc_runtime.io.files import atomic_write_bytes, remove_stale_temporaries
 
 from .checkpoint import find_checkpoint, latest_checkpoint, load_checkpoint, save_checkpoint, set_rng_state
@@ -135,6 +136,35 @@ def resume_differences(saved: Config, config: Config, net: str) -> list[str]:
     return differences(a, b)
 
 
+def check_start(opts: TrainOptions, out: Path) -> Path | None:
+    """How a run starts, checked before ``out`` is touched: ``--resume`` needs a checkpoint in
+    ``out`` and continues it (its checkpoint folder is returned), ``--init`` starts a new run from
+    other weights; the two never combine (``--resume`` would ignore ``--init``)."""
+    if not opts.resume:
+        return None
+    ckpt = latest_checkpoint(out)
+    if ckpt is None:
+        start = f" from --init {opts.init_from}" if opts.init_from is not None else ""
+        raise InputError(f"--resume: no checkpoint in {out / 'checkpoints'} to continue; drop --resume to start "
+                         f"the run{start}")
+    if opts.init_from is not None:
+        raise InputError(f"--init {opts.init_from} with --resume: {out} has a checkpoint ({ckpt.name}), and --resume "
+                         "continues it from its own weights, not --init's; drop --init to resume the run, or "
+                         f"start a new --out to fine-tune from {opts.init_from}")
+    return ckpt
+
+
+def _first_missing(folder: Path) -> Path | None:
+    """The outermost folder of ``folder``'s path that does not exist yet (what ``mkdir(parents=True)``
+    would create), or None when ``folder`` exists."""
+    missing = None
+    for p in (folder, *folder.parents):
+        if p.exists() or p.is_symlink():
+            break
+        missing = p
+    return missing
+
+
 #: the logged loss of each task, in the order the progress bar looks for it
 LOSS_KEYS = ("total", "ce", "chamfer_sq", "distill_mse")
 
@@ -145,6 +175,8 @@ class _Run:
     def __init__(self, net: str, config: Config, data_root: str | Path, out_dir: str | Path, opts: TrainOptions) -> None:
         if net not in TRAIN_TASKS:
             raise InputError(f"unknown net {net!r}; choose one of {', '.join(TRAIN_TASKS)}")
+        self.out = Path(out_dir)
+        self.resume_from = check_start(opts, self.out)
         self.rank, self.world, local_rank = dist_env()
         self.tc: TrainConfig = getattr(config.training, net)
         self.device = resolve_device(self.tc.device, local_rank)
@@ -154,33 +186,39 @@ class _Run:
                 torch.cuda.set_device(self.device)
             torch.distributed.init_process_group(ddp_backend(self.device))
         self.net, self.config, self.opts = net, config, opts
-        self.out = Path(out_dir)
-        self.out.mkdir(parents=True, exist_ok=True)
         self.metrics_path = self.out / "metrics.jsonl"
+        # everything a refusal can name is read before --out is created: the data, the step count, --init
+        self.task: NetTask = make_task(net, config, data_root)
+        self.saved_net = self.task.saved_net
+        self.total = total_steps(self.tc, len(self.task.train_set), self.world)
+        self.stop = self.total if opts.max_steps is None else min(self.total, int(opts.max_steps))
+        init = self._init_checkpoint(Path(opts.init_from)) if opts.init_from is not None else None
+        self.out.mkdir(parents=True, exist_ok=True)
         if self.rank == 0:
             remove_stale_temporaries(folder=self.out)  # what a killed checkpoint write left
-        self.task: NetTask = make_task(net, config, data_root)
         torch.manual_seed(self.tc.seed)
         self.model = build_model(net, config).to(self.device)  # initialised on the CPU RNG: same weights on any device
         self.opt = torch.optim.AdamW(self.model.parameters(), lr=self.tc.lr, weight_decay=self.tc.weight_decay)
-        self.saved_net = self.task.saved_net
-        if opts.init_from is not None and not opts.resume:
-            self._init_weights(Path(opts.init_from))
+        if init is not None:
+            self._init_weights(*init)
         elif not opts.resume and (start := self.task.initial_weights()) is not None:
             self.model.load_state_dict(start)  # a student starts from its teacher
         self.start = self._restore() if opts.resume else self._fresh()
         ids = [self.device.index] if self.device.type == "cuda" else None
         self.ddp: nn.Module = nn.parallel.DistributedDataParallel(self.model, device_ids=ids) if self.world > 1 else self.model
-        self.total = total_steps(self.tc, len(self.task.train_set), self.world)
-        self.stop = self.total if opts.max_steps is None else min(self.total, int(opts.max_steps))
 
-    def _init_weights(self, source: Path) -> None:
+    def _init_checkpoint(self, source: Path) -> tuple[Path, dict[str, torch.Tensor]]:
+        """The ``--init`` checkpoint's folder and weights; one of another net is refused by name."""
         folder = find_checkpoint(source, self.saved_net)
         ck = load_checkpoint(folder, with_state=False)
         if ck.net and ck.net != self.saved_net:
-            raise InputError(f"--init: {folder} holds a {ck.net!r} checkpoint, not {self.saved_net!r}")
+            raise InputError(f"--init: {folder} holds a {ck.net!r} checkpoint, not {self.saved_net!r}; pass a "
+                             f"{self.saved_net} run (or its checkpoint folder) to fine-tune `train {self.net}` from")
+        return folder, ck.weights
+
+    def _init_weights(self, folder: Path, weights: dict[str, torch.Tensor]) -> None:
         try:
-            self.model.load_state_dict(ck.weights)
+            self.model.load_state_dict(weights)
         except RuntimeError as exc:
             raise InputError(f"--init: {folder} does not fit the {self.net} net of this config ({exc})") from None
 
@@ -192,9 +230,8 @@ class _Run:
         return 0
 
     def _restore(self) -> int:
-        ckpt_dir = latest_checkpoint(self.out)
-        if ckpt_dir is None:
-            raise InputError(f"--resume: no checkpoint in {self.out / 'checkpoints'} (start without --resume)")
+        ckpt_dir = self.resume_from
+        assert ckpt_dir is not None  # check_start refused a --resume without one
         ck = load_checkpoint(ckpt_dir)
         if ck.net != self.saved_net:
             raise InputError(f"--resume: {ckpt_dir} holds a {ck.net!r} checkpoint, not {self.saved_net!r}")
@@ -287,8 +324,17 @@ class _Run:
 
 
 def train(net: str, config: Config, data_root: str | Path, out_dir: str | Path, options: TrainOptions | None = None) -> dict[str, Any]:
-    """Train ``net``; returns {"step", "last": last logged record, "val": last validation, "device"}."""
-    return _Run(net, config, data_root, out_dir, options or TrainOptions()).loop()
+    """Train ``net``; returns {"step", "last": last logged record, "val": last validation, "device"}.
+
+    A run refused (a ``DiffsscError``) before its first checkpoint leaves no ``out_dir`` it
+    created (nor the parents it created); a folder that existed before is never removed."""
+    created = _first_missing(Path(out_dir))
+    try:
+        return _Run(net, config, data_root, out_dir, options or TrainOptions()).loop()
+    except DiffsscError:
+        if created is not None and dist_env()[0] == 0 and latest_checkpoint(out_dir) is None:
+            shutil.rmtree(created, ignore_errors=True)
+        raise
 
 
 def train_main(args: argparse.Namespace) -> int:

@@ -37,7 +37,10 @@ train_round() {  # round teacher-run [train args] -> RUNS/synth-cpu-ROUND/distil
       "$cfg" "$teacher" "$RUNS/synth-cpu-$round.json"
     cfg="$RUNS/synth-cpu-$round.json"
   fi
-  [ -f "$run/checkpoints/latest.json" ] && resume=(--resume)
+  if [ -f "$run/checkpoints/latest.json" ]; then  # --resume continues the run from its own weights: no --init
+    resume=(--resume)
+    if [ "${1:-}" = --init ]; then shift 2; fi
+  fi
   $DIFFSSC train distill --config "$cfg" --data "$DATA" --out "$run" "${resume[@]}" "$@"
 }
 export_student() {  # run checkpoint-folder dest -> a student model folder beside the teacher
@@ -85,7 +88,7 @@ for round in ${ROUNDS:-s2 s1}; do
   score $round "$dest"
   prev="$RUNS/synth-cpu-$round/distill"
 done
-# s2r: s2 refined against the teacher's DDIM 20 (its config names the teacher); --init is ignored on --resume
+# s2r: s2 refined against the teacher's DDIM 20 (its config names the teacher); --init only on its first start
 train_round s2-refine "" --init "$(latest "$RUNS/synth-cpu-s2/distill")"
 [ -f "$HERE/students/s2/manifest.json" ] || export_student s2r "$(latest "$RUNS/synth-cpu-s2-refine/distill")" "$HERE/students/s2"
 score s2r "$HERE/students/s2"

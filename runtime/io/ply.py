@@ -48,10 +48,42 @@ def write_ply(path: PathLike, points: np.ndarray, colors: np.ndarray | None = No
     atomic_write_bytes(path, ("\n".join(header) + "\n").encode() + rec.tobytes())
 
 
+def _vertex_layout(path: PathLike, header: list[str]) -> tuple[int, list[tuple[str, str]], bool]:
+    """The vertex element of a PLY header: its count, its ``(name, dtype)`` properties and
+    whether other elements follow it (their data lies after the vertices). Strict: the vertex
+    element comes first, once, with a non-negative integer count."""
+    elements: list[str] = []
+    n_vertex, fields = 0, []
+    for line in header:
+        parts = line.split()
+        if parts[:1] == ["element"]:
+            if len(parts) != 3 or not parts[2].isdigit() or not parts[2].isascii():
+                raise InputError(f"{path}: PLY header line {line!r}: an element needs a name and a count, a "
+                                 "non-negative integer (e.g. 'element vertex 1200'); write the header with the "
+                                 "number of points")
+            first = not elements
+            if (parts[1] == "vertex") != first:
+                raise InputError(f"{path}: PLY header line {line!r}: the vertex element must come first, once; "
+                                 "write the points as the file's first element")
+            elements.append(parts[1])
+            if parts[1] == "vertex":
+                n_vertex = int(parts[2])
+        elif parts[:1] == ["property"] and elements == ["vertex"]:
+            if len(parts) != 3 or parts[1] not in _PLY_TYPES:
+                raise InputError(f"{path}: unsupported vertex property {line!r}; expected 'property TYPE NAME' "
+                                 "with a scalar TYPE (float, double, uchar, ushort, int, ...)")
+            fields.append((parts[2], _PLY_TYPES[parts[1]]))
+    if not elements:
+        raise InputError(f"{path}: PLY header has no 'element vertex N' line; write the points as a vertex element")
+    return n_vertex, fields, len(elements) > 1
+
+
 def read_ply(path: PathLike) -> dict[str, np.ndarray]:
     """Read a binary little-endian PLY vertex element -> {property name: [N] array}.
 
     Also adds "points" [N, 3] float32 (and "colors" [N, 3] uint8 when red/green/blue exist).
+    The header is read strictly (:func:`_vertex_layout`) and the data must match its count: no
+    fewer bytes, and no more unless other elements follow the vertices.
     """
     data = read_bytes(path, "PLY")
     end = data.find(b"end_header\n")
@@ -61,27 +93,22 @@ def read_ply(path: PathLike) -> dict[str, np.ndarray]:
     body = data[end + len(b"end_header\n"):]
     if "format binary_little_endian 1.0" not in header:
         raise InputError(f"{path}: only binary_little_endian PLY is supported")
-    n_vertex, fields, in_vertex = 0, [], False
-    for line in header:
-        parts = line.split()
-        if parts[:1] == ["element"]:
-            in_vertex = parts[1] == "vertex"
-            if in_vertex:
-                n_vertex = int(parts[2])
-            elif n_vertex == 0:
-                raise InputError(f"{path}: the vertex element must come first")
-        elif parts[:1] == ["property"] and in_vertex:
-            if parts[1] == "list" or parts[1] not in _PLY_TYPES:
-                raise InputError(f"{path}: unsupported vertex property {line!r}")
-            fields.append((parts[2], _PLY_TYPES[parts[1]]))
-    dtype = np.dtype(fields)
-    if len(body) < n_vertex * dtype.itemsize:
-        raise InputError(f"{path}: truncated: {n_vertex} vertices need {n_vertex * dtype.itemsize} "
-                         f"bytes, found {len(body)}")
+    n_vertex, fields, more = _vertex_layout(path, header)
+    if not {"x", "y", "z"} <= {name for name, _ in fields}:
+        raise InputError(f"{path}: PLY vertices need x, y, z properties")
+    try:
+        dtype = np.dtype(fields)
+    except (TypeError, ValueError) as exc:  # a property name given twice
+        raise InputError(f"{path}: PLY vertex properties {[n for n, _ in fields]} are not distinct ({exc})") from None
+    need = n_vertex * dtype.itemsize
+    if len(body) < need:
+        raise InputError(f"{path}: truncated: {n_vertex} vertices need {need} bytes, found {len(body)}")
+    if len(body) > need and not more:
+        raise InputError(f"{path}: {len(body) - need} bytes after the {n_vertex} vertices the header declares "
+                         f"({need} bytes): the 'element vertex' count is wrong or the file holds data the header "
+                         "does not describe; write the header with the number of points")
     rec = np.frombuffer(body, dtype=dtype, count=n_vertex)
     out = {name: rec[name].copy() for name, _ in fields}
-    if not {"x", "y", "z"} <= out.keys():
-        raise InputError(f"{path}: PLY vertices need x, y, z properties")
     out["points"] = np.stack([out["x"], out["y"], out["z"]], axis=1).astype(np.float32)  # [N, 3]
     if {"red", "green", "blue"} <= out.keys():
         out["colors"] = np.stack([out["red"], out["green"], out["blue"]], axis=1).astype(np.uint8)
