@@ -82,6 +82,28 @@ def test_las_and_laz_from_laspy_read_back_within_the_file_scale(real, tmp_path):
         assert np.abs(got[:, 3] - real[:, 3]).max() <= 1 / 65535
 
 
+def test_ascii_ply_written_here_reads_back_bit_exact(real, tmp_path):
+    path = tmp_path / "scan.ply"
+    head = f"ply\nformat ascii 1.0\ncomment written by the test\nelement vertex {real.shape[0]}\n"
+    head += "property float x\nproperty float y\nproperty float z\nproperty float scalar_Intensity\nend_header\n"
+    rows = "\n".join(" ".join(f"{v:.9g}" for v in row) for row in real.tolist())  # 9 digits: float32 round-trips
+    path.write_text(head + rows + "\n")
+    assert np.array_equal(_bits(read_points(path)), _bits(real))
+
+
+def test_big_endian_ply_in_any_property_order_and_type(real, tmp_path):
+    dt = np.dtype([("reflectivity", ">u2"), ("z", ">f8"), ("ring", ">u1"), ("x", ">f4"), ("y", ">f4")])
+    rec = np.zeros(real.shape[0], dt)
+    rec["x"], rec["y"], rec["z"] = real[:, 0], real[:, 1], real[:, 2]
+    rec["reflectivity"] = np.round(real[:, 3] * 65535)
+    head = (f"ply\nformat binary_big_endian 1.0\nelement vertex {real.shape[0]}\nproperty ushort reflectivity\n"
+            "property double z\nproperty uchar ring\nproperty float x\nproperty float y\nend_header\n")
+    (tmp_path / "scan.ply").write_bytes(head.encode() + rec.tobytes())
+    got = read_points(tmp_path / "scan.ply")
+    assert np.array_equal(_bits(got[:, :3]), _bits(real[:, :3]))
+    assert np.abs(got[:, 3] - real[:, 3]).max() <= 0.5 / 65535 + 1e-7  # uint16 reflectivity / 65535
+
+
 def _ouster_bytes(xyz: np.ndarray, bigendian: bool = False) -> tuple[list[PointField], bytes]:
     """An Ouster OS1 driver's layout, packed by hand: x, y, z, intensity float32, t uint32,
     reflectivity, ring, ambient uint16, range uint32, padding to point_step 48."""

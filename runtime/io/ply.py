@@ -1,6 +1,9 @@
-"""Binary little-endian PLY point clouds: ``x y z`` float, optional ``red green blue`` uchar and a ``label``."""
+"""PLY point clouds: written binary little-endian (``x y z`` float, optional ``red green blue`` uchar
+and a ``label``); read binary little- or big-endian or ascii, any vertex property order and type."""
 
 from __future__ import annotations
+
+import io
 
 import numpy as np
 
@@ -78,36 +81,75 @@ def _vertex_layout(path: PathLike, header: list[str]) -> tuple[int, list[tuple[s
     return n_vertex, fields, len(elements) > 1
 
 
+#: The PLY formats: name -> numpy byte order (None: ascii).
+_FORMATS = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": None}
+#: Vertex properties read as the scan's intensity, first present wins (PCL, CloudCompare, KITTI tools).
+INTENSITY_PROPERTIES = ("intensity", "remission", "reflectivity", "scalar_Intensity")
+
+
+def _format(path: PathLike, header: list[str]) -> str:
+    lines = [ln.split() for ln in header if ln.startswith("format")]
+    if len(lines) != 1 or len(lines[0]) != 3 or lines[0][1] not in _FORMATS:
+        raise InputError(f"{path}: PLY needs one 'format F 1.0' line with F one of {', '.join(_FORMATS)}; got "
+                         f"{[' '.join(ln) for ln in lines]}")
+    return lines[0][1]
+
+
+def _ascii_vertices(path: PathLike, body: bytes, n_vertex: int, dtype: np.dtype, more: bool) -> np.ndarray:
+    lines = body.decode("ascii", errors="replace").splitlines()
+    rows = [ln for ln in lines if ln.strip()]
+    if len(rows) < n_vertex or (len(rows) > n_vertex and not more):
+        raise InputError(f"{path}: {len(rows)} data lines for the {n_vertex} vertices the header declares; write the "
+                         "header with the number of points")
+    rec = np.zeros(n_vertex, dtype)
+    if n_vertex == 0:
+        return rec
+    try:
+        values = np.loadtxt(io.StringIO("\n".join(rows[:n_vertex])), dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise InputError(f"{path}: the ascii vertices are not {len(dtype.names)} numbers per line: {exc}") from None
+    if values.shape[1] != len(dtype.names):
+        raise InputError(f"{path}: the ascii vertices hold {values.shape[1]} numbers per line, the header declares "
+                         f"{len(dtype.names)} properties")
+    for i, name in enumerate(dtype.names):
+        rec[name] = values[:, i]
+    return rec
+
+
 def read_ply(path: PathLike) -> dict[str, np.ndarray]:
-    """Read a binary little-endian PLY vertex element -> {property name: [N] array}.
+    """Read a PLY's vertex element (binary little- or big-endian, or ascii; any property order
+    and scalar type) -> {property name: [N] array}.
 
     Also adds "points" [N, 3] float32 (and "colors" [N, 3] uint8 when red/green/blue exist).
     The header is read strictly (:func:`_vertex_layout`) and the data must match its count: no
     fewer bytes, and no more unless other elements follow the vertices.
     """
     data = read_bytes(path, "PLY")
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply") or end < 0:
+    end = data.find(b"end_header")
+    stop = data.find(b"\n", end) if end >= 0 else -1
+    if not data.startswith(b"ply") or end < 0 or stop < 0:
         raise InputError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
     header = data[:end].decode("ascii", errors="replace").splitlines()
-    body = data[end + len(b"end_header\n"):]
-    if "format binary_little_endian 1.0" not in header:
-        raise InputError(f"{path}: only binary_little_endian PLY is supported")
+    body = data[stop + 1:]
+    order = _FORMATS[_format(path, header)]
     n_vertex, fields, more = _vertex_layout(path, header)
     if not {"x", "y", "z"} <= {name for name, _ in fields}:
         raise InputError(f"{path}: PLY vertices need x, y, z properties")
     try:
-        dtype = np.dtype(fields)
+        dtype = np.dtype([(n, np.dtype(t).newbyteorder(order or "<")) for n, t in fields])
     except (TypeError, ValueError) as exc:  # a property name given twice
         raise InputError(f"{path}: PLY vertex properties {[n for n, _ in fields]} are not distinct ({exc})") from None
-    need = n_vertex * dtype.itemsize
-    if len(body) < need:
-        raise InputError(f"{path}: truncated: {n_vertex} vertices need {need} bytes, found {len(body)}")
-    if len(body) > need and not more:
-        raise InputError(f"{path}: {len(body) - need} bytes after the {n_vertex} vertices the header declares "
-                         f"({need} bytes): the 'element vertex' count is wrong or the file holds data the header "
-                         "does not describe; write the header with the number of points")
-    rec = np.frombuffer(body, dtype=dtype, count=n_vertex)
+    if order is None:
+        rec = _ascii_vertices(path, body, n_vertex, dtype, more)
+    else:
+        need = n_vertex * dtype.itemsize
+        if len(body) < need:
+            raise InputError(f"{path}: truncated: {n_vertex} vertices need {need} bytes, found {len(body)}")
+        if len(body) > need and not more:
+            raise InputError(f"{path}: {len(body) - need} bytes after the {n_vertex} vertices the header declares "
+                             f"({need} bytes): the 'element vertex' count is wrong or the file holds data the header "
+                             "does not describe; write the header with the number of points")
+        rec = np.frombuffer(body, dtype=dtype, count=n_vertex)
     out = {name: rec[name].copy() for name, _ in fields}
     out["points"] = np.stack([out["x"], out["y"], out["z"]], axis=1).astype(np.float32)  # [N, 3]
     if {"red", "green", "blue"} <= out.keys():

@@ -58,7 +58,11 @@ def _npz(path: Path) -> Scan:
 
 
 def _ply(path: Path) -> Scan:
-    return Scan(ply.read_ply(path)["points"])
+    props = ply.read_ply(path)
+    name = next((n for n in ply.INTENSITY_PROPERTIES if n in props), None)
+    if name is None:
+        return Scan(props["points"])
+    return Scan(props["points"], props[name].astype(np.float32), props[name].dtype.name)
 
 
 def _pcd_magic(head: bytes) -> bool:
