@@ -183,6 +183,10 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
                    help="also write these variants beside the fp32 graphs")
     e.add_argument("--allow-mixed", action="store_true",
                    help="export checkpoints trained with configs that disagree (refused by default, naming them)")
+    e.add_argument("--overwrite", action="store_true",
+                   help="replace the --out model folder whole (needed when it holds another kind of model: an "
+                        "imported LiDiff model, a student); without it a re-export into a model folder of the same kind "
+                        "replaces the export's files and keeps the folder's others")
     e.set_defaults(target="export")
 
 

@@ -35,12 +35,14 @@ from diffssc_runtime.io.files import atomic_write_bytes
 from diffssc_runtime.lidiff.inputs import LEVELS, denoiser_inputs, encoder_inputs, lidiff_levels, match_names
 from diffssc_runtime.lidiff.manifest import FORMAT, FORMAT_VERSION, GRAPH_LEADING
 from diffssc_runtime.lidiff.sampler import VPSolverConfig
+from diffssc_runtime.model.folder import LIDIFF
 from diffssc_runtime.sparse.keys import MAX_ABS_COORD
 from diffssc_runtime.sparse.pyramid import pyramid_names, pyramid_plans
 
 from .lidiff_checkpoint import (LAYOUTS, REFINE_PREFIX, LidiffCheckpoint, check_prefixes, checked_state,
                                 detect_layout, read_checkpoint)
 from .lidiff_hparams import HPARAMS, RESAVE, hparam, sentence
+from .model_folder import ModelFolderWriter
 from .onnx_export import export_onnx
 from .specs import GraphSpec, pyramid_axes, random_cloud
 
@@ -279,25 +281,20 @@ class ImportOptions:
 
 def import_lidiff(diffusion: str | Path, out_dir: str | Path, refine: str | Path | None = None,
                   options: ImportOptions | None = None, overwrite: bool = False) -> Path:
-    """Import the checkpoints into the model folder ``out_dir`` (written in a temporary folder
-    beside it and renamed into place: no partial model folder is ever left)."""
+    """Import the checkpoints into the model folder ``out_dir``, built in a temporary folder of
+    this writer beside it and renamed into place, the old folder replaced whole with
+    ``overwrite`` (``model_folder.ModelFolderWriter``: ``out_dir`` is checked and locked before
+    any net is loaded; no partial model folder is ever left)."""
     opts = options or ImportOptions()
     out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise InputError(f"{out_dir} exists; pass --overwrite to replace it")
-    nets = load_nets(diffusion, refine, opts.layout, opts.steps, opts.guidance)
     seg_source = _segmenter_source(opts.segmenter)
-    tmp = out_dir.with_name(f".{out_dir.name}.import-tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
-        _write_folder(tmp, nets, (diffusion, refine), seg_source, opts.plan_parts)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    tmp.rename(out_dir)
+    sources = {"--diffusion": Path(diffusion), **({"--refine": Path(refine)} if refine is not None else {}),
+               **({"--segmenter": seg_source} if seg_source is not None else {})}
+    with ModelFolderWriter.open(out_dir, LIDIFF, sources, overwrite) as writer:
+        nets = load_nets(diffusion, refine, opts.layout, opts.steps, opts.guidance)
+        with writer.staging() as tmp:
+            _write_folder(tmp, nets, (diffusion, refine), seg_source, opts.plan_parts)
+            writer.publish(tmp)
     return out_dir
 
 

@@ -15,9 +15,11 @@ from torch import nn
 
 from diffssc.config import NETS
 from diffssc_runtime.io.files import atomic_path
+from diffssc_runtime.model.folder import DIFFSSC, STUDENT
 
 from .checkpoint_set import check_config_set
 from .graphs import BuiltGraph, build_graphs, manifest_graph
+from .model_folder import ModelFolderWriter
 from .onnx_ops import translation_table
 from .specs import GraphSpec
 
@@ -184,12 +186,11 @@ def student_base_entry(student_cfg, base: Path, out_dir: Path) -> dict:  # noqa:
     if differ:
         raise ModelError(f"the student's diffusion config differs from {base}'s in {differ}: a student runs beside "
                          "its teacher's segmenter and refiner only with the teacher's architecture")
-    out_dir.mkdir(parents=True, exist_ok=True)
     return {"base": os.path.relpath(base.resolve(), out_dir.resolve()), "base_graphs": list(BASE_GRAPHS),
             "base_weights_sha256": base_manifest["weights_sha256"]}
 
 
-def _write_weights(tmp: Path, out_dir: Path, trained: dict, checkpoints: str | Path, nets: tuple[str, ...]) -> list[str]:
+def _write_weights(tmp: Path, trained: dict, checkpoints: str | Path, nets: tuple[str, ...]) -> list[str]:
     """The training config and torch weights of ``nets`` into ``tmp`` (they travel with the
     model); returns the files written, relative to ``tmp``."""
     import shutil
@@ -200,7 +201,6 @@ def _write_weights(tmp: Path, out_dir: Path, trained: dict, checkpoints: str | P
     for net in nets:
         (tmp / f"config_{net}.json").write_text(trained[net][1].to_json())
         (tmp / "checkpoints" / net).mkdir(parents=True)
-        (out_dir / "checkpoints" / net).mkdir(parents=True, exist_ok=True)
         shutil.copyfile(checkpoint_folder(checkpoints, net) / "model.safetensors", tmp / "checkpoints" / net / "model.safetensors")
         (tmp / "checkpoints" / net / "config.json").write_text(trained[net][1].to_json())
         names += [f"config_{net}.json", f"checkpoints/{net}/model.safetensors", f"checkpoints/{net}/config.json"]
@@ -208,7 +208,7 @@ def _write_weights(tmp: Path, out_dir: Path, trained: dict, checkpoints: str | P
 
 
 def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, base: str | Path | None = None,
-                 allow_mixed: bool = False) -> dict:
+                 allow_mixed: bool = False, overwrite: bool = False) -> dict:
     """Export the four graphs + manifest into ``out_dir``, with the torch weights of the three
     nets in ``out_dir/checkpoints/{segmenter,diffusion,refiner}/model.safetensors`` (weights and
     config only, no optimizer state), so ``diffssc verify MODEL --checkpoints MODEL/checkpoints``
@@ -218,54 +218,57 @@ def export_model(checkpoints: str | Path, out_dir: str | Path, seed: int = 0, ba
     folder holds only the student's condition and denoiser graphs and weights; its manifest
     names the base (``sessions.base_folder``), whose segmenter and refiner it runs.
 
-    Everything is written to a temporary folder next to ``out_dir`` first; then each file is
-    moved in with an atomic rename, the manifest last (a reader that catches a half-replaced
-    folder gets a clear weights-hash mismatch, never a silent mix). Other files in ``out_dir``
-    (a model card, scripts) are kept; a non-empty folder that is not a model folder is refused,
-    and so is a set of checkpoints whose configs disagree (``checkpoint_set``; ``allow_mixed``).
+    The folder is written by one ``model_folder.ModelFolderWriter``: ``out_dir`` is checked
+    (not a file, not the ``checkpoints`` or ``base`` folder nor holding one, writable) and locked
+    before any net is loaded, and everything is written to a temporary folder of this writer
+    next to it first. A model folder of the same kind (a re-export) is updated in place: each
+    file moved in with an atomic rename, the manifest last (a reader that catches a
+    half-replaced folder gets a clear weights-hash mismatch, never a silent mix), its other files
+    (a model card, scripts) kept. A folder of another kind (an imported LiDiff model; a student
+    over a full model or the reverse) is refused unless ``overwrite``, which replaces the folder
+    whole; a non-empty folder that is not a model folder is refused, and so is a set of
+    checkpoints whose configs disagree (``checkpoint_set``; ``allow_mixed``).
     """
+    out_dir = Path(out_dir)
+    sources = {"--checkpoints": Path(checkpoints), **({"--base": Path(base)} if base is not None else {})}
+    kind = DIFFSSC if base is None else STUDENT
+    with ModelFolderWriter.open(out_dir, kind, sources, overwrite, update=True) as writer:
+        return _export_into(writer, checkpoints, seed, base, allow_mixed)
+
+
+def _export_into(writer: ModelFolderWriter, checkpoints: str | Path, seed: int, base: str | Path | None,
+                 allow_mixed: bool) -> dict:
+    """The export of ``export_model`` into the folder ``writer`` holds."""
     import json
     import os
-    import shutil
-    import tempfile
 
-    from diffssc_runtime.errors import ModelError
     from diffssc_runtime.model.manifest import MANIFEST_KEY, file_sha256
 
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ModelError(f"--out {out_dir} is a file; name the model folder to write")
-    if out_dir.is_dir() and any(out_dir.iterdir()) and not (out_dir / "manifest.json").is_file():
-        raise ModelError(f"{out_dir} exists and is not a model folder (no manifest.json); choose another --out")
     borrowed = {net: Path(base) / "checkpoints" for net in BASE_GRAPHS} if base is not None else {}
     own_nets = tuple(n for n in NETS if n not in borrowed)
     trained = load_trained(checkpoints, borrowed)
     check_config_set({net: cfg for net, (_, cfg) in trained.items()}, allow_mixed)
-    base_entry = {} if base is None else student_base_entry(trained["diffusion"][1], Path(base), out_dir)
+    base_entry = {} if base is None else student_base_entry(trained["diffusion"][1], Path(base), writer.folder)
     graphs = build_graphs(trained)
     sha = weights_sha256([trained[n][0] for n in NETS])
     manifest = {**build_manifest(graphs, sha), **base_entry}
     if (distilled := distilled_entry(trained["diffusion"][1])) is not None:
         manifest["distilled"] = distilled
     text = json.dumps(manifest, indent=2, sort_keys=True)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with writer.staging() as tmp:
         names = []
         for name, g in graphs.items():
             if name in base_entry.get("base_graphs", ()):
                 continue  # run from the base folder
             export_onnx(g.module, g.spec, g.spec.dummy(seed), tmp / f"{name}.onnx", {MANIFEST_KEY: text}, g.leading)
             names.append(f"{name}.onnx")
-        names += _write_weights(tmp, out_dir, trained, checkpoints, own_nets)
+        names += _write_weights(tmp, trained, checkpoints, own_nets)
         # manifest.json adds the sha256 of each graph file (they embed the manifest without it)
         manifest = {**manifest, "files": {n: file_sha256(tmp / n) for n in names if n.endswith(".onnx")}}
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         for name in names + ["manifest.json"]:
             os.chmod(tmp / name, 0o644)
-            os.replace(tmp / name, out_dir / name)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        writer.publish(tmp, names + ["manifest.json"])
     return manifest
 
 
@@ -283,15 +286,19 @@ def export_main(args) -> int:  # noqa: ANN001
             raise InputError("export --base writes a student's fp32 graphs only; its int8 / fp16 variants are not "
                              "supported in this release (drop --precision)")
         manifest = export_model(args.checkpoints, model, base=getattr(args, "base", None),
-                                allow_mixed=bool(getattr(args, "allow_mixed", False)))
+                                allow_mixed=bool(getattr(args, "allow_mixed", False)),
+                                overwrite=bool(getattr(args, "overwrite", False)))
         print(f"exported {len(manifest['files'])} graphs to {model} (weights {manifest['weights_sha256'][:12]})")
     else:
         if getattr(args, "base", None):
             raise InputError("export --base writes a student from --checkpoints (a folder whose diffusion/ is the student)")
+        if getattr(args, "overwrite", False):
+            raise InputError("export --overwrite replaces the --out of an export from --checkpoints; --model only adds "
+                             "variants to its folder (drop --overwrite)")
         if not args.precision:
             raise InputError("export --model adds variants to a model folder: name them with --precision int8 fp16")
         model = args.model
     if args.precision:
-        manifest = write_variants(model, args.precision)
+        manifest = write_variants(model, args.precision, "--out" if args.checkpoints is not None else "--model")
         print(f"wrote the {', '.join(args.precision)} variants to {model} ({len(manifest['files'])} graph files)")
     return 0

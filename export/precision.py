@@ -32,13 +32,14 @@ Tolerances against torch per precision are in ``diffssc_export.verify`` (``VARIA
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from diffssc_runtime.errors import ModelError
+from diffssc_runtime.errors import InputError, ModelError
 from diffssc_runtime.io.files import atomic_write_bytes
 from diffssc_runtime.model.manifest import (
     GRAPHS,
@@ -49,6 +50,8 @@ from diffssc_runtime.model.manifest import (
     variant_file,
 )
 from diffssc_runtime.sparse.plan import ConvPlan
+
+from .model_folder import ModelFolderWriter
 
 #: precisions whose variant also lowers the Linear layers (Gemm). int8 keeps them in float32:
 #: quantized alone, the denoiser's input-to-output skip changed its output by 4.4 % RMS and the
@@ -249,19 +252,35 @@ def variant_model(model: onnx.ModelProto, precision: str) -> tuple[onnx.ModelPro
     return model, counts
 
 
-def write_variants(model_dir: str | Path, precisions: list[str]) -> dict:
+def write_variants(model_dir: str | Path, precisions: list[str], flag: str = "--model") -> dict:
     """Write the ``precisions`` variants of every graph of ``model_dir`` beside its fp32 files and
     record them in ``manifest.json`` (each file via a temporary file and a rename, the manifest
-    last). Returns the new manifest."""
-    from diffssc_runtime.lidiff.manifest import is_lidiff_model, read_lidiff_manifest
-
+    last), holding the folder's lock (``model_folder.ModelFolderWriter.existing``: one writer at
+    a time; ``flag`` names the folder in refusals). Returns the new manifest."""
     model_dir = Path(model_dir)
-    lidiff = is_lidiff_model(model_dir)  # an imported LiDiff-family folder: its own graph list
-    manifest = read_lidiff_manifest(model_dir) if lidiff else read_manifest(model_dir)
-    graphs = tuple(manifest["graphs"]) if lidiff else GRAPHS
     unknown = [p for p in precisions if p not in VARIANT_PRECISIONS]
     if unknown:
         raise ModelError(f"--precision {unknown}: variants are {', '.join(VARIANT_PRECISIONS)} (fp32 is the export itself)")
+    with ModelFolderWriter.existing(model_dir, flag):
+        return _write_variants(model_dir, precisions, flag)
+
+
+def _student_refusal(model_dir: Path, manifest: dict, precisions: list[str], flag: str) -> InputError:
+    base = os.path.normpath(model_dir / str(manifest["base"]))
+    return InputError(f"{flag} {model_dir}: a distilled student takes no precision variants (it runs its teacher's "
+                      f"segmenter and refiner from {base}); export the variants of the base model instead: "
+                      f"diffssc export --model {base} --precision {' '.join(precisions)}")
+
+
+def _write_variants(model_dir: Path, precisions: list[str], flag: str) -> dict:
+    """``write_variants`` in the folder it holds."""
+    from diffssc_runtime.lidiff.manifest import is_lidiff_model, read_lidiff_manifest
+
+    lidiff = is_lidiff_model(model_dir)  # an imported LiDiff-family folder: its own graph list
+    manifest = read_lidiff_manifest(model_dir) if lidiff else read_manifest(model_dir)
+    if manifest.get("base") is not None:
+        raise _student_refusal(model_dir, manifest, precisions, flag)
+    graphs = tuple(manifest["graphs"]) if lidiff else GRAPHS
     variants = dict(manifest.get("variants", {}))
     files = dict(manifest["files"])
     for precision in precisions:

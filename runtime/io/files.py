@@ -12,6 +12,7 @@ import contextlib
 import os
 import re
 import secrets
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Iterable, Iterator
@@ -33,6 +34,13 @@ def _umask_mode() -> int:
 _DEFAULT_MODE = _umask_mode()
 
 
+def temporary_path(path: str | os.PathLike) -> Path:
+    """A name for a temporary of ``path`` (file or folder) beside it, unique to this writer and
+    naming its pid: ``.NAME.PID-XXXXXXXXXXXX.tmp`` (:func:`stale_temporary` reads it back)."""
+    path = Path(path)
+    return path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(6)}.tmp"
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success it is renamed onto `path`.
@@ -44,7 +52,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     ``DiskFullError`` naming ``path`` and the space left.
     """
     path = Path(path)
-    tmp_path = path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(6)}.tmp"
+    tmp_path = temporary_path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         os.close(os.open(tmp_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
@@ -102,9 +110,9 @@ def stale_temporary(name: str) -> str | None:
 
 
 def remove_stale_temporaries(paths: Iterable[Path] | None = None, folder: Path | None = None) -> int:
-    """Delete the temporaries dead writers left: for any of ``paths`` (beside each), or for
-    every file under ``folder`` (recursively). A temporary of a live process (another run
-    writing the same folder) is kept. Returns how many were removed."""
+    """Delete the temporaries (files or folders) dead writers left: for any of ``paths`` (beside
+    each), or for every file under ``folder`` (recursively). A temporary of a live process
+    (another run writing the same folder) is kept. Returns how many were removed."""
     by_dir: dict[Path, set[str] | None] = {}
     for p in paths or ():
         names = by_dir.setdefault(p.parent, set())
@@ -120,7 +128,10 @@ def remove_stale_temporaries(paths: Iterable[Path] | None = None, folder: Path |
         for entry in os.scandir(d):
             target = stale_temporary(entry.name)
             if target is not None and (names is None or target in names):
-                Path(entry.path).unlink(missing_ok=True)
+                if entry.is_dir(follow_symlinks=False):  # a temporary folder (a model folder being built)
+                    shutil.rmtree(entry.path, ignore_errors=True)
+                else:
+                    Path(entry.path).unlink(missing_ok=True)
                 removed += 1
     return removed
 

@@ -28,7 +28,8 @@ DIFFSSC_KINDS = (DIFFSSC, STUDENT)
 #: The diffssc model folder a refusal names as an example.
 EXAMPLE = SHIPPED.as_posix()
 
-__all__ = ["DIFFSSC", "DIFFSSC_KINDS", "EXAMPLE", "KINDS", "LIDIFF", "STUDENT", "ModelFolder", "model_folder"]
+__all__ = ["DIFFSSC", "DIFFSSC_KINDS", "EXAMPLE", "KINDS", "LIDIFF", "STUDENT", "ModelFolder", "manifest_kind",
+           "model_folder"]
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class ModelFolder:
         return "a diffssc model folder"
 
 
-def _kind(manifest: dict[str, Any], path: Path) -> str:
+def manifest_kind(manifest: dict[str, Any], path: Path) -> str:
     """The kind of folder ``manifest`` (of ``path``) describes; an unknown ``format`` is refused."""
     fmt = manifest.get("format")
     if fmt is None:
@@ -70,7 +71,7 @@ def model_folder(model_dir: str | Path, kinds: tuple[str, ...] = KINDS, flag: st
     default: a diffssc model folder)."""
     path = Path(model_dir)
     manifest = load_manifest_json(path)
-    folder = ModelFolder(path, _kind(manifest, path / "manifest.json"), manifest)
+    folder = ModelFolder(path, manifest_kind(manifest, path / "manifest.json"), manifest)
     check = check_lidiff_structure if folder.kind == LIDIFF else check_structure
     check(manifest, path / "manifest.json")
     if folder.kind not in kinds:

@@ -5,6 +5,9 @@ until the run ends; a second run into the same journal (the same ``--out`` and `
 refused naming the holder (pid, host, start time). The kernel drops the lock when its process
 dies, even by ``kill -9``, so a killed run never leaves a stale lock: the rerun resumes at once.
 Shards have their own journals and lock files, so array jobs run side by side.
+
+A folder that one command builds or replaces whole (``diffssc import lidiff`` and ``diffssc
+export`` into a model folder) is locked the same way by :meth:`RunLock.acquire_folder`.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import socket
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 from ..errors import InputError
 from ..io.disk import disk_full_error, is_disk_full
@@ -41,29 +45,45 @@ def _holder(path: Path) -> str:
 
 
 class RunLock:
-    """The held lock of one journal; :meth:`release` (or the process's end) frees it."""
+    """The held lock of one journal or folder; :meth:`release` (or the process's end) frees it."""
 
-    def __init__(self, path: Path, fd: int) -> None:
-        self.path, self.fd = path, fd
+    def __init__(self, path: Path, fd: int, transient: bool = False) -> None:
+        self.path, self.fd, self.transient = path, fd, transient
 
     @classmethod
     def acquire(cls, journal: Path) -> "RunLock":
         """Lock ``journal`` for this process, or raise ``InputError`` naming the run that holds it."""
-        path = lock_path(journal)
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-        except OSError as exc:
-            raise (disk_full_error(path, exc) if is_disk_full(exc) else
-                   InputError(f"{path}: cannot create the run's lock file ({exc.strerror})")) from None
-        if fcntl is not None:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                os.close(fd)
-                raise InputError(
-                    f"{journal.parent}: another run is completing into this folder ({_holder(path)}; lock "
-                    f"{path.name}); wait for it to end, or complete into another --out (or another --shard)"
-                ) from None
+        return cls._take(lock_path(journal), lambda who, name: (
+            f"{journal.parent}: another run is completing into this folder ({who}; lock {name}); wait for it to "
+            "end, or complete into another --out (or another --shard)"))
+
+    @classmethod
+    def acquire_folder(cls, folder: Path, flag: str) -> "RunLock":
+        """Lock ``folder`` for its one writer (a command that builds or replaces the whole folder,
+        e.g. a model folder), or raise ``InputError`` naming ``flag`` and the process that holds it.
+
+        The lock file is ``.NAME.lock`` beside the folder (the writer may replace the folder
+        itself) and is removed on release."""
+        return cls._take(folder_lock_path(folder), lambda who, name: (
+            f"{flag} {folder}: another process is writing this folder ({who}; lock {name}); wait for it to end, "
+            f"or choose another {flag}"), transient=True)
+
+    @classmethod
+    def _take(cls, path: Path, busy: Callable[[str, str], str], transient: bool = False) -> "RunLock":
+        """The flock of the lock file ``path``; ``busy(holder, lock name)`` is the refusal when another
+        process holds it. A ``transient`` file is removed on release: a lock taken on a file its
+        previous holder removed meanwhile is taken again on the new file."""
+        while True:
+            fd = _open_lock(path)
+            if fcntl is not None:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    os.close(fd)
+                    raise InputError(busy(_holder(path), path.name)) from None
+            if not transient or _same_file(fd, path):
+                break
+            os.close(fd)  # the holder removed the file between our open and our flock: lock the new one
         info = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.strftime("%Y-%m-%dT%H:%M:%S"),
                 "argv": sys.argv[1:]}
         try:
@@ -72,18 +92,42 @@ class RunLock:
         except OSError as exc:
             os.close(fd)
             raise (disk_full_error(path, exc) if is_disk_full(exc) else exc) from None
-        return cls(path, fd)
+        return cls(path, fd, transient)
 
     def release(self) -> None:
         """Free the lock (idempotent)."""
         if self.fd < 0:
             return
         try:
-            os.ftruncate(self.fd, 0)
+            if self.transient:
+                self.path.unlink(missing_ok=True)  # while still held: a waiter then sees another file
+            else:
+                os.ftruncate(self.fd, 0)
         except OSError:
             pass
         os.close(self.fd)  # closing the descriptor drops the flock
         self.fd = -1
+
+
+def _open_lock(path: Path) -> int:
+    try:
+        return os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise (disk_full_error(path, exc) if is_disk_full(exc) else
+               InputError(f"{path}: cannot create the lock file ({exc.strerror}); make {path.parent} writable "
+                          "or choose another folder")) from None
+
+
+def _same_file(fd: int, path: Path) -> bool:
+    try:
+        return os.path.samestat(os.fstat(fd), os.stat(path))
+    except FileNotFoundError:
+        return False
+
+
+def folder_lock_path(folder: Path) -> Path:
+    """The lock file of ``folder``'s writer (``.NAME.lock`` beside it)."""
+    return folder.parent / f".{folder.name}.lock"
 
 
 def is_locked(journal: Path) -> bool:
@@ -106,4 +150,4 @@ def holder(journal: Path) -> str:
     return _holder(lock_path(journal))
 
 
-__all__ = ["RunLock", "is_locked", "holder", "lock_path"]
+__all__ = ["RunLock", "folder_lock_path", "is_locked", "holder", "lock_path"]
