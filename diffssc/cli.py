@@ -227,8 +227,8 @@ def _add_verify(sub: argparse._SubParsersAction) -> None:
 def _add_complete(sub: argparse._SubParsersAction) -> None:
     """`diffssc complete SCAN`."""
     c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG (a scan, folder or dataset)")
-    c.add_argument("scan", help="velodyne .bin / .ply / .npz file, a folder of them, or a dataset root "
-                                "(sequences/SS/velodyne/)")
+    c.add_argument("scan", help="a scan (.bin, .pcd.bin, .npy, .npz, .ply, .pcd, .las, .laz: README 'Scan "
+                                "formats'), a folder of them, or a dataset root (sequences/SS/velodyne/)")
     c.add_argument("--model", required=True, help="exported model folder")
     _add_session_flags(c)
     c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
