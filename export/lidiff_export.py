@@ -300,15 +300,16 @@ def import_lidiff(diffusion: str | Path, out_dir: str | Path, refine: str | Path
 
 def _segmenter_source(segmenter: str | Path | None) -> Path | None:
     """The diffssc model folder whose segmenter labels the input (``none``: no segmenter;
-    None: the shipped model when it is found)."""
+    None: the shipped model, refused naming the folders tried when it is not found)."""
     from diffssc_runtime.model.shipped import shipped_model
 
     if segmenter == "none":
         return None
     try:
         folder = Path(segmenter) if segmenter is not None else shipped_model()
-    except InputError:
-        return None
+    except InputError as exc:  # never a silent "none": the imported model would label nothing
+        raise InputError(f"--segmenter (default: the shipped model): {exc}; or pass --segmenter none to import "
+                         "without one (its completions are then 'unlabeled' unless complete gets --labels)") from None
     from diffssc_runtime.model.folder import DIFFSSC_KINDS, EXAMPLE, model_folder
 
     manifest = model_folder(folder, DIFFSSC_KINDS, "--segmenter",

@@ -295,3 +295,16 @@ def test_a_damaged_record_is_not_called_a_pickle(tmp_path: Path) -> None:
     _damage(path, "data/0")
     with pytest.raises(InputError, match=r"x\.ckpt: damaged or truncated.*data/0.*re-download"):
         read_checkpoint(path)
+
+
+def test_no_shipped_model_for_the_default_segmenter_is_refused_not_silently_none(monkeypatch):
+    from diffssc_export import lidiff_export
+    from diffssc_runtime.model import shipped
+
+    def nothing(model=None):
+        raise InputError("no model folder found (tried A, B); pass --model MODEL_DIR or set DIFFSSC_MODEL")
+
+    monkeypatch.setattr(shipped, "shipped_model", nothing)
+    with pytest.raises(InputError, match=r"--segmenter \(default: the shipped model\).*--segmenter none"):
+        lidiff_export._segmenter_source(None)
+    assert lidiff_export._segmenter_source("none") is None
