@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 import pytest
-from helpers import small_config, synth_root
+from helpers import read_only, small_config, synth_root
 
 from diffssc.cli import main
 from diffssc_runtime.errors import InputError
@@ -211,15 +210,11 @@ def test_bench_pipeline_child_failure_is_its_error_line(tmp_path: Path, capsys: 
 # -- data compare --out read-only --------------------------------------------------------------
 
 
-@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes into read-only folders")
 def test_data_compare_read_only_out_is_refused(world: World, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     ro = tmp_path / "ro"
     ro.mkdir()
-    ro.chmod(0o555)
-    try:
+    with read_only(ro):
         _refused(_compare(world, tmp_path, ro / "c"), capsys, "--out", "not writable")
-    finally:
-        ro.chmod(0o755)
 
 
 # -- results ---------------------------------------------------------------------------------

@@ -7,16 +7,14 @@ a case needs them read; the one real export (``--overwrite`` over another kind) 
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import re
 import shutil
-import subprocess
 from pathlib import Path
-from typing import Iterator
 
 import pytest
+from helpers import read_only
 
 from diffssc.cli import main
 from diffssc_runtime.lidiff.manifest import FORMAT as LIDIFF_FORMAT
@@ -64,24 +62,6 @@ def _model_folder(folder: Path, manifest: dict | None = None, *files: str) -> Pa
 
 def _contents(folder: Path) -> dict[str, bytes]:
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
-
-
-@contextlib.contextmanager
-def _read_only(folder: Path) -> Iterator[None]:
-    """``folder`` made unwritable (``chmod``; for root, which ignores modes, ``chattr +i``)."""
-    if os.geteuid() != 0:
-        folder.chmod(0o555)
-        try:
-            yield
-        finally:
-            folder.chmod(0o755)
-        return
-    if shutil.which("chattr") is None or subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode:
-        pytest.skip("running as root without chattr +i: cannot make a folder read-only")
-    try:
-        yield
-    finally:
-        subprocess.run(["chattr", "-i", str(folder)], check=True)
 
 
 # -- 1. one writer per model folder -------------------------------------------------------
@@ -254,7 +234,7 @@ def test_a_read_only_out_is_refused_before_any_work(tmp_path, capsys, command):
             "export": _export(tmp_path / "ck", model),
             "variants": ["export", "--model", str(model), "--precision", "int8"]}[command]
     flag = "--model" if command == "variants" else "--out"
-    with _read_only(model):
+    with read_only(model):
         _refused(argv, capsys, f"{flag} {model} is not writable", f"choose another {flag}")
 
 
@@ -262,7 +242,7 @@ def test_an_out_in_a_read_only_folder_is_refused_before_any_work(tmp_path, capsy
     parent = tmp_path / "ro"
     parent.mkdir()
     ckpt = _placeholder_checkpoint(tmp_path / "ck" / "x.ckpt")
-    with _read_only(parent):
+    with read_only(parent):
         _refused(_import(ckpt, parent / "m"), capsys, f"--out {parent / 'm'}", f"{parent} is not writable")
 
 
