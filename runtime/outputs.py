@@ -3,7 +3,8 @@
 Under ``OUT/sequences/SS/`` for frame ``FFFFFF`` (``OUTPUTS``, in the order they are written):
 
 * ``npz``: ``predictions/FFFFFF.npz`` - ``points`` [M, 3] float32, ``labels`` [M] learning
-  classes, ``probs`` [M, C] float16, ``input_points``, ``input_labels``, and the run ``settings``;
+  classes, ``probs`` [M, C] float16, ``input_points``, ``input_labels``, ``generated`` [M] bool
+  (False for the observed points merged in), and the run ``settings``;
 * ``ply``: ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
 * ``kitti`` and ``pano``: ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` -
   the completion voxelized into V_kitti (256x256x32) and V_pano (512x256x32), uint16 RAW
@@ -39,7 +40,7 @@ def _write_npz(path: Path, result: Completion) -> None:
     npz.write_npz(
         path, points=result.points, labels=result.labels, probs=result.probs.astype(np.float16),
         input_points=result.input_points.astype(np.float32), input_labels=result.input_labels,
-        settings=np.array(json.dumps(result.settings, sort_keys=True)),
+        generated=result.generated(), settings=np.array(json.dumps(result.settings, sort_keys=True)),
     )
 
 

@@ -64,6 +64,8 @@ class Completion:
         input_points: ``[N, 3]`` the (cropped) input scan.  input_labels: ``[N]`` its labels.
         diffusion_points: ``[N*, 3]`` the sampler output before refinement (None if skipped).
         timings: seconds per stage.  settings: sampler, steps, guidance, seed.
+        observed: how many leading rows of ``points`` are the observed (input) points; the rest
+            were generated.
     """
 
     points: np.ndarray
@@ -74,6 +76,13 @@ class Completion:
     diffusion_points: np.ndarray | None
     timings: dict[str, float] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
+    observed: int = 0
+
+    def generated(self) -> np.ndarray:
+        """``[M]`` bool: which completed points were generated (not observed)."""
+        mask = np.ones(self.points.shape[0], bool)  # [M]
+        mask[: self.observed] = False
+        return mask
 
 
 class Pipeline(ModelBundle):
@@ -248,7 +257,7 @@ class Pipeline(ModelBundle):
         if opts.stages == "input":
             timings["total_s"] = time.perf_counter() - t0
             return Completion(scan[:, :3].copy(), input_labels, input_probs, scan[:, :3], input_labels, None,
-                              timings, settings)
+                              timings, settings, observed=int(scan.shape[0]))
         y0_xyz, y0_logits, diffusion_points = self._generate(scan, logits, opts, trace, progress)
         probs = softmax(y0_logits)  # [M, C]
         out_pts = y0_xyz.astype(np.float32)  # [M, 3]
@@ -265,6 +274,7 @@ class Pipeline(ModelBundle):
             points=out_pts, labels=probs.argmax(axis=1).astype(np.int64), probs=probs,
             input_points=scan[:, :3], input_labels=input_labels,
             diffusion_points=diffusion_points, timings=timings, settings=settings,
+            observed=int(scan.shape[0]) if opts.merge_input else 0,
         )
 
     def _observe(self, points: np.ndarray, labels: np.ndarray | None, seed: int) -> tuple[np.ndarray, np.ndarray]:

@@ -337,3 +337,20 @@ def test_completion_of_every_float32_format_equals_the_bin_completion(real, kitt
     failed = {r["scan"] for r in journal_records(tmp_path / "pcd")[1:] if r.get("kind") == "failed"}
     assert failed == {f"00/{case}" for case in ("truncated_binary", "points_against_width", "all_nan")}
     assert not any(k for k in got if "truncated" in k or "all_nan" in k)  # nothing written for a refused scan
+
+
+def test_completion_columns_pack_rgb_as_pcl_and_name_raw_ids():
+    from diffssc_runtime.io import classes
+    from diffssc_runtime.io.completion_cloud import COLUMNS, completion_columns, unpack_rgb
+
+    lab = np.array([0, 1, 9, 19])
+    probs = np.eye(20, dtype=np.float32)[lab] * 0.5
+    cols = completion_columns(np.arange(12, dtype=np.float32).reshape(4, 3), lab, probs, np.array([0, 1, 1, 0], bool))
+    assert tuple(cols) == COLUMNS
+    assert np.array_equal(cols["label"], classes.to_raw(lab)) and cols["label"].dtype == np.uint16
+    assert np.array_equal(unpack_rgb(cols["rgb"]), classes.colors_rgb(lab))
+    assert cols["rgb"].view(np.uint32)[1] == (int(classes.colors_rgb(lab)[1, 0]) << 16) | (
+        int(classes.colors_rgb(lab)[1, 1]) << 8) | int(classes.colors_rgb(lab)[1, 2])
+    assert np.array_equal(cols["prob"], np.full(4, 0.5, np.float32)) and cols["generated"].tolist() == [0, 1, 1, 0]
+    back = pointcloud2.decode_array(pointcloud2.encode(cols))
+    assert all(np.array_equal(back[k], cols[k]) for k in COLUMNS)
