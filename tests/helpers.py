@@ -130,3 +130,25 @@ def read_only(folder: Path) -> Iterator[None]:
         yield
     finally:
         subprocess.run(["chattr", "-i", str(folder)], check=True)
+
+
+def cli_rc(argv: list[str]) -> int:
+    """``diffssc.cli.main(argv)``'s exit code; argparse refusals (a flag's type) exit through SystemExit."""
+    from diffssc.cli import main
+
+    try:
+        return main(argv)
+    except SystemExit as exc:
+        return int(exc.code or 0)
+
+
+def refused(argv: list[str], capsys: Any, *needles: str) -> str:
+    """Run ``diffssc argv`` in-process and assert the refusal: exit code 2, each of ``needles`` in
+    stderr, no traceback; returns stderr."""
+    rc = cli_rc(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, (rc, err)
+    for n in needles:
+        assert n in err, (n, err)
+    assert "Traceback" not in err
+    return err

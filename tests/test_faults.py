@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import journal_records, output_bytes, scan_folder, small_scan
+from helpers import journal_records, output_bytes, refused, scan_folder, small_scan
 
 from diffssc.cli import main
 from diffssc_runtime.io import kitti
@@ -39,15 +39,6 @@ def reference(tiny_model, tmp_path_factory) -> dict:
             "checkpoints": tiny_model["checkpoints"]}
 
 
-def _refused(argv: list[str], capsys: pytest.CaptureFixture, *needles: str) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, (n, err)
-    assert "Traceback" not in err
-    return err
-
-
 # -- 1. one run per journal ------------------------------------------------------------------
 
 
@@ -57,7 +48,7 @@ def test_a_second_run_into_a_held_journal_is_refused_naming_the_holder(reference
     out.mkdir()
     held = RunLock.acquire(out / "journal.jsonl")  # another run (its own open file: flock conflicts)
     try:
-        _refused(_args(reference["model"], reference["src"], out), capsys, "another run", f"pid {os.getpid()}")
+        refused(_args(reference["model"], reference["src"], out), capsys, "another run", f"pid {os.getpid()}")
         assert not (out / "sequences").exists()
         # another shard has its own journal and lock: it runs beside the holder
         assert main(_args(reference["model"], reference["src"], out, "--shard", "1/2")) == 0
@@ -186,10 +177,10 @@ def test_a_full_disk_on_a_journal_append_names_the_journal(tmp_path, monkeypatch
 
 @pytest.mark.slow
 @pytest.mark.parametrize("where", ["folder", "velodyne"])
-def test_out_equal_to_the_input_folder_is_refused(reference, tmp_path, capsys, where):
+def test_out_equal_to_the_input_folder_isrefused(reference, tmp_path, capsys, where):
     src = scan_folder(tmp_path / "data", 1)
     out = src if where == "folder" else src / "velodyne"
-    _refused(_args(reference["model"], src, out), capsys, "is the input folder")
+    refused(_args(reference["model"], src, out), capsys, "is the input folder")
     assert not (src / "sequences").exists() and not (src / "velodyne" / "sequences").exists()
 
 
@@ -202,7 +193,7 @@ def test_a_journal_without_its_header_is_refused_as_damaged(reference, tmp_path,
     shutil.copytree(reference["out"], out)
     lines = (out / "journal.jsonl").read_text().splitlines()
     (out / "journal.jsonl").write_text("\n".join(lines[1:]) + "\n")
-    _refused(_args(reference["model"], reference["src"], out), capsys, "not the run header", "journal.jsonl")
+    refused(_args(reference["model"], reference["src"], out), capsys, "not the run header", "journal.jsonl")
     assert main(_args(reference["model"], reference["src"], out, "--overwrite")) == 0
     assert output_bytes(out) == reference["files"]
 
@@ -238,7 +229,7 @@ def test_a_scan_that_fails_on_overwrite_keeps_no_outputs_of_the_older_run(refere
 @pytest.mark.slow
 def test_steps_beyond_the_schedule_are_refused_before_the_first_scan(reference, tmp_path, capsys):
     out = tmp_path / "out"
-    _refused(_args(reference["model"], reference["src"], out, "--steps", "100000"), capsys, "steps")
+    refused(_args(reference["model"], reference["src"], out, "--steps", "100000"), capsys, "steps")
     assert not (out / "journal.jsonl").exists()
     assert main(_args(reference["model"], reference["src"], out)) == 0  # the corrected rerun is not locked out
     assert output_bytes(out) == reference["files"]
@@ -257,8 +248,8 @@ def test_a_journal_without_a_done_scan_locks_nothing(reference, tmp_path, capsys
 
 @pytest.mark.slow
 def test_actors_without_ray_or_below_one_are_refused_up_front(reference, tmp_path, capsys):
-    _refused(_args(reference["model"], reference["src"], tmp_path / "o", "--actors", "2"), capsys, "--actors needs --ray")
-    _refused(_args(reference["model"], reference["src"], tmp_path / "o", "--ray", "--actors", "0"), capsys,
+    refused(_args(reference["model"], reference["src"], tmp_path / "o", "--actors", "2"), capsys, "--actors needs --ray")
+    refused(_args(reference["model"], reference["src"], tmp_path / "o", "--ray", "--actors", "0"), capsys,
              "--actors must be")
 
 
@@ -269,7 +260,7 @@ def test_actors_without_ray_or_below_one_are_refused_up_front(reference, tmp_pat
 @pytest.mark.parametrize("extra", [["--points", "100000000"], ["--repeats", "1000000"]])
 def test_an_anchor_beyond_the_memory_is_refused_naming_the_flags(reference, tmp_path, capsys, extra):
     out = tmp_path / "out"
-    err = _refused(_args(reference["model"], reference["src"], out, *extra), capsys, "--points x --repeats",
+    err = refused(_args(reference["model"], reference["src"], out, *extra), capsys, "--points x --repeats",
                    "of memory per scan")
     assert "GiB" in err or "TiB" in err
     assert not (out / "sequences").exists()
@@ -303,8 +294,8 @@ def test_a_truncated_safetensors_is_named_by_export_and_verify(reference, tmp_pa
     ck = _copy_checkpoints(reference, tmp_path)
     weights = latest_checkpoint(ck / "refiner") / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:1000])
-    _refused(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m")], capsys, str(weights), "truncated")
-    _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys, str(weights))
+    refused(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m")], capsys, str(weights), "truncated")
+    refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys, str(weights))
 
 
 def _retrained_segmenter(reference, tmp_path: Path, **segmenter: object) -> Path:
@@ -326,14 +317,14 @@ def _retrained_segmenter(reference, tmp_path: Path, **segmenter: object) -> Path
 @pytest.mark.slow
 def test_verify_against_checkpoints_of_another_config_is_refused_at_once(reference, tmp_path, capsys):
     ck = _retrained_segmenter(reference, tmp_path, voxel_size=0.5)
-    _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
+    refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
              "trained with another config", "segmenter: segmenter.voxel_size")
 
 
 @pytest.mark.slow
 def test_verify_against_other_weights_skips_the_sampling_loops(reference, tmp_path, capsys):
     ck = _retrained_segmenter(reference, tmp_path)
-    err = _refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
+    err = refused(["verify", str(reference["model"]), "--checkpoints", str(ck)], capsys,
                    "not the ones the model folder was exported from", "the sampling loops were not run")
     assert "graph segmenter" in err  # the per-graph checks ran and name where the weights differ
 
@@ -343,19 +334,19 @@ def reference_data(reference) -> Path:
 
 
 @pytest.mark.slow
-def test_export_of_checkpoints_with_disagreeing_configs_is_refused(reference, tmp_path, capsys):
+def test_export_of_checkpoints_with_disagreeing_configs_isrefused(reference, tmp_path, capsys):
     ck = _retrained_segmenter(reference, tmp_path, voxel_size=0.5)
-    _refused(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m")], capsys, "different configs",
+    refused(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m")], capsys, "different configs",
              "segmenter.voxel_size")
     assert not (tmp_path / "m" / "manifest.json").exists()
     assert main(["export", "--checkpoints", str(ck), "--out", str(tmp_path / "m"), "--allow-mixed"]) == 0
 
 
 @pytest.mark.slow
-def test_export_out_naming_a_file_is_refused(reference, tmp_path, capsys):
+def test_export_out_naming_a_file_isrefused(reference, tmp_path, capsys):
     target = tmp_path / "model.onnx"
     target.write_text("x")
-    _refused(["export", "--checkpoints", str(reference["checkpoints"]), "--out", str(target)], capsys, "is a file")
+    refused(["export", "--checkpoints", str(reference["checkpoints"]), "--out", str(target)], capsys, "is a file")
 
 
 # -- 9. inputs: a corpus of bad scans --------------------------------------------------------
@@ -409,7 +400,7 @@ def test_a_truncated_prediction_is_named_by_evaluate(reference, tmp_path, capsys
     assert main(_args(reference["model"], src, out)) == 0
     pred = next((out / "sequences").rglob("000000.npz"))
     pred.write_bytes(pred.read_bytes()[:5000])
-    err = _refused(["evaluate", "--pred", str(out), "--gt", str(gt)], capsys, str(pred))
+    err = refused(["evaluate", "--pred", str(out), "--gt", str(gt)], capsys, str(pred))
     assert "truncated" in err
 
 

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 import pytest
-from helpers import read_only, small_config, synth_root
+from helpers import read_only, refused, small_config, synth_root
 
 from diffssc.cli import main
 from diffssc_runtime.errors import InputError
@@ -24,24 +24,6 @@ from diffssc_runtime.io.ply import read_ply, write_ply
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "models" / "diffssc-synth-cpu"
-
-
-def _rc(argv: list[str]) -> int:
-    """``main(argv)``'s exit code; argparse refusals (a flag's type) exit through SystemExit."""
-    try:
-        return main(argv)
-    except SystemExit as exc:
-        return int(exc.code or 0)
-
-
-def _refused(argv: list[str], capsys: pytest.CaptureFixture, *needles: str) -> str:
-    rc = _rc(argv)
-    err = capsys.readouterr().err
-    assert rc == 2, (rc, err)
-    for n in needles:
-        assert n in err, (n, err)
-    assert "Traceback" not in err
-    return err
 
 
 @dataclass(frozen=True)
@@ -172,7 +154,7 @@ def test_bad_side_command_input_is_refused_naming_the_cause(argv_of, needles, ab
                                                             capsys: pytest.CaptureFixture) -> None:
     before = sorted(p.name for p in tmp_path.iterdir())
     argv = argv_of(world, tmp_path)
-    _refused(argv, capsys, *needles)
+    refused(argv, capsys, *needles)
     for name in absent:
         assert not (tmp_path / name).exists(), f"{name} was left behind by a refused run"
     assert "new" not in before
@@ -183,8 +165,8 @@ def test_a_refused_training_run_keeps_a_folder_the_user_had(world: World, tmp_pa
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "notes.txt").write_text("keep")
-    _refused(_train(world, tmp_path, "segmenter", "--data", str(tmp_path / "nodata"), out="mine"), capsys, "nodata")
-    _refused(_train(world, tmp_path, "segmenter", config=str(world.configs / "no_steps.json"), out="mine"), capsys)
+    refused(_train(world, tmp_path, "segmenter", "--data", str(tmp_path / "nodata"), out="mine"), capsys, "nodata")
+    refused(_train(world, tmp_path, "segmenter", config=str(world.configs / "no_steps.json"), out="mine"), capsys)
     assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
 
 
@@ -192,7 +174,7 @@ def test_init_with_resume_leaves_the_run_untouched(world: World, tmp_path: Path,
     argv = _resume_with_init(world, tmp_path, world.diff_run)
     run = tmp_path / "run"
     files = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
-    _refused(argv, capsys, "--init", "--resume")
+    refused(argv, capsys, "--init", "--resume")
     assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == files
 
 
@@ -203,18 +185,18 @@ def test_bench_pipeline_child_failure_is_its_error_line(tmp_path: Path, capsys: 
     model = tmp_path / "model"
     model.mkdir()
     shutil.copy(SHIPPED / "manifest.json", model / "manifest.json")  # passes the parent's check; no graphs
-    err = _refused(["bench", "pipeline", "--model", str(model)], capsys, "bench pipeline", str(model))
+    err = refused(["bench", "pipeline", "--model", str(model)], capsys, "bench pipeline", str(model))
     assert len(err.strip().splitlines()) <= 3, err
 
 
 # -- data compare --out read-only --------------------------------------------------------------
 
 
-def test_data_compare_read_only_out_is_refused(world: World, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_data_compare_read_only_out_isrefused(world: World, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     ro = tmp_path / "ro"
     ro.mkdir()
     with read_only(ro):
-        _refused(_compare(world, tmp_path, ro / "c"), capsys, "--out", "not writable")
+        refused(_compare(world, tmp_path, ro / "c"), capsys, "--out", "not writable")
 
 
 # -- results ---------------------------------------------------------------------------------
@@ -248,7 +230,7 @@ def test_results_row_without_a_log_is_printed_with_a_dash(tmp_path: Path, capsys
                          ids=["list", "no-miou", "text-iou", "number"])
 def test_results_file_that_is_not_a_score_is_named(score: object, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     _rows(tmp_path, "A_full", kitti_json=score)
-    _refused(["results", str(tmp_path)], capsys, str(tmp_path / "A_full.kitti.json"), "diffssc evaluate --json",
+    refused(["results", str(tmp_path)], capsys, str(tmp_path / "A_full.kitti.json"), "diffssc evaluate --json",
              "rerun evaluate.sh")
     assert capsys.readouterr().out == ""
 
@@ -265,17 +247,17 @@ def test_results_plot_into_a_new_folder(tmp_path: Path, capsys: pytest.CaptureFi
 def test_results_plot_path_that_cannot_be_written_is_refused_first(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     _rows(tmp_path / "eval", "A_full")
     blocker = _file(tmp_path)
-    _refused(["results", str(tmp_path / "eval"), "--plot", str(blocker / "x.png")], capsys, "--plot", "a_file")
+    refused(["results", str(tmp_path / "eval"), "--plot", str(blocker / "x.png")], capsys, "--plot", "a_file")
     assert capsys.readouterr().out == ""  # no table before the refusal
     (tmp_path / "dir.png").mkdir()
-    _refused(["results", str(tmp_path / "eval"), "--plot", str(tmp_path / "dir.png")], capsys, "--plot", "a folder")
+    refused(["results", str(tmp_path / "eval"), "--plot", str(tmp_path / "dir.png")], capsys, "--plot", "a folder")
 
 
 # -- distill.teacher_guidance ----------------------------------------------------------------
 
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf, -1e6, -0.5, 100.5])
-def test_distill_teacher_guidance_out_of_range_is_refused(value: float) -> None:
+def test_distill_teacher_guidance_out_of_range_isrefused(value: float) -> None:
     from diffssc.config import DistillConfig
 
     with pytest.raises(InputError, match=r"distill\.teacher_guidance must be a finite number in \[0, 100\]"):
@@ -352,6 +334,6 @@ def test_complete_folder_records_a_bad_ply_and_completes_the_others(tmp_path: Pa
     assert "Traceback" not in err
     assert f"{src / '000001.ply'}" in err and "element vertex abc" in err
     assert (tmp_path / "out" / "sequences" / "00" / "predictions" / "000000.npz").is_file()
-    single = _refused(["complete", str(src / "000001.ply"), "--model", str(SHIPPED), "--stages", "input", "--no-png",
+    single = refused(["complete", str(src / "000001.ply"), "--model", str(SHIPPED), "--stages", "input", "--no-png",
                        "--out", str(tmp_path / "out1")], capsys, "000001.ply", "non-negative integer")
     assert "ValueError" not in single

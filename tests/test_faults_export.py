@@ -14,7 +14,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from helpers import read_only
+from helpers import read_only, refused
 
 from diffssc.cli import main
 from diffssc_runtime.lidiff.manifest import FORMAT as LIDIFF_FORMAT
@@ -23,15 +23,6 @@ from diffssc_runtime.runs.lock import RunLock
 REPO = Path(__file__).resolve().parents[1]
 STUDENT = REPO / "models" / "diffssc-synth-cpu" / "students" / "s2"
 DEAD = "999999999"  # no such pid: the temporary of a killed writer
-
-
-def _refused(argv: list[str], capsys: pytest.CaptureFixture, *needles: str) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, (n, err)
-    assert "Traceback" not in err
-    return err
 
 
 def _placeholder_checkpoint(path: Path) -> Path:
@@ -85,7 +76,7 @@ def test_an_import_into_an_out_another_writer_holds_is_refused_naming_it(tmp_pat
     out = tmp_path / "m"
     held = RunLock.acquire_folder(out, "--out")
     try:
-        _refused(_import(ckpt, out, *overwrite), capsys, f"--out {out}", "another process", f"pid {os.getpid()}",
+        refused(_import(ckpt, out, *overwrite), capsys, f"--out {out}", "another process", f"pid {os.getpid()}",
                  "wait for it to end")
     finally:
         held.release()
@@ -97,27 +88,27 @@ def test_an_export_into_an_out_another_writer_holds_is_refused_naming_it(tmp_pat
     before = _contents(out)
     held = RunLock.acquire_folder(out, "--out")
     try:
-        _refused(_export(tmp_path / "ck", out), capsys, f"--out {out}", "another process", f"pid {os.getpid()}")
+        refused(_export(tmp_path / "ck", out), capsys, f"--out {out}", "another process", f"pid {os.getpid()}")
     finally:
         held.release()
     assert _contents(out) == before
 
 
-def test_variants_written_into_a_folder_another_writer_holds_are_refused(tmp_path, capsys):
+def test_variants_written_into_a_folder_another_writer_holds_arerefused(tmp_path, capsys):
     # export --model M --precision int8 beside ... fp16: each rewrote manifest.json from its own read.
     model = _model_folder(tmp_path / "m")
     held = RunLock.acquire_folder(model, "--model")
     try:
-        _refused(["export", "--model", str(model), "--precision", "int8"], capsys, f"--model {model}",
+        refused(["export", "--model", str(model), "--precision", "int8"], capsys, f"--model {model}",
                  "another process", f"pid {os.getpid()}")
     finally:
         held.release()
 
 
-def test_overwrite_with_model_is_refused(tmp_path, capsys):
+def test_overwrite_with_model_isrefused(tmp_path, capsys):
     # --overwrite replaces an export's --out; export --model only adds variants in place
     model = _model_folder(tmp_path / "m")
-    _refused(["export", "--model", str(model), "--precision", "int8", "--overwrite"], capsys, "drop --overwrite")
+    refused(["export", "--model", str(model), "--precision", "int8", "--overwrite"], capsys, "drop --overwrite")
 
 
 def test_the_import_builds_in_a_temporary_of_its_own_named_with_its_pid(tmp_path, capsys, monkeypatch):
@@ -139,7 +130,7 @@ def test_the_import_builds_in_a_temporary_of_its_own_named_with_its_pid(tmp_path
         raise InputError("stopped before the export")
 
     monkeypatch.setattr(lidiff_export, "_write_folder", stop)
-    _refused(_import(ckpt, tmp_path / "m"), capsys, "stopped before the export")
+    refused(_import(ckpt, tmp_path / "m"), capsys, "stopped before the export")
     assert len(seen) == 1 and re.fullmatch(rf"\.m\.{os.getpid()}-[0-9a-f]{{12}}\.tmp", seen[0].name), seen
     assert seen[0].parent == tmp_path and not seen[0].exists() and not (tmp_path / "m").exists()
 
@@ -186,25 +177,25 @@ def test_variants_remove_a_killed_writers_temporary_inside_the_folder(tmp_path, 
 
 @pytest.mark.parametrize("flag, where", [("--diffusion", "is"), ("--diffusion", "holds"), ("--refine", "is")])
 @pytest.mark.parametrize("overwrite", [[], ["--overwrite"]])
-def test_an_import_into_the_folder_of_its_checkpoint_is_refused(tmp_path, capsys, flag, where, overwrite):
+def test_an_import_into_the_folder_of_its_checkpoint_isrefused(tmp_path, capsys, flag, where, overwrite):
     src = tmp_path / "ck" / ("x.ckpt" if where == "is" else "sub/x.ckpt")
     ckpt = _placeholder_checkpoint(src)
     other = _placeholder_checkpoint(tmp_path / "other.ckpt")
     diffusion, refine = (ckpt, other) if flag == "--diffusion" else (other, ckpt)
     relation = "is the folder of" if where == "is" else "holds"
-    _refused(_import(diffusion, tmp_path / "ck", "--refine", str(refine), *overwrite), capsys,
+    refused(_import(diffusion, tmp_path / "ck", "--refine", str(refine), *overwrite), capsys,
              f"--out {tmp_path / 'ck'} {relation} the {flag} {src}", "choose another --out")
     assert src.read_bytes() == b"not a checkpoint"
 
 
 @pytest.mark.parametrize("where", ["is", "holds"])
 @pytest.mark.parametrize("overwrite", [[], ["--overwrite"]])
-def test_an_export_into_its_checkpoints_folder_is_refused(tmp_path, capsys, where, overwrite):
+def test_an_export_into_its_checkpoints_folder_isrefused(tmp_path, capsys, where, overwrite):
     # export --checkpoints MODEL/checkpoints --out MODEL rewrote the weights it was reading.
     out = _model_folder(tmp_path / "m", None, "checkpoints/diffusion/model.safetensors")
     ck = out if where == "is" else out / "checkpoints"
     before = _contents(out)
-    _refused(_export(ck, out, *overwrite), capsys, f"--out {out}", f"{where} the --checkpoints folder {ck}")
+    refused(_export(ck, out, *overwrite), capsys, f"--out {out}", f"{where} the --checkpoints folder {ck}")
     assert _contents(out) == before
 
 
@@ -216,14 +207,14 @@ def test_an_import_over_a_file_is_refused_at_once(tmp_path, capsys):
     target = tmp_path / "model.onnx"
     target.write_bytes(b"x")
     ckpt = _placeholder_checkpoint(tmp_path / "ck" / "x.ckpt")
-    _refused(_import(ckpt, target, "--overwrite"), capsys, f"--out {target} is a file", "model folder")
+    refused(_import(ckpt, target, "--overwrite"), capsys, f"--out {target} is a file", "model folder")
     assert target.read_bytes() == b"x" and sorted(p.name for p in tmp_path.iterdir()) == ["ck", "model.onnx"]
 
 
 def test_an_export_over_a_file_is_refused_at_once(tmp_path, capsys):
     target = tmp_path / "model.onnx"
     target.write_bytes(b"x")
-    _refused(_export(tmp_path / "ck", target), capsys, f"--out {target} is a file")
+    refused(_export(tmp_path / "ck", target), capsys, f"--out {target} is a file")
     assert target.read_bytes() == b"x"
 
 
@@ -235,7 +226,7 @@ def test_a_read_only_out_is_refused_before_any_work(tmp_path, capsys, command):
             "variants": ["export", "--model", str(model), "--precision", "int8"]}[command]
     flag = "--model" if command == "variants" else "--out"
     with read_only(model):
-        _refused(argv, capsys, f"{flag} {model} is not writable", f"choose another {flag}")
+        refused(argv, capsys, f"{flag} {model} is not writable", f"choose another {flag}")
 
 
 def test_an_out_in_a_read_only_folder_is_refused_before_any_work(tmp_path, capsys):
@@ -243,7 +234,7 @@ def test_an_out_in_a_read_only_folder_is_refused_before_any_work(tmp_path, capsy
     parent.mkdir()
     ckpt = _placeholder_checkpoint(tmp_path / "ck" / "x.ckpt")
     with read_only(parent):
-        _refused(_import(ckpt, parent / "m"), capsys, f"--out {parent / 'm'}", f"{parent} is not writable")
+        refused(_import(ckpt, parent / "m"), capsys, f"--out {parent / 'm'}", f"{parent} is not writable")
 
 
 # -- 5. a model folder of another kind ---------------------------------------------------------
@@ -258,7 +249,7 @@ def test_an_export_over_a_model_folder_of_another_kind_needs_overwrite(tmp_path,
     out = _model_folder(tmp_path / "m", manifest, "encoder.onnx", "segmenter/segmenter.onnx")
     before = _contents(out)
     extra = ["--base", str(_model_folder(tmp_path / "teacher"))] if base else []
-    _refused(_export(tmp_path / "ck", out, *extra), capsys, f"--out {out} holds {kind}", "--overwrite")
+    refused(_export(tmp_path / "ck", out, *extra), capsys, f"--out {out} holds {kind}", "--overwrite")
     assert _contents(out) == before
 
 
@@ -267,7 +258,7 @@ def test_an_import_over_a_folder_that_is_not_a_model_folder_is_refused_even_with
     out.mkdir()
     (out / "todo.txt").write_text("mine")
     ckpt = _placeholder_checkpoint(tmp_path / "ck" / "x.ckpt")
-    _refused(_import(ckpt, out, "--overwrite"), capsys, f"--out {out}", "not a model folder")
+    refused(_import(ckpt, out, "--overwrite"), capsys, f"--out {out}", "not a model folder")
     assert (out / "todo.txt").read_text() == "mine"
 
 
@@ -319,7 +310,7 @@ def test_variants_of_a_student_are_refused_naming_its_base(tmp_path, capsys):
     student = tmp_path / "students" / "s2"
     student.mkdir(parents=True)
     shutil.copy2(STUDENT / "manifest.json", student / "manifest.json")
-    err = _refused(["export", "--model", str(student), "--precision", "int8"], capsys, f"--model {student}",
+    err = refused(["export", "--model", str(student), "--precision", "int8"], capsys, f"--model {student}",
                    "distilled student", "takes no precision variants", "--precision")
     assert "records no sha256" not in err
     assert sorted(p.name for p in student.iterdir()) == ["manifest.json"]

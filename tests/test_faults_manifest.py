@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import pytest
-from helpers import small_scan
+from helpers import refused, small_scan
 
 from diffssc.cli import main
 from diffssc_runtime.errors import ModelError
@@ -21,15 +21,6 @@ from diffssc_runtime.model.manifest import GRAPHS
 
 SHIPPED = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu"
 LIDIFF_GRAPHS = ("encoder", "denoiser")
-
-
-def _refused(argv: list[str], capsys: pytest.CaptureFixture, *needles: str) -> str:
-    assert main(argv) == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, (n, err)
-    assert "Traceback" not in err
-    return err
 
 
 def _sha(path: Path) -> str:
@@ -161,7 +152,7 @@ def test_a_mis_typed_native_manifest_entry_is_refused_naming_it(native, scan, tm
     edit, entry = NATIVE_CORPUS[case]
     _edit(native, edit)
     out = tmp_path / "out"
-    err = _refused(_complete(native, scan, out), capsys, str(native / "manifest.json"), entry, "restore")
+    err = refused(_complete(native, scan, out), capsys, str(native / "manifest.json"), entry, "restore")
     assert "re-export" in err or "diffssc export" in err
     assert not (out / "sequences").exists()
 
@@ -171,39 +162,39 @@ def test_a_mis_typed_imported_manifest_entry_is_refused_naming_it(imported, scan
     edit, entry = IMPORTED_CORPUS[case]
     _edit(imported, edit)
     out = tmp_path / "out"
-    _refused(_complete(imported, scan, out, stages="no-refine"), capsys, str(imported / "manifest.json"),
+    refused(_complete(imported, scan, out, stages="no-refine"), capsys, str(imported / "manifest.json"),
              entry, "restore", "diffssc import lidiff")
     assert not (out / "sequences").exists()
 
 
 def test_info_checks_the_structure_of_an_imported_manifest(imported, capsys):
     _edit(imported, _set("files", value=[]))
-    _refused(["info", str(imported)], capsys, "files", str(imported / "manifest.json"))
+    refused(["info", str(imported)], capsys, "files", str(imported / "manifest.json"))
 
 
 # -- 2. a precision variant holds that precision's weights -----------------------------------
 
 
 @pytest.mark.parametrize("precision", ["int8", "fp16"])
-def test_a_variant_listed_over_the_fp32_files_is_refused(native, scan, tmp_path, capsys, precision):
+def test_a_variant_listed_over_the_fp32_files_isrefused(native, scan, tmp_path, capsys, precision):
     # variants.int8 naming the fp32 graphs ran them silently under --precision int8
     _edit(native, _fp32_as(precision))
     out = tmp_path / "out"
-    _refused(_complete(native, scan, out, "--precision", precision), capsys, str(native / "segmenter.onnx"),
+    refused(_complete(native, scan, out, "--precision", precision), capsys, str(native / "segmenter.onnx"),
              f"the {precision} variant", "float32", f"--precision {precision}")
     assert not (out / "sequences").exists()
 
 
-def test_an_imported_variant_listed_over_the_fp32_files_is_refused(imported, scan, tmp_path, capsys):
+def test_an_imported_variant_listed_over_the_fp32_files_isrefused(imported, scan, tmp_path, capsys):
     for g, source in zip(LIDIFF_GRAPHS, ("condition", "denoiser")):  # real fp32 graphs under the imported names
         shutil.copy(SHIPPED / f"{source}.onnx", imported / f"{g}.onnx")
     _edit(imported, lambda m: m.update(files={f"{g}.onnx": _sha(imported / f"{g}.onnx") for g in LIDIFF_GRAPHS}))
     _edit(imported, _fp32_as("int8"))
-    _refused(_complete(imported, scan, tmp_path / "out", "--precision", "int8", stages="no-refine"), capsys,
+    refused(_complete(imported, scan, tmp_path / "out", "--precision", "int8", stages="no-refine"), capsys,
              str(imported / "encoder.onnx"), "the int8 variant", "float32")
 
 
-def test_an_fp32_graph_replaced_by_its_int8_variant_is_refused(variants, tmp_path):
+def test_an_fp32_graph_replaced_by_its_int8_variant_isrefused(variants, tmp_path):
     from diffssc_runtime.model.bundle import ModelBundle
 
     model = tmp_path / "model"
@@ -234,24 +225,24 @@ NEEDS_DIFFSSC = "e.g. models/diffssc-synth-cpu"
 
 
 def test_evaluate_segmenter_of_an_imported_folder_names_its_segmenter_source(imported, tmp_path, capsys):
-    _refused(["evaluate-segmenter", str(tmp_path), "--model", str(imported)], capsys, f"--model {imported}",
+    refused(["evaluate-segmenter", str(tmp_path), "--model", str(imported)], capsys, f"--model {imported}",
              *IMPORTED_IS, "a copy of the segmenter of diffssc-synth-cpu", NEEDS_DIFFSSC)
 
 
 def test_calibrate_of_an_imported_folder_is_refused_before_any_write(imported, tmp_path, capsys):
     before = sorted(p.name for p in imported.iterdir())
-    _refused(["calibrate", str(imported), "--data", str(tmp_path), "--sequences", "00"], capsys, *IMPORTED_IS,
+    refused(["calibrate", str(imported), "--data", str(tmp_path), "--sequences", "00"], capsys, *IMPORTED_IS,
              "support gate", NEEDS_DIFFSSC)
     assert sorted(p.name for p in imported.iterdir()) == before
 
 
 def test_bench_step_of_an_imported_folder_points_to_bench_pipeline(imported, capsys):
-    _refused(["bench", "step", "--model", str(imported)], capsys, f"--model {imported}", *IMPORTED_IS,
+    refused(["bench", "step", "--model", str(imported)], capsys, f"--model {imported}", *IMPORTED_IS,
              NEEDS_DIFFSSC, f"diffssc bench pipeline --model {imported}")
 
 
 def test_verify_of_an_imported_folder_says_how_imports_are_checked(imported, tmp_path, capsys):
-    _refused(["verify", str(imported), "--checkpoints", str(tmp_path)], capsys, *IMPORTED_IS,
+    refused(["verify", str(imported), "--checkpoints", str(tmp_path)], capsys, *IMPORTED_IS,
              "checked at import", "docs/lidiff.md")
 
 
@@ -272,9 +263,9 @@ def lidiff_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def test_import_with_an_imported_folder_as_segmenter_is_refused(imported, lidiff_checkpoint, tmp_path, capsys):
+def test_import_with_an_imported_folder_as_segmenter_isrefused(imported, lidiff_checkpoint, tmp_path, capsys):
     out = tmp_path / "m"
-    _refused(["import", "lidiff", "--plan-parts", "1", "--diffusion", str(lidiff_checkpoint), "--segmenter",
+    refused(["import", "lidiff", "--plan-parts", "1", "--diffusion", str(lidiff_checkpoint), "--segmenter",
               str(imported), "--out", str(out)], capsys, f"--segmenter {imported}", *IMPORTED_IS, NEEDS_DIFFSSC)
     assert not out.exists()
 
@@ -283,7 +274,7 @@ def test_an_imported_folder_without_a_segmenter_says_so(tmp_path, capsys):
     folder = tmp_path / "imported"
     folder.mkdir()
     (folder / "manifest.json").write_text(json.dumps(_imported_manifest(folder, segmenter=False)))
-    err = _refused(["evaluate-segmenter", str(tmp_path), "--model", str(folder)], capsys, *IMPORTED_IS, NEEDS_DIFFSSC)
+    err = refused(["evaluate-segmenter", str(tmp_path), "--model", str(folder)], capsys, *IMPORTED_IS, NEEDS_DIFFSSC)
     assert "a copy of the segmenter" not in err
 
 
