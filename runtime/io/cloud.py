@@ -50,6 +50,37 @@ class Scan:
         return np.concatenate([self.points, remission[:, None]], axis=1)  # [N, 4]
 
 
+#: Intensity fields of point records (PCD, PointCloud2, PLY), the first present wins: PCL and most
+#: drivers, KITTI tools, Ouster, CloudCompare, short forms.
+INTENSITY_FIELDS = ("intensity", "remission", "reflectivity", "scalar_Intensity", "i")
+
+
+def scan_from_records(arr: np.ndarray, where: str, what: str, stamp_ns: int | None = None,
+                      frame_id: str | None = None) -> Scan:
+    """The :class:`Scan` of point records (a structured array ``[N]`` of a PCD or a PointCloud2):
+    scalar x, y, z as float32, points with a non-finite coordinate dropped (organised clouds mark
+    missing returns so), the first of ``INTENSITY_FIELDS`` present as intensity; ``InputError``
+    naming ``where`` (the file or message) and ``what`` (the format) otherwise."""
+    names = arr.dtype.names or ()
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise InputError(f"{where}: the {what} has no field {', '.join(missing)} (fields: {', '.join(names)}); a scan "
+                         "needs x, y and z")
+    if arr.shape[0] == 0:
+        raise InputError(f"{where}: the {what} holds 0 points; nothing to complete")
+    for c in "xyz":
+        if arr.dtype.fields[c][0].shape:
+            raise InputError(f"{where}: field {c!r} has count {arr.dtype.fields[c][0].shape[0]}; x, y, z must be scalars")
+    xyz = np.stack([arr[c].astype(np.float32) for c in "xyz"], axis=1)  # [N, 3]
+    keep = np.isfinite(xyz).all(axis=1)
+    if not keep.any():
+        raise InputError(f"{where}: all {arr.shape[0]} points have NaN/Inf coordinates (no return); nothing to complete")
+    name = next((n for n in INTENSITY_FIELDS if n in names and not arr.dtype.fields[n][0].shape), None)
+    intensity = arr[name][keep].astype(np.float32) if name else None
+    stored = arr.dtype.fields[name][0].name if name else None
+    return Scan(np.ascontiguousarray(xyz[keep]), intensity, stored, stamp_ns, frame_id)
+
+
 #: The stored type of formats whose fourth value is KITTI remission by definition (a velodyne
 #: ``.bin``): kept as it is.
 REMISSION = "remission"
@@ -78,4 +109,4 @@ def remission_scale(intensity: np.ndarray, stored_type: str | None) -> float:
     return 1.0 / 255.0 if top <= 255.0 else 1.0 / top
 
 
-__all__ = ["Scan", "remission_scale", "INTEGER_FULL_SCALE", "REMISSION"]
+__all__ = ["INTEGER_FULL_SCALE", "INTENSITY_FIELDS", "REMISSION", "Scan", "remission_scale", "scan_from_records"]

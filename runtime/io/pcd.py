@@ -20,9 +20,8 @@ import numpy as np
 
 from ..errors import InputError
 from . import lzf
-from .cloud import Scan
+from .cloud import Scan, scan_from_records
 from .files import PathLike, atomic_write_bytes, read_bytes
-from .pointcloud2 import INTENSITY_FIELDS
 
 #: (TYPE, SIZE) -> numpy type name
 _TYPES = {("I", 1): "int8", ("I", 2): "int16", ("I", 4): "int32", ("I", 8): "int64",
@@ -160,24 +159,10 @@ def read_pcd_array(path: PathLike) -> np.ndarray:
 
 
 def read_pcd(path: PathLike) -> Scan:
-    """A ``.pcd`` scan: x, y, z as float32 (points with a NaN coordinate dropped, as PCL marks
-    missing returns of organised clouds), the first of ``INTENSITY_FIELDS`` as intensity."""
-    arr = read_pcd_array(path)
-    names = arr.dtype.names or ()
-    missing = [c for c in "xyz" if c not in names]
-    if missing:
-        raise InputError(f"{path}: the PCD has no field {', '.join(missing)} (FIELDS {' '.join(names)}); a scan needs "
-                         "x, y and z")
-    if arr.shape[0] == 0:
-        raise InputError(f"{path}: the PCD holds 0 points; nothing to complete")
-    xyz = np.stack([arr[c].astype(np.float32) for c in "xyz"], axis=1)  # [N, 3]
-    keep = np.isfinite(xyz).all(axis=1)
-    if not keep.any():
-        raise InputError(f"{path}: all {arr.shape[0]} points have NaN/Inf coordinates; nothing to complete")
-    name = next((n for n in INTENSITY_FIELDS if n in names and not arr.dtype.fields[n][0].shape), None)
-    intensity = arr[name][keep].astype(np.float32) if name else None
-    stored = arr.dtype.fields[name][0].name if name else None
-    return Scan(np.ascontiguousarray(xyz[keep]), intensity, stored)
+    """A ``.pcd`` scan (``cloud.scan_from_records``: x, y, z as float32, points with a NaN
+    coordinate dropped, as PCL marks missing returns of organised clouds, the first intensity
+    field present)."""
+    return scan_from_records(read_pcd_array(path), str(path), "PCD")
 
 
 def write_pcd(path: PathLike, columns: dict[str, np.ndarray], binary: bool = True) -> None:

@@ -83,8 +83,6 @@ def _vertex_layout(path: PathLike, header: list[str]) -> tuple[int, list[tuple[s
 
 #: The PLY formats: name -> numpy byte order (None: ascii).
 _FORMATS = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": None}
-#: Vertex properties read as the scan's intensity, first present wins (PCL, CloudCompare, KITTI tools).
-INTENSITY_PROPERTIES = ("intensity", "remission", "reflectivity", "scalar_Intensity")
 
 
 def _format(path: PathLike, header: list[str]) -> str:

@@ -19,13 +19,11 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError
-from .cloud import Scan
+from .cloud import INTENSITY_FIELDS, Scan, scan_from_records
 
 #: ROS ``sensor_msgs/PointField`` datatypes -> numpy type names.
 DATATYPES = {1: "int8", 2: "uint8", 3: "int16", 4: "uint16", 5: "int32", 6: "uint32", 7: "float32", 8: "float64"}
 DATATYPE_OF = {v: k for k, v in DATATYPES.items()}
-#: Intensity fields, first present wins.
-INTENSITY_FIELDS = ("intensity", "remission", "reflectivity", "i")
 
 
 @dataclass(frozen=True)
@@ -129,30 +127,10 @@ def decode_array(msg: Any, where: str = "PointCloud2") -> np.ndarray:
 
 
 def decode(msg: Any, where: str = "PointCloud2") -> Scan:
-    """The :class:`~diffssc_runtime.io.cloud.Scan` of a PointCloud2 message: x, y, z as
-    float32, the first of ``INTENSITY_FIELDS`` present as intensity, points with a non-finite
-    coordinate dropped (organised clouds mark missing returns so)."""
-    arr = decode_array(msg, where)
-    names = arr.dtype.names or ()
-    missing = [c for c in "xyz" if c not in names]
-    if missing:
-        raise InputError(f"{where}: the PointCloud2 has no field {', '.join(missing)} (fields: {', '.join(names)}); "
-                         "a scan needs x, y and z")
-    if arr.shape[0] == 0:
-        raise InputError(f"{where}: the PointCloud2 holds 0 points (height x width = 0); nothing to complete")
-    for c in "xyz":
-        if arr.dtype.fields[c][0].shape:
-            raise InputError(f"{where}: field {c!r} has count {arr.dtype.fields[c][0].shape[0]}; x, y, z must be scalars")
-    xyz = np.stack([arr[c].astype(np.float32) for c in "xyz"], axis=1)  # [H * W, 3]
-    keep = np.isfinite(xyz).all(axis=1)
-    if not keep.any():
-        raise InputError(f"{where}: all {arr.shape[0]} points have NaN/Inf coordinates (no return); nothing to complete")
-    name = next((n for n in INTENSITY_FIELDS if n in names and not arr.dtype.fields[n][0].shape), None)
-    intensity, stored = None, None
-    if name is not None:
-        stored = arr.dtype.fields[name][0].name.lstrip("<>=")
-        intensity = arr[name][keep].astype(np.float32)
-    return Scan(np.ascontiguousarray(xyz[keep]), intensity, stored, _stamp_ns(msg), _frame_id(msg))
+    """The :class:`~diffssc_runtime.io.cloud.Scan` of a PointCloud2 message
+    (``cloud.scan_from_records``: NaN points dropped, the first intensity field present) with the
+    header's stamp and frame id."""
+    return scan_from_records(decode_array(msg, where), where, "PointCloud2", _stamp_ns(msg), _frame_id(msg))
 
 
 def encode(columns: dict[str, np.ndarray], stamp_ns: int = 0, frame_id: str = "", bigendian: bool = False,

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import kitti, las, npz, pcd, ply
-from .cloud import REMISSION, Scan
+from .cloud import INTENSITY_FIELDS, REMISSION, Scan
 from .files import check_finite, read_bytes
 
 
@@ -59,7 +59,7 @@ def _npz(path: Path) -> Scan:
 
 def _ply(path: Path) -> Scan:
     props = ply.read_ply(path)
-    name = next((n for n in ply.INTENSITY_PROPERTIES if n in props), None)
+    name = next((n for n in INTENSITY_FIELDS if n in props), None)
     if name is None:
         return Scan(props["points"])
     return Scan(props["points"], props[name].astype(np.float32), props[name].dtype.name)
