@@ -20,8 +20,11 @@ from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.files import check_writable_dir
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.options import CompletionOptions
-from diffssc_runtime.runs.dataset import RunSpec, run_scans
-from diffssc_runtime.runs.scans import Shard, check_out_not_input, find_scans
+from diffssc_runtime.runs.dataset import RunSpec, RunSummary, run_scans
+from diffssc_runtime.runs.scans import ScanItem, Shard, check_out_not_input, find_scans
+from diffssc_runtime.viewer import RecordedScan, check_recording_path
+
+from .view import record
 
 
 def completion_options(args: argparse.Namespace) -> CompletionOptions:
@@ -49,6 +52,19 @@ def _stop_on_sigterm() -> None:
         signal.signal(signal.SIGTERM, handler)
 
 
+def write_run_recording(rrd: Path | None, out: Path, items: list[ScanItem], summary: RunSummary) -> None:
+    """``--rrd``: the Rerun recording of the run's completed scans, those done before included
+    (every item that did not fail: its outputs are in ``out``), written atomically."""
+    if rrd is None:
+        return
+    failed = {item.key for item, _ in summary.failed}
+    done = [RecordedScan.of(out, it.sequence, it.frame) for it in items if it.key not in failed]
+    if not done:
+        print(f"--rrd {rrd}: not written: no scan of this run completed", file=sys.stderr)
+        return
+    record(rrd, done)
+
+
 def complete_main(args: argparse.Namespace) -> int:
     if not str(args.out).strip():
         raise InputError("--out is empty; name the folder to write the completions to")
@@ -66,6 +82,7 @@ def complete_main(args: argparse.Namespace) -> int:
                    labels=Path(args.labels) if args.labels else None,
                    progress=args.ray is None and sys.stderr.isatty(), png=not args.no_png)
     check_writable_dir(out, "--out")
+    rrd = check_recording_path(args.rrd, "--rrd") if args.rrd else None
     _stop_on_sigterm()
     outcomes = None
     if args.ray is not None:
@@ -77,5 +94,6 @@ def complete_main(args: argparse.Namespace) -> int:
     keep_going = src.is_dir() and not args.fail_fast
     summary = run_scans(items, spec, shard.name, args.overwrite, keep_going, outcomes)
     print(summary.report(), file=sys.stderr if summary.failed else sys.stdout)
+    write_run_recording(rrd, out, items, summary)
     return 1 if summary.failed else 0
 

@@ -36,6 +36,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "info": ("diffssc_commands.info", "info_main", None),
     "results": ("diffssc_commands.results", "results_main", None),
     "demo": ("diffssc_commands.demo", "demo_main", None),
+    "view": ("diffssc_commands.view", "view_main", None),
 }
 
 
@@ -273,6 +274,9 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
     c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
     c.add_argument("--out", required=True)
+    c.add_argument("--rrd", default=None, metavar="FILE",
+                   help="also write a Rerun recording of the run's completed scans (done before included) at the end "
+                        "(`diffssc view`; needs the 'viewer' extra)")
     c.set_defaults(target="complete")
 
 
@@ -368,6 +372,20 @@ def _add_results(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(target="results")
 
 
+def _add_view(sub: argparse._SubParsersAction) -> None:
+    """`diffssc view OUT`."""
+    v = sub.add_parser("view", help="a Rerun recording of a completion folder: input, generated and completed points "
+                                    "by class, one timeline entry per scan (headless: writes the .rrd)")
+    v.add_argument("out", help="the --out folder of `diffssc complete` (its sequences/SS/predictions/FFFFFF.npz)")
+    v.add_argument("--rrd", default=None, metavar="FILE", help="the recording to write (default: OUT/completion.rrd)")
+    opener = v.add_mutually_exclusive_group()
+    opener.add_argument("--spawn", action="store_true", help="then open it in Rerun's native viewer (needs a display)")
+    opener.add_argument("--serve-web", action="store_true",
+                        help="then serve it to a browser with Rerun's web viewer on --port (Ctrl-C stops)")
+    v.add_argument("--port", type=int, default=9090, help="--serve-web: the web viewer's HTTP port (default 9090)")
+    v.set_defaults(target="view")
+
+
 def _add_info(sub: argparse._SubParsersAction) -> None:
     """`diffssc info MODEL`."""
     i = sub.add_parser("info", help="print a model folder's manifest")
@@ -380,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     for add in (_add_data, _add_train, _add_export, _add_import, _add_verify, _add_complete, _add_evaluate, _add_calibrate,
-                _add_bench, _add_demo, _add_info, _add_results):
+                _add_bench, _add_demo, _add_info, _add_results, _add_view):
         add(sub)
     return p
 

@@ -13,7 +13,7 @@ from types import ModuleType
 from ..errors import InputError
 
 #: module -> (PyPI package, diffssc extra)
-EXTRAS = {"laspy": ("laspy", "formats"), "lazrs": ("lazrs", "formats")}
+EXTRAS = {"laspy": ("laspy", "formats"), "lazrs": ("lazrs", "formats"), "rerun": ("rerun-sdk", "viewer")}
 
 
 def require(module: str, what: str, path: object) -> ModuleType:
