@@ -28,6 +28,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "evaluate": ("diffssc_commands.evaluate", "evaluate_main", None),
     "evaluate-segmenter": ("diffssc_commands.evaluate", "evaluate_segmenter_main", None),
     "calibrate": ("diffssc_commands.calibrate", "calibrate_main", None),
+    "ros2": ("diffssc_commands.ros2", "ros2_main", None),
     "bench sparse": ("diffssc_export.bench", "bench_main", "export"),
     "bench step": ("diffssc_export.bench", "bench_main", "export"),
     "bench pipeline": ("diffssc_commands.bench_pipeline", "bench_pipeline_main", None),
@@ -364,6 +365,31 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(target="demo")
 
 
+def _add_ros2(sub: argparse._SubParsersAction) -> None:
+    """`diffssc ros2`: a ROS 2 node completing PointCloud2 messages (rclpy from a ROS 2 install)."""
+    r = sub.add_parser("ros2", help="a ROS 2 node: PointCloud2 in, its completion out (needs a sourced ROS 2 install)")
+    r.add_argument("--model", required=True, help="exported model folder (a student, e.g. "
+                                                  "models/diffssc-synth-cpu/students/s2, keeps up best)")
+    r.add_argument("--input-topic", default="/points", help="sensor_msgs/PointCloud2 topic to complete (default /points)")
+    r.add_argument("--output-topic", default="/points_completed",
+                   help="topic of the completions, published with the input's header (default /points_completed)")
+    r.add_argument("--node-name", default="diffssc_completion", help="the node's name (default diffssc_completion)")
+    _add_session_flags(r)
+    r.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
+    r.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
+    r.add_argument("--sampler", choices=list(sampler_names()), default=None)
+    r.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
+    r.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
+    r.add_argument("--stages", choices=list(STAGES), default="full", help="as for `diffssc complete`")
+    r.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
+    r.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
+    r.add_argument("--generated-only", action="store_true", help="publish the generated points only")
+    r.add_argument("--no-carve", action="store_true", help="keep generated points in space the scan saw as free")
+    r.add_argument("--semantics", choices=list(SEMANTICS), default="diffusion", help="as for `diffssc complete`")
+    r.add_argument("--no-gate", action="store_true", help="no per-class support gate")
+    r.set_defaults(target="ros2")
+
+
 def _add_results(sub: argparse._SubParsersAction) -> None:
     """`diffssc results OUT`."""
     r = sub.add_parser("results", help="the README's results tables from an evaluation folder (evaluate.sh)")
@@ -398,7 +424,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="diffssc", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
     for add in (_add_data, _add_train, _add_export, _add_import, _add_verify, _add_complete, _add_evaluate, _add_calibrate,
-                _add_bench, _add_demo, _add_info, _add_results, _add_view):
+                _add_bench, _add_demo, _add_ros2, _add_info, _add_results, _add_view):
         add(sub)
     return p
 

@@ -16,14 +16,24 @@ from ..errors import InputError
 EXTRAS = {"laspy": ("laspy", "formats"), "lazrs": ("lazrs", "formats"), "rerun": ("rerun-sdk", "viewer")}
 
 
+#: modules that come with a system install, not from PyPI -> how to get them
+ROS2 = ("a ROS 2 install, not PyPI: source /opt/ros/<distro>/setup.bash (e.g. humble, jazzy) in this shell and run "
+        "diffssc with that ROS's Python (Humble: 3.10, Jazzy: 3.12)")
+SYSTEM = {"rclpy": ROS2, "sensor_msgs": ROS2, "std_msgs": ROS2}
+
+
 def require(module: str, what: str, path: object) -> ModuleType:
-    """``module`` imported, or an ``InputError`` with the ``pip install`` line."""
+    """``module`` imported, or an ``InputError`` with the ``pip install`` line (or, for a
+    ``SYSTEM`` module, where it comes from)."""
     try:
         return importlib.import_module(module)
-    except ImportError:
+    except ImportError as exc:
+        top = module.split(".")[0]
+        if top in SYSTEM:
+            raise InputError(f"{path}: {what} need {top} ({exc}), which comes with {SYSTEM[top]}") from None
         package, extra = EXTRAS.get(module, (module, "formats"))
         raise InputError(f"{path}: {what} need the '{extra}' extra ({package} is not installed): "
                          f"pip install 'diffssc[{extra}]'") from None
 
 
-__all__ = ["EXTRAS", "require"]
+__all__ = ["EXTRAS", "SYSTEM", "require"]

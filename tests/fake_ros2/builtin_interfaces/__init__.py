@@ -1,0 +1,1 @@
+"""Fake ``builtin_interfaces`` (tests only)."""
