@@ -128,7 +128,7 @@ def test_messages_arriving_during_a_completion_are_dropped_for_the_latest_and_co
     t0 = time.perf_counter()
     for msg in "bcd":  # while "a" is being completed
         worker.submit(msg)
-    assert time.perf_counter() - t0 < 0.05  # the callback never waits for the completion
+    assert time.perf_counter() - t0 < 1.0  # the callback never waits for the completion (blocked for 10 s)
     assert (worker.counts.received, worker.counts.dropped) == (4, 2)  # b and c replaced, d waits
     gate.set()
     wait_until(lambda: len(published) == 2)
@@ -341,7 +341,7 @@ def test_the_node_completes_each_message_on_its_worker_thread_and_republishes_it
         assert isinstance(out.data, array.array) and out.data.typecode == "B"  # rclpy's fast path
         assert [f.name for f in out.fields] == list(COLUMNS)
         assert pointcloud2.decode(out).points.shape[0] == out.width > pointcloud2.decode(msg).points.shape[0]
-    assert max(took) < 0.05  # the callback hands the message over and returns
+    assert max(took) < 0.2  # the callback hands the message over and returns (a completion takes 0.3 s or more)
     assert node.destroyed and ros.CALLS == ["init", "spin", "shutdown"]
     assert not [t for t in threading.enumerate() if t.name == "diffssc-completion"]
     info = [m for lv, m in node.logger.records if lv == "info"]
