@@ -32,7 +32,7 @@ from types import ModuleType
 import numpy as np
 
 from .errors import InputError
-from .io import classes, files, npz
+from .io import classes, npz
 from .io.files import atomic_path, check_writable_dir
 from .io.optional import require
 from .outputs import OUTPUTS
@@ -98,36 +98,42 @@ def completed_scans(out: str | os.PathLike) -> list[RecordedScan]:
     return [RecordedScan(f"{p.parents[1].name}/{p.stem}", p) for p in found]
 
 
-def _labelled_cloud(points: np.ndarray, labels: np.ndarray, path: Path, what: str) -> tuple[np.ndarray, np.ndarray]:
-    """``points [K, 3]`` float32 and ``labels [K]`` learning classes, or ``InputError`` naming ``what``."""
+def _labelled_cloud(points: np.ndarray, labels: np.ndarray, what: str) -> str | None:
+    """What is wrong with ``points [K, 3]`` (finite floats) and their ``labels [K]`` (learning
+    classes) of the NPZ part ``what``, or None."""
     if points.ndim != 2 or points.shape[1] != 3 or labels.shape != (points.shape[0],):
-        raise InputError(f"{path}: {what} need points [K, 3] and labels [K], got {points.shape} and {labels.shape}")
+        return f"'{what}' need points [K, 3] and labels [K], got {points.shape} and {labels.shape}"
     if points.dtype.kind != "f" or labels.dtype.kind not in "ui":
-        raise InputError(f"{path}: {what} need float points and integer labels, got {points.dtype} and {labels.dtype}")
-    files.check_finite(points, path)
+        return f"'{what}' need float points and integer labels, got {points.dtype} and {labels.dtype}"
+    nonfinite = int((~np.isfinite(points)).any(axis=1).sum())
+    if nonfinite:
+        return f"{nonfinite} of {len(points)} '{what}' have NaN/Inf coordinates"
     bad = (labels < 0) | (labels >= classes.NUM_CLASSES)  # [K]
     if bad.any():
-        raise InputError(f"{path}: {int(bad.sum())} {what} labels outside the learning classes "
-                         f"0..{classes.NUM_CLASSES - 1} (e.g. {int(labels[bad][0])})")
-    return points.astype(np.float32), labels.astype(np.uint16)
+        return (f"{int(bad.sum())} '{what}' labels outside the learning classes 0..{classes.NUM_CLASSES - 1} "
+                f"(e.g. {int(labels[bad][0])})")
+    return None
+
+
+def _mask_defect(generated: np.ndarray, count: int) -> str | None:
+    if generated.dtype != np.bool_ or generated.shape != (count,):
+        return f"'generated' must be a bool mask [{count}] like 'labels', got {generated.dtype} {generated.shape}"
+    return None
 
 
 def read_clouds(path: Path) -> ScanClouds:
-    """The clouds of one completion NPZ, each array checked; ``InputError`` naming the file and
-    the fix (remove it and complete again: the journal then redoes that scan)."""
-    try:
-        arrays = npz.read_npz(path, required=NPZ_ARRAYS)
-        inp, inp_labels = _labelled_cloud(arrays["input_points"], arrays["input_labels"], path, "input_points")
-        pts, labels = _labelled_cloud(arrays["points"], arrays["labels"], path, "points")
-        generated = arrays["generated"]
-        if generated.dtype != np.bool_ or generated.shape != labels.shape:
-            raise InputError(f"{path}: 'generated' must be a bool mask [{len(labels)}] like 'labels', got "
-                             f"{generated.dtype} {generated.shape}")
-    except InputError as exc:
-        raise InputError(f"{exc} - not a completion NPZ as `diffssc complete` writes it (damaged, or written by "
-                         f"another version); remove {path} and run the same `diffssc complete` again to redo "
-                         "that scan") from None
-    return ScanClouds(inp, inp_labels, pts, labels, generated)
+    """The clouds of one completion NPZ, each array checked; ``InputError`` naming the file, the
+    defect and the fix (remove it and complete again: the journal then redoes that scan)."""
+    fix = (f"remove {path} and run the same `diffssc complete` again to redo that scan (it is damaged, or not "
+           "a completion NPZ of this version)")
+    arrays = npz.read_npz(path, NPZ_ARRAYS, fix)
+    labels = arrays["labels"]
+    defect = (_labelled_cloud(arrays["input_points"], arrays["input_labels"], "input_points")
+              or _labelled_cloud(arrays["points"], labels, "points") or _mask_defect(arrays["generated"], len(labels)))
+    if defect:
+        raise InputError(f"{path}: {defect}; {fix}")
+    return ScanClouds(arrays["input_points"].astype(np.float32), arrays["input_labels"].astype(np.uint16),
+                      arrays["points"].astype(np.float32), labels.astype(np.uint16), arrays["generated"])
 
 
 def _rerun(path: Path) -> ModuleType:

@@ -196,15 +196,22 @@ def _damage(path: Path, how: str) -> None:
     np.savez(path, **arrays)
 
 
-@pytest.mark.parametrize("how", ["truncated", "not a zip", "no generated mask", "label out of range", "NaN points",
-                                 "mask of another length", "points [M, 4]"])
-def test_a_damaged_npz_is_refused_by_name_and_the_old_recording_stands(folder, capsys, how):
+#: damage -> the cause the refusal names
+DAMAGE = {"truncated": "truncated or damaged", "not a zip": "not an NPZ archive",
+          "no generated mask": "missing arrays ['generated']", "label out of range": "labels outside the learning classes",
+          "NaN points": "1 of 12 'points' have NaN/Inf coordinates", "mask of another length": "must be a bool mask [12]",
+          "points [M, 4]": "'input_points' need points [K, 3]"}
+
+
+@pytest.mark.parametrize("how", list(DAMAGE))
+def test_a_damaged_npz_is_refused_by_name_and_cause_and_the_old_recording_stands(folder, capsys, how):
     out, _ = folder
     rrd = out / "completion.rrd"
     rrd.write_bytes(b"an older recording")
-    bad = OUTPUTS["npz"].path(out, "08", "000005")  # the second scan: the first is logged already
+    bad = OUTPUTS["npz"].path(out, "08", "000005")  # the second scan (12 points): the first is logged already
     _damage(bad, how)
-    refused(["view", str(out)], capsys, str(bad), f"remove {bad}", "diffssc complete")
+    err = refused(["view", str(out)], capsys, f"{bad}: ", DAMAGE[how], f"remove {bad} and run the same `diffssc complete`")
+    assert "np.savez" not in err  # a completion is redone by `complete`, not written by hand
     assert rrd.read_bytes() == b"an older recording"
     assert not list(out.rglob("*.tmp"))
 

@@ -21,8 +21,9 @@ def write_npz(path: PathLike, **arrays: np.ndarray) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def read_npz(path: PathLike, required: Iterable[str] = ()) -> dict[str, np.ndarray]:
-    """Read an `.npz` into a dict; InputError if a `required` key is missing."""
+def read_npz(path: PathLike, required: Iterable[str] = (), fix: str | None = None) -> dict[str, np.ndarray]:
+    """Read an `.npz` into a dict; InputError if a `required` key is missing. ``fix``: what the
+    refusals tell the user to do (default: write the file again with ``np.savez``)."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"NPZ file not found: {p}")
@@ -30,14 +31,14 @@ def read_npz(path: PathLike, required: Iterable[str] = ()) -> dict[str, np.ndarr
         magic = f.read(4)
     if magic != b"PK\x03\x04":
         raise InputError(f"{p}: not an NPZ archive (an .npz is a zip of .npy arrays, as numpy.savez writes; "
-                         f"this file starts with {magic!r}); write it with np.savez(path, points=...)")
+                         f"this file starts with {magic!r}); {fix or 'write it with np.savez(path, points=...)'}")
     try:
         with np.load(p, allow_pickle=False) as z:
             out = {k: z[k] for k in z.files}
     except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error) as exc:
         raise InputError(f"{p}: not a readable .npz file, truncated or damaged ({type(exc).__name__}: {exc}); "
-                         "write it again (np.savez)") from None
+                         f"{fix or 'write it again (np.savez)'}") from None
     missing = [k for k in required if k not in out]
     if missing:
-        raise InputError(f"{p}: missing arrays {missing} (has {sorted(out)})")
+        raise InputError(f"{p}: missing arrays {missing} (has {sorted(out)})" + (f"; {fix}" if fix else ""))
     return out
