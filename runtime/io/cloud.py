@@ -4,11 +4,14 @@
 file's own frame, an intensity ``[N]`` (or none) with the type it was stored as, a stamp and a
 frame id when the format has them. The model reads KITTI remission in [0, 1]; sensors store
 intensity as uint8 (Velodyne, 0-255), uint16 (Ouster reflectivity) or float (0-1 or 0-255).
-:func:`remission_scale` picks the factor from the stored type and range.
+:func:`remission_scale` picks the factor from the stored type and range (``--intensity-scale
+auto``); :func:`intensity_choice` says which rule it took, or applies a fixed factor (``F``), and a
+scan without intensity is warned about with what it costs (:data:`NO_INTENSITY_COST`).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -91,22 +94,100 @@ INTEGER_FULL_SCALE = {"uint8": 255.0, "int8": 127.0, "uint16": 65535.0, "int16":
 
 
 def remission_scale(intensity: np.ndarray, stored_type: str | None) -> float:
-    """The factor that maps a stored intensity to KITTI's remission in [0, 1].
+    """The factor that maps a stored intensity to KITTI's remission in [0, 1] (``--intensity-scale
+    auto``; :func:`intensity_choice` says why).
 
-    KITTI ``.bin`` remission (``REMISSION``) is kept. Integer types are divided by their full scale (uint8: 255, Velodyne; uint16: 65535, Ouster
-    reflectivity). Floats already in [0, 1] (KITTI, most drivers' normalised output) are kept;
+    KITTI ``.bin`` remission (``REMISSION``) is kept. Integer types are divided by their full
+    scale (uint8: 255, Velodyne; uint16: 65535, Ouster reflectivity). Floats already in [0, 1] (KITTI, most drivers' normalised output) are kept;
     floats up to 255 (Velodyne drivers that publish 0-255 as float32, nuScenes) are divided by
     255; larger floats by their maximum.
     """
+    return _auto_choice(intensity, stored_type).factor  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class IntensityChoice:
+    """How a scan's stored intensity became the model's remission (:func:`intensity_choice`).
+
+    Attributes:
+        factor: remission = intensity x ``factor``; None when the scan has no intensity (the
+            pipeline then gives every point remission 0).
+        rule: the rule, the same for every scan it fits (``"uint16 / 65535"``): a run says it once.
+        why: what the rule was chosen from (``"Ouster reflectivity: the type's full scale"``).
+        detail: this scan's range where the rule read it (``"max 254"``), else ``""``.
+    """
+
+    factor: float | None
+    rule: str
+    why: str
+    detail: str = ""
+
+    def __str__(self) -> str:
+        return f"{self.rule}, {self.detail}" if self.detail else self.rule
+
+
+_TYPE_NAMES = {"uint8": "Velodyne 0-255", "uint16": "Ouster reflectivity"}
+
+
+def _auto_choice(intensity: np.ndarray, stored_type: str | None) -> IntensityChoice:
+    """``--intensity-scale auto``: the factor from the stored type and, for floats, the range."""
     if stored_type == REMISSION:
-        return 1.0
+        return IntensityChoice(1.0, "remission as stored", "the format holds KITTI remission")
+    kind = stored_type or "float32"
     if stored_type in INTEGER_FULL_SCALE:
-        return 1.0 / INTEGER_FULL_SCALE[stored_type]
+        full = INTEGER_FULL_SCALE[stored_type]
+        why = f"{_TYPE_NAMES[stored_type]}: " if stored_type in _TYPE_NAMES else ""
+        return IntensityChoice(1.0 / full, f"{kind} / {full:g}", f"{why}the type's full scale")
     finite = intensity[np.isfinite(intensity)]
     top = float(finite.max()) if finite.size else 0.0
+    detail = f"max {top:g}"
     if top <= 1.0:
-        return 1.0
-    return 1.0 / 255.0 if top <= 255.0 else 1.0 / top
+        return IntensityChoice(1.0, f"{kind} x 1", "a float already in [0, 1]", detail)
+    if top <= 255.0:
+        return IntensityChoice(1.0 / 255.0, f"{kind} / 255", "a float in 0-255, as Velodyne drivers publish", detail)
+    return IntensityChoice(1.0 / top, f"{kind} / its maximum", "a float above 255 of no known scale: the scan's "
+                           "maximum becomes remission 1; set --intensity-scale F if your sensor's scale is known",
+                           detail)
 
 
-__all__ = ["INTEGER_FULL_SCALE", "INTENSITY_FIELDS", "REMISSION", "Scan", "remission_scale", "scan_from_records"]
+def intensity_choice(scan: Scan, scale: float | None) -> IntensityChoice:
+    """How ``scan``'s intensity is scaled: by ``scale`` (``--intensity-scale F``), or (None,
+    auto) by :func:`remission_scale`'s rule; ``factor`` None when the scan has no intensity."""
+    if scan.intensity is None:
+        return IntensityChoice(None, "no intensity", "remission 0 for every point")
+    if scale is not None:
+        return IntensityChoice(scale, f"{scan.intensity_type or 'float32'} x {scale:g}", "the --intensity-scale factor")
+    return _auto_choice(scan.intensity, scan.intensity_type)
+
+
+def parse_intensity_scale(text: str | float | None, flag: str = "--intensity-scale") -> float | None:
+    """``--intensity-scale``: ``auto`` (or None) -> None; a finite factor > 0 -> that factor;
+    anything else is refused naming the flag."""
+    if text is None or (isinstance(text, str) and text.strip().lower() == "auto"):
+        return None
+    try:
+        factor = float(text)
+    except (TypeError, ValueError):
+        factor = math.nan
+    if not math.isfinite(factor) or factor <= 0.0:
+        raise InputError(f"{flag} must be auto (the factor read from the field's type and range) or a finite "
+                         f"factor > 0 (remission = intensity x F, e.g. 0.00392156862745098 for 0-255), got {text!r}")
+    return factor
+
+
+#: What a scan without intensity costs, measured on synthetic val 08 with the shipped student s2
+#: (README "The sensor's frame and intensity"; docs/data.md): the same 12 frames with their
+#: remission and as ``[N, 3]`` scans.
+NO_INTENSITY_COST = ("on synthetic val 08 the shipped student's mIoU falls from 29.8 to 8.6 (V_pano; V_kitti 27.6 -> "
+                     "7.4) while the geometry holds (IoU 32.9 -> 33.1): the segmenter reads the class from the "
+                     "remission")
+
+
+def no_intensity_warning(where: str) -> str:
+    """The warning for a scan without an intensity field, naming it and the cost."""
+    return (f"{where}: no intensity field: the model gets remission 0 for every point, and {NO_INTENSITY_COST}; "
+            "give scans with their intensity (--intensity-scale auto scales any stored type)")
+
+
+__all__ = ["INTEGER_FULL_SCALE", "INTENSITY_FIELDS", "NO_INTENSITY_COST", "REMISSION", "IntensityChoice", "Scan",
+           "intensity_choice", "no_intensity_warning", "parse_intensity_scale", "remission_scale", "scan_from_records"]

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..config_base import ConfigSection
 from ..errors import InputError
+from ..sensor_frame import KITTI_SENSOR_HEIGHT
 from .scene import RAW, Scene
 
 # mean remission per raw id (rough HDL-64E-like values, reflective signs/markings bright): the
@@ -127,7 +128,7 @@ class LidarConfig(ConfigSection):
             raise InputError(f"lidar.layout must be one of {', '.join(BEAM_LAYOUTS)}, got {self.layout!r}")
         if self.remission not in REMISSION_MODELS:
             raise InputError(f"lidar.remission must be one of {', '.join(REMISSION_MODELS)}, got {self.remission!r}")
-    height: float = 1.73
+    height: float = KITTI_SENSOR_HEIGHT
 
     def elevations(self) -> np.ndarray:
         """[B] beam elevations in radians, descending: uniform, or (``layout`` ``hdl64e``) the

@@ -17,6 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..io.poses import rotation_rpy
+from ..sensor_frame import KITTI_SENSOR_HEIGHT
 
 # raw SemanticKITTI ids used by the generator
 RAW = {
@@ -136,7 +137,7 @@ class EgoPath:
     speed: float
     amp: float
     period: float
-    height: float = 1.73
+    height: float = KITTI_SENSOR_HEIGHT
 
     def poses(self, times: np.ndarray, seed: int = 0, tilt_deg: float = 0.3) -> np.ndarray:
         """World-frame LiDAR poses [M, 4, 4] at `times` (yaw follows the path tangent, small
