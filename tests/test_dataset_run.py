@@ -235,12 +235,12 @@ def test_bad_scan_files_are_named(reference, tmp_path, capsys, case):
     elif case == "text":
         path = tmp_path / "s.npz"
         path.write_text("hello\n")
-        needle = "not an NPZ archive"
+        needle = "named NPZ but its content does not start like one"
     elif case == "npy":
         path = tmp_path / "s.npz"
         with open(path, "wb") as f:
             np.save(f, good)
-        needle = "not an NPZ archive"
+        needle = "(it looks like NPY); rename it"
     elif case == "empty":
         path = tmp_path / "s.bin"
         path.write_bytes(b"")
