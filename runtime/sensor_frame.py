@@ -13,8 +13,9 @@ made from the model-frame points.
 (``x, y, z, roll, pitch, yaw``: metres and radians, ROS REP 103: roll about x, pitch about y, yaw
 about z, ``R = Rz(yaw) Ry(pitch) Rx(roll)``) or a text file holding one of these (``#`` starts a
 comment). ``--sensor-height H`` is the shortcut for a sensor mounted level, H metres above the
-road: ``t = (0, 0, H - 1.73)``. Only rigid transforms are taken (the model reads metres), and an
-offset beyond :data:`MAX_OFFSET_M` is refused as no mounting offset.
+road: ``t = (0, 0, H - 1.73)``. Only rigid transforms are taken (the model reads metres; a
+reflection, which a left-handed sensor frame needs, with a warning), and an offset beyond
+:data:`MAX_OFFSET_M` is refused as no mounting offset.
 
 Numpy only (no torch): ``diffssc complete`` (``runs.dataset``) and the ROS 2 node share it.
 """
@@ -24,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -102,7 +104,8 @@ def _matrix(values: list[float], where: str) -> np.ndarray:
 
 
 def _check_rigid(m: np.ndarray, where: str) -> None:
-    """Refuse a matrix that is not a rigid motion (rotation + translation) of a sensor mounting."""
+    """Refuse a matrix that is not an isometry of a sensor mounting (a rotation, or a reflection
+    of a left-handed frame, and a translation of at most ``MAX_OFFSET_M``)."""
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9, rtol=0.0):
         raise InputError(f"{where}: the bottom row is {' '.join(f'{v:g}' for v in m[3])}, not 0 0 0 1: not a rigid "
                          "transform (a projection?); give the sensor's rotation and translation only")
@@ -113,9 +116,6 @@ def _check_rigid(m: np.ndarray, where: str) -> None:
         raise InputError(f"{where}: not a rigid transform: its rotation part is not orthonormal (max |R^T R - I| = "
                          f"{error:.3g}; column lengths, the scale, {' '.join(f'{s:.4g}' for s in scales)}): the model "
                          "reads metres, so give a rotation and a translation only (or x,y,z,roll,pitch,yaw)")
-    if np.linalg.det(r) < 0:
-        raise InputError(f"{where}: a reflection (det R = {np.linalg.det(r):.3g}): a left-handed frame; flip the sign "
-                         "of one axis' row to make the matrix a rotation (the model's frame is x forward, y left, z up)")
     offset = float(np.linalg.norm(m[:3, 3]))
     if offset > MAX_OFFSET_M:
         raise InputError(f"{where}: moves the scan by {offset:.1f} m, not a mounting offset (at most "
@@ -123,27 +123,43 @@ def _check_rigid(m: np.ndarray, where: str) -> None:
                          "sensor; a map or odometry pose does not belong here")
 
 
+def _warn_reflection(m: np.ndarray, where: str) -> None:
+    """A mirror (det R < 0) is right for a left-handed sensor frame and a sign error otherwise: said."""
+    det = float(np.linalg.det(m[:3, :3]))
+    if det < 0:
+        warnings.warn(f"{where}: a reflection (det R = {det:.3g}): it mirrors the scan, as a left-handed sensor frame "
+                      "needs (y to the right, as CARLA's); for a right-handed sensor a sign is wrong", stacklevel=3)
+
+
+def _read_numbers(path: Path, flag: str) -> list[float]:
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as exc:
+        raise InputError(f"{flag} {path}: cannot read it ({exc.strerror or exc}); give {FORMS}") from None
+    values = _numbers(text)
+    if values is None:
+        raise InputError(f"{path}: not numbers ({_first_word(text)!r}); the {flag} file must hold {FORMS}")
+    return values
+
+
 def parse_extrinsics(text: str, flag: str = "--extrinsics") -> np.ndarray:
     """``--extrinsics`` (numbers, or the path of a text file holding them; :data:`FORMS`) ->
-    the rigid ``M`` ``[4, 4]`` float64 from the input's frame to the model's; ``InputError``
-    naming ``flag`` (or the file) and the fix."""
+    ``M`` ``[4, 4]`` float64 from the input's frame to the model's, rigid (a reflection is taken
+    with a warning); ``InputError`` naming ``flag`` (or the file) and the fix."""
     values = _numbers(text)
     where = f"{flag} {text!r}"
-    if values is None or not values:
+    if values:
+        m = _matrix(values, where)
+    else:
         path = Path(text)
         if not _is_file(path):
             word = repr(_first_word(text)) if values is None else "nothing"
             raise InputError(f"{flag} {text}: neither numbers ({word} is no number) nor a file (no such file); "
                              f"give {FORMS}")
         where = f"{flag} {path}"
-        values = _numbers(path.read_text(errors="replace"))
-        if values is None:
-            raise InputError(f"{path}: not numbers ({_first_word(path.read_text(errors='replace'))!r}); the "
-                             f"{flag} file must hold {FORMS}")
-        m = _matrix(values, str(path))
-    else:
-        m = _matrix(values, where)
+        m = _matrix(_read_numbers(path, flag), str(path))
     _check_rigid(m, where)
+    _warn_reflection(m, where)
     return m
 
 
