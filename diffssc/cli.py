@@ -34,6 +34,7 @@ _TARGETS: dict[str, tuple[str, str, str | None]] = {
     "bench pipeline": ("diffssc_commands.bench_pipeline", "bench_pipeline_main", None),
     "bench train": ("diffssc.bench_train", "bench_train_main", "train"),
     "bench batch": ("diffssc_commands.bench_batch", "bench_batch_main", "cluster"),
+    "bench bag": ("diffssc_commands.bench_bag", "bench_bag_main", None),
     "info": ("diffssc_commands.info", "info_main", None),
     "results": ("diffssc_commands.results", "results_main", None),
     "demo": ("diffssc_commands.demo", "demo_main", None),
@@ -109,6 +110,13 @@ def volume_names() -> list[str]:
     from diffssc_runtime.io.ssc import VOLUMES
 
     return list(VOLUMES)
+
+
+def output_formats() -> tuple[str, ...]:
+    """The output kinds written only when asked for (``diffssc_runtime.outputs.ON_REQUEST``)."""
+    from diffssc_runtime.outputs import ON_REQUEST
+
+    return ON_REQUEST
 
 
 def sampler_names() -> tuple[str, ...]:
@@ -230,7 +238,8 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     """`diffssc complete SCAN`."""
     c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG (a scan, folder or dataset)")
     c.add_argument("scan", help="a scan (.bin, .pcd.bin, .npy, .npz, .ply, .pcd, .las, .laz: README 'Scan "
-                                "formats'), a folder of them, or a dataset root (sequences/SS/velodyne/)")
+                                "formats'), a folder of them, a dataset root (sequences/SS/velodyne/), or a bag of "
+                                "PointCloud2 messages (.bag, .mcap, .db3, a ROS 2 bag folder)")
     c.add_argument("--model", required=True, help="exported model folder")
     _add_session_flags(c)
     c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
@@ -262,6 +271,13 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
                    help="use this support gate (from `diffssc calibrate --out`) instead of the model's")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
     c.add_argument("--sequences", nargs="+", default=None, help="dataset root: only these sequences, e.g. 11 12")
+    c.add_argument("--topic", default=None, help="bag input: its PointCloud2 topic (default: the only one)")
+    c.add_argument("--out-bag", default=None, metavar="BAG",
+                   help="bag input: also write one completed PointCloud2 per message (x y z label rgb prob generated; "
+                        "the input on its topic, the completion on TOPIC/completed) as BAG: .mcap, .db3, .bag (ROS 1) "
+                        "or a ROS 2 bag folder (no suffix)")
+    c.add_argument("--format", nargs="+", choices=list(output_formats()), default=None,
+                   help="also write these outputs: pcd = predictions/FFFFFF.pcd with x y z label rgb prob generated")
     c.add_argument("--shard", default=None, metavar="I/N",
                    help="complete every N-th scan from the I-th (0 <= I < N), e.g. an array job's task I of N")
     c.add_argument("--overwrite", action="store_true",
@@ -319,7 +335,7 @@ def _add_calibrate(sub: argparse._SubParsersAction) -> None:
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     """`diffssc bench sparse|step|pipeline|train|batch`: one subparser per benchmark."""
     b = sub.add_parser("bench", help="benchmarks; ratios measured in one run")
-    what = b.add_subparsers(dest="what", required=True, metavar="{sparse,step,pipeline,train,batch}")
+    what = b.add_subparsers(dest="what", required=True, metavar="{sparse,step,pipeline,train,batch,bag}")
     config_help = "a model of this config (tiny, cpu, paper or JSON) with seeded random weights"
     sp = what.add_parser("sparse", help="one sparse conv: our plan in onnxruntime against torch (and spconv)")
     st = what.add_parser("step", help="one denoiser step: onnxruntime, its numpy inputs and torch")
@@ -351,6 +367,14 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     tr.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     tr.add_argument("--curve", type=_nonneg_int, default=None, help="also N training steps along both paths")
     ba.add_argument("--scans", type=_count, default=4, help="synthetic scans per run (default 4)")
+    bg = what.add_parser("bag", help="reading and decoding a bag's message against a student completion of it")
+    bg.add_argument("--bag", default=None, help="a bag (default: the benchmark scan in an Ouster layout, as MCAP and "
+                                                "as ROS 2 sqlite3)")
+    bg.add_argument("--topic", default=None, help="--bag: its PointCloud2 topic (default: the only one)")
+    bg.add_argument("--model", default=None, help="model folder (default: the shipped student, students/s2)")
+    bg.add_argument("--messages", type=_count, default=10, help="messages of the synthetic bag (default 10)")
+    bg.add_argument("--repeats", type=_count, default=None, help="alternated rounds (default 3)")
+    bg.add_argument("--json", action="store_true")
     b.set_defaults(target="bench")
 
 

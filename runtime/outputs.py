@@ -6,6 +6,10 @@ Under ``OUT/sequences/SS/`` for frame ``FFFFFF`` (``OUTPUTS``, in the order they
   classes, ``probs`` [M, C] float16, ``input_points``, ``input_labels``, ``generated`` [M] bool
   (False for the observed points merged in), and the run ``settings``;
 * ``ply``: ``predictions/FFFFFF.ply`` - binary PLY, RGB by class, label;
+* ``pcd``: ``predictions/FFFFFF.pcd`` - binary PCD with the fields of a robot stack
+  (``io.completion_cloud``: x, y, z float32, SemanticKITTI ``label`` uint16, ``rgb`` packed as PCL
+  does, ``prob`` float32, ``generated`` uint8); written when asked (``--format pcd``, and for
+  ``--out-bag``, which is assembled from them);
 * ``kitti`` and ``pano``: ``predictions/FFFFFF.label`` and ``predictions_pano/FFFFFF.label`` -
   the completion voxelized into V_kitti (256x256x32) and V_pano (512x256x32), uint16 RAW
   SemanticKITTI ids (``learning_map_inv``), ready for semantic-kitti-api's
@@ -29,7 +33,8 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from .errors import DiffsscError
-from .io import classes, npz, ply, ssc
+from .io import classes, npz, pcd, ply, ssc
+from .io.completion_cloud import completion_columns
 from .scoring.metrics import voxelize_prediction
 
 if TYPE_CHECKING:
@@ -46,6 +51,10 @@ def _write_npz(path: Path, result: Completion) -> None:
 
 def _write_ply(path: Path, result: Completion) -> None:
     ply.write_ply(path, result.points, classes.colors_rgb(result.labels), result.labels)
+
+
+def _write_pcd(path: Path, result: Completion) -> None:
+    pcd.write_pcd(path, completion_columns(result.points, result.labels, result.probs, result.generated()))
 
 
 def _voxel_writer(volume: str) -> Callable[[Path, Completion], None]:
@@ -67,13 +76,15 @@ def _write_png(path: Path, result: Completion) -> None:
 @dataclass(frozen=True)
 class OutputKind:
     """One file of a completed scan: ``OUT/sequences/SS/{folder}/FFFFFF{suffix}``, its writer
-    ``write(path, completion)`` and whether it is optional (a ``DiffsscError`` of its writer, a
-    missing extra, is a warning and the other outputs stand)."""
+    ``write(path, completion)``, whether it is optional (a ``DiffsscError`` of its writer, a
+    missing extra, is a warning and the other outputs stand) and whether a run writes it unless
+    told otherwise (``default``; the others are asked for by name, ``--format``)."""
 
     folder: str
     suffix: str
     write: Callable[[Path, Completion], None]
     optional: bool = False
+    default: bool = True
 
     def path(self, out: Path, seq: str, frame: str) -> Path:
         return Path(out) / "sequences" / seq / self.folder / f"{frame}{self.suffix}"
@@ -83,6 +94,7 @@ class OutputKind:
 OUTPUTS: dict[str, OutputKind] = {
     "npz": OutputKind("predictions", ".npz", _write_npz),
     "ply": OutputKind("predictions", ".ply", _write_ply),
+    "pcd": OutputKind("predictions", ".pcd", _write_pcd, default=False),
     "kitti": OutputKind("predictions", ".label", _voxel_writer("kitti")),
     "pano": OutputKind("predictions_pano", ".label", _voxel_writer("pano")),
     "png": OutputKind("predictions", ".png", _write_png, optional=True),
@@ -92,9 +104,14 @@ KINDS = tuple(OUTPUTS)
 POINT_KINDS = ("npz", "ply")
 
 
-def output_kinds(png: bool = True) -> tuple[str, ...]:
-    """The kinds a run writes: every one, or all but the PNG (``--no-png``)."""
-    return tuple(k for k in KINDS if png or k != "png")
+#: The kinds written only when asked for (``--format``).
+ON_REQUEST = tuple(k for k in KINDS if not OUTPUTS[k].default)
+
+
+def output_kinds(png: bool = True, formats: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """The kinds a run writes, in registry order: the default ones (all but the PNG with
+    ``png`` False, ``--no-png``) and those of ``formats`` (``--format pcd``)."""
+    return tuple(k for k in KINDS if (OUTPUTS[k].default and (png or k != "png")) or k in formats)
 
 
 def output_paths(out: Path, seq: str, frame: str, kinds: tuple[str, ...] = KINDS) -> dict[str, Path]:

@@ -73,7 +73,7 @@ def test_output_paths_follow_the_registry(tmp_path):
     assert list(paths) == list(KINDS)
     assert paths["pano"] == tmp_path / "sequences/08/predictions_pano/000007.label"
     assert paths["npz"] == tmp_path / "sequences/08/predictions/000007.npz"
-    assert output_kinds(png=False) == tuple(k for k in KINDS if k != "png")
+    assert output_kinds(png=False) == tuple(k for k in KINDS if k != "png" and OUTPUTS[k].default)
 
 
 def test_a_new_output_kind_is_one_entry(tmp_path, monkeypatch):

@@ -27,11 +27,11 @@ from ..io.files import remove_stale_temporaries
 from ..lidiff.manifest import FORMAT as LIDIFF_FORMAT
 from ..lidiff.manifest import is_lidiff_model
 from ..options import CompletionOptions
-from ..outputs import output_kinds, output_paths, remove_outputs, write_outputs
+from ..outputs import OUTPUTS, output_kinds, output_paths, remove_outputs, write_outputs
 from ..pipeline import Pipeline
 from ..support_gate import read_gate
-from .journal import Journal, file_identity
-from .scans import ScanItem, read_points
+from .journal import Journal, file_identity, message_identity
+from .scans import ScanItem, read_item
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,7 @@ class RunSpec:
             path of another gate JSON (``--support-gate``).
         labels: external labels / logits file (a single-scan run only).
         png: render the PNG (it is skipped with a warning when matplotlib is missing).
+        formats: the output kinds written only when asked for (``--format pcd``).
         progress: draw a progress bar of the denoiser steps on stderr.
     """
 
@@ -61,6 +62,7 @@ class RunSpec:
     gate: str = "model"
     labels: Path | None = None
     png: bool = True
+    formats: tuple[str, ...] = ()
     progress: bool = False
 
 
@@ -136,7 +138,20 @@ def _progress_bar(name: str) -> Callable[[int, int], None]:
 
 def _message(item: ScanItem, exc: BaseException) -> str:
     text = str(exc) if isinstance(exc, DiffsscError) else f"{type(exc).__name__}: {exc}"
-    return text if str(item.path) in text else f"{item.path}: {text}"
+    return text if item.where in text else f"{item.where}: {text}"
+
+
+def _input(item: ScanItem) -> Path | dict[str, Any]:
+    """What the journal compares ``item``'s input by: the file, or the message's identity."""
+    m = item.message
+    return item.path if m is None else message_identity(item.path, m.topic, m.stamp_ns, m.size, m.sha256)
+
+
+def input_identity(item: ScanItem) -> dict[str, Any]:
+    """The input identity a done record of ``item`` holds (``journal.file_identity`` or
+    ``journal.message_identity``)."""
+    found = _input(item)
+    return found if isinstance(found, dict) else file_identity(found)
 
 
 class ScanWorker:
@@ -151,9 +166,9 @@ class ScanWorker:
         """Complete ``item`` and write its outputs; a failure is returned, not raised."""
         t0 = time.perf_counter()
         try:
-            points = read_points(item.path)
-            input_id = file_identity(item.path)
-            progress = _progress_bar(item.path.name) if self.spec.progress else None
+            points = read_item(item).as_array()
+            input_id = input_identity(item)
+            progress = _progress_bar(item.name) if self.spec.progress else None
             result = self.pipe.complete(points, self.spec.options, labels=self.external, progress=progress)
             written = write_outputs(result, _paths(self.spec, item))
         except DiskFullError as exc:
@@ -192,14 +207,19 @@ class RunSummary:
 
 
 def _paths(spec: RunSpec, item: ScanItem) -> dict[str, Path]:
-    return output_paths(spec.out, item.sequence, item.frame, output_kinds(spec.png))
+    return output_paths(spec.out, item.sequence, item.frame, output_kinds(spec.png, spec.formats))
+
+
+def _required(spec: RunSpec) -> tuple[str, ...]:
+    """The kinds a done scan must have recorded: all this run writes but the optional ones."""
+    return tuple(k for k in output_kinds(spec.png, spec.formats) if not OUTPUTS[k].optional)
 
 
 def plan_run(items: list[ScanItem], spec: RunSpec, journal: Journal) -> tuple[list[ScanItem], int]:
     """The scans still to do (not done with these settings, outputs intact) and how many are
     skipped; removes every temporary file a killed writer left for this run's scans."""
     remove_stale_temporaries([p for it in items for p in output_paths(spec.out, it.sequence, it.frame).values()])
-    todo = [it for it in items if not journal.is_done(it.key, it.path, _paths(spec, it))]
+    todo = [it for it in items if not journal.is_done(it.key, _input(it), _paths(spec, it), _required(spec))]
     return todo, len(items) - len(todo)
 
 
@@ -211,14 +231,14 @@ def record(journal: Journal, spec: RunSpec, outcome: ScanOutcome, summary: RunSu
     if outcome.error is None:
         journal.record_done(item.key, outcome.input_id or {}, {k: paths[k] for k in outcome.outputs}, outcome.seconds)
         summary.completed += 1
-        print(f"{item.path.name}: {outcome.summary} -> {paths['npz'].parent}", flush=True)
+        print(f"{item.name}: {outcome.summary} -> {paths['npz'].parent}", flush=True)
         return
     remove_outputs(paths)
     if outcome.fatal:
         raise DiskFullError(outcome.error)
-    journal.record_failed(item.key, item.path, outcome.error)
+    journal.record_failed(item.key, item.where, outcome.error)
     summary.failed.append((item, outcome.error))
-    print(f"{item.path.name}: FAILED: {outcome.error}", file=sys.stderr, flush=True)
+    print(f"{item.name}: FAILED: {outcome.error}", file=sys.stderr, flush=True)
 
 
 def preflight(worker: ScanWorker) -> None:

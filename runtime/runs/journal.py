@@ -8,8 +8,10 @@ settings. Every later record is one scan's outcome::
     {"kind": "done", "scan": "08/000123", "input": {...size, mtime_ns, sha256}, "outputs": {...}}
     {"kind": "failed", "scan": "08/000124", "input": "...", "error": "..."}
 
-A scan counts as done only when its record exists AND its outputs are there with the recorded
-sizes AND its input is unchanged, so a run killed at any point resumes to the same bytes. A
+The input of a message of a bag is ``{bag, topic, stamp_ns, size, sha256}``: the message's own
+bytes, never the whole bag's (:func:`message_identity`). A scan counts as done only when its
+record exists AND every output this run writes is recorded and there with its recorded size AND
+its input is unchanged, so a run killed at any point resumes to the same bytes. A
 record is appended (flushed and fsync'ed) only after every output file is in place; a torn last
 line from a kill is ignored, and so is a record of the wrong shape (edited by hand: its scan is
 redone). A rerun with other settings is refused unless ``overwrite``; a journal that holds no
@@ -47,7 +49,20 @@ def file_identity(path: Path, sha256: str | None = None) -> dict[str, Any]:
     return {"size": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": sha256}
 
 
-def _same_input(recorded: dict[str, Any], path: Path) -> bool:
+def message_identity(bag: Path, topic: str, stamp_ns: int, size: int, sha256: str) -> dict[str, Any]:
+    """What identifies a message of a bag: its topic, header stamp, size and the sha256 of its
+    serialized bytes (the bag's path is recorded for the reader, not compared: a moved bag is
+    the same input)."""
+    return {"bag": str(bag), "topic": topic, "stamp_ns": int(stamp_ns), "size": int(size), "sha256": sha256}
+
+
+#: The keys a recorded message identity is compared on.
+_MESSAGE_KEYS = ("topic", "stamp_ns", "size", "sha256")
+
+
+def _same_input(recorded: dict[str, Any], path: Path | dict[str, Any]) -> bool:
+    if isinstance(path, dict):  # a message: its identity, made when the bag was listed
+        return all(recorded.get(k) == path.get(k) for k in _MESSAGE_KEYS)
     try:
         st = path.stat()
     except OSError:
@@ -75,12 +90,20 @@ def _is_count(value: Any) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
+def _valid_input(inp: Any) -> bool:
+    """A file identity (size, mtime_ns, sha256) or a message identity (topic, stamp_ns, size, sha256)."""
+    if not isinstance(inp, dict) or not _is_count(inp.get("size")) or not isinstance(inp.get("sha256"), str):
+        return False
+    if "topic" in inp:
+        return isinstance(inp["topic"], str) and isinstance(inp.get("stamp_ns"), int)
+    return _is_count(inp.get("mtime_ns"))
+
+
 def valid_done(rec: dict[str, Any]) -> bool:
     """Whether ``rec`` is a done record of the shape :meth:`Journal.record_done` writes (a
     record edited into another shape is ignored: its scan is redone)."""
-    inp, outs = rec.get("input"), rec.get("outputs")
-    return (rec.get("kind") == "done" and isinstance(rec.get("scan"), str) and isinstance(inp, dict)
-            and _is_count(inp.get("size")) and _is_count(inp.get("mtime_ns")) and isinstance(inp.get("sha256"), str)
+    outs = rec.get("outputs")
+    return (rec.get("kind") == "done" and isinstance(rec.get("scan"), str) and _valid_input(rec.get("input"))
             and isinstance(outs, dict) and all(isinstance(k, str) and _is_count(v) for k, v in outs.items()))
 
 
@@ -123,10 +146,15 @@ class Journal:
         elif not self.path.read_bytes().endswith(b"\n"):
             self._write("\n")  # end a line torn by a kill before appending
 
-    def is_done(self, key: str, input_path: Path, outputs: dict[str, Path]) -> bool:
-        """Whether scan ``key`` was completed from this very input, all its outputs intact."""
+    def is_done(self, key: str, input_path: Path | dict[str, Any], outputs: dict[str, Path],
+                required: tuple[str, ...] = ()) -> bool:
+        """Whether scan ``key`` was completed from this very input (a file's path, or a message's
+        :func:`message_identity`), every kind of ``required`` recorded (a run that adds an output
+        kind redoes the scans without it) and all its recorded outputs intact."""
         rec = self.done.get(key)
         if rec is None or not _same_input(rec["input"], input_path):
+            return False
+        if any(kind not in rec["outputs"] for kind in required):
             return False
         for kind, size in rec["outputs"].items():
             p = outputs.get(kind)
@@ -141,7 +169,7 @@ class Journal:
         self._write(json.dumps(rec, sort_keys=True) + "\n")
         self.done[key] = rec
 
-    def record_failed(self, key: str, input_path: Path, error: str) -> None:
+    def record_failed(self, key: str, input_path: Path | str, error: str) -> None:
         self._write(json.dumps({"kind": "failed", "scan": key, "input": str(input_path), "error": error},
                                sort_keys=True) + "\n")
         self.done.pop(key, None)

@@ -3,7 +3,9 @@
 A run's unit is a :class:`ScanItem`: the input file and the ``(sequence, frame)`` its outputs are
 named by (``OUT/sequences/SS/predictions/FFFFFF.*``). Two inputs that would write the same outputs
 (``x.npz`` beside ``x.ply``, or the same frame found twice) are refused before any work, and a
-dataset is split into shards deterministically (``--shard I/N``).
+dataset is split into shards deterministically (``--shard I/N``). A bag (``io.bags``) is a list of
+items too, one per PointCloud2 message of its topic: sequence = the topic, frame = the header
+stamp, so its messages are journaled, skipped on resume and sharded like files.
 """
 
 from __future__ import annotations
@@ -16,17 +18,25 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import readers
+from ..io import bags, readers
+from ..io.bags import BagMessage
+from ..io.cloud import Scan
 from ..io.readers import SCAN_SUFFIXES, scan_suffix
 
-def read_points(path: Path) -> np.ndarray:
-    """A scan ``[N, 4]`` (x, y, z, remission; ``[N, 3]`` when the file has no intensity) float32
-    from any format of the reader registry (``io.readers``), the intensity scaled to KITTI's
-    remission in [0, 1] by its stored type (``io.cloud.remission_scale``)."""
+
+def _read_file(path: Path) -> Scan:
     if path.is_symlink() and not path.exists():
         raise InputError(f"{path}: a symbolic link that does not resolve (-> {os.readlink(path)}: missing, "
                          "or a loop of links); point it at the scan or remove it")
-    return readers.read_scan(path).as_array()
+    return readers.read_scan(path)
+
+
+def read_points(path: Path, scale: float | None = None) -> np.ndarray:
+    """A scan ``[N, 4]`` (x, y, z, remission; ``[N, 3]`` when the file has no intensity) float32
+    from any format of the reader registry (``io.readers``), the intensity scaled to KITTI's
+    remission in [0, 1]: by ``scale`` (``--intensity-scale F``), or (None, auto) by its stored
+    type (``io.cloud.remission_scale``)."""
+    return _read_file(path).as_array(scale)
 
 
 #: A scan with fewer distinct point positions than this is refused: it is not a LiDAR sweep (all
@@ -69,16 +79,51 @@ def check_distinct(xyz: np.ndarray) -> None:
 
 @dataclass(frozen=True)
 class ScanItem:
-    """One scan of a run: its input file and the sequence / frame its outputs are named by."""
+    """One scan of a run: its input file and the sequence / frame its outputs are named by; for
+    a message of a bag, ``path`` is the bag and ``message`` says which message."""
 
     path: Path
     sequence: str
     frame: str
+    message: BagMessage | None = None
 
     @property
     def key(self) -> str:
         """``SS/FFFFFF``: the scan's name in the journal and in messages."""
         return f"{self.sequence}/{self.frame}"
+
+    @property
+    def name(self) -> str:
+        """What progress lines call it: the file's name, or ``BAG TOPIC @ STAMP``."""
+        return self.path.name if self.message is None else self.message.where(Path(self.path.name))
+
+    @property
+    def where(self) -> str:
+        """What error messages call it: the file's path, or ``BAG TOPIC @ STAMP``."""
+        return str(self.path) if self.message is None else self.message.where(self.path)
+
+
+def read_item(item: ScanItem) -> Scan:
+    """The :class:`Scan` of ``item``: its file through the reader registry, or its message of
+    the bag (``io.bags.read_message``)."""
+    return _read_file(item.path) if item.message is None else bags.read_message(item.path, item.message)
+
+
+def topic_folder(topic: str) -> str:
+    """The sequence folder of a topic's outputs: ``/os_cloud_node/points`` -> ``os_cloud_node_points``."""
+    return topic.strip("/").replace("/", "_") or "topic"
+
+
+def bag_items(bag: Path, topic: str | None = None) -> list[ScanItem]:
+    """One item per PointCloud2 message of ``bag`` (its ``topic``, or its only one), in bag
+    order; frame = the header stamp ``SEC.NANOSEC`` (``-K`` added to the K-th repeat of a stamp)."""
+    chosen, messages = bags.list_messages(bag, topic)
+    seen: dict[str, int] = {}
+    items = []
+    for m in messages:
+        repeat = seen[m.stamp] = seen.get(m.stamp, -1) + 1
+        items.append(ScanItem(bag, topic_folder(chosen), m.stamp + (f"-{repeat}" if repeat else ""), m))
+    return items
 
 
 def scan_item(path: Path) -> ScanItem:
@@ -118,10 +163,19 @@ def check_out_not_input(src: Path, out: Path) -> None:
                          "the scans and a rerun could not find them; choose another --out (e.g. a sibling folder)")
 
 
-def find_scans(src: Path, sequences: tuple[str, ...] = ()) -> list[ScanItem]:
+def find_scans(src: Path, sequences: tuple[str, ...] = (), topic: str | None = None) -> list[ScanItem]:
     """The scans of a file, a folder (its ``velodyne/`` if present) or a dataset root
     (``sequences/SS/velodyne/``, restricted to ``sequences`` when given), sorted by
-    (sequence, frame). Raises ``InputError`` when none is found or two map to one output."""
+    (sequence, frame); or the messages of a bag's PointCloud2 ``topic`` (:func:`bag_items`).
+    Raises ``InputError`` when none is found or two map to one output."""
+    if bags.is_bag(src):
+        if sequences:
+            raise InputError(f"--sequences selects the sequences of a dataset root; {src} is a bag (choose its topic "
+                             "with --topic)")
+        return bag_items(src, topic)
+    if topic is not None:
+        raise InputError(f"--topic {topic}: {src} is not a bag (.bag, .mcap, .db3 or a ROS 2 bag folder); leave "
+                         "--topic out")
     if src.is_file():
         return [scan_item(src)]
     if not src.is_dir():
@@ -139,7 +193,10 @@ def find_scans(src: Path, sequences: tuple[str, ...] = ()) -> list[ScanItem]:
     else:
         paths = _folder_scans(src)
     if not paths:
-        raise InputError(f"{src}: no scans ({', '.join(SCAN_SUFFIXES)}) found")
+        held = sorted(p.name for p in src.iterdir() if bags.is_bag(p))[:3] if src.is_dir() else []
+        raise InputError(f"{src}: no scans ({', '.join(SCAN_SUFFIXES)}) found"
+                         + (f"; it holds bags ({', '.join(held)}): complete one bag at a time (diffssc complete BAG)"
+                            if held else ""))
     items = sorted((scan_item(p) for p in paths), key=lambda it: (it.sequence, it.frame, it.path.suffix))
     _refuse_shared_outputs(items)
     return items
