@@ -114,7 +114,7 @@ def measure_bag(bag: Path, topic: str | None, pipe: Any, repeats: int) -> dict[s
 def bench_bag(bag: str | None, topic: str | None, model: str | None, messages: int = 10,
               repeats: int = 3) -> dict[str, Any]:
     """:func:`measure_bag` of ``bag`` (default: the synthetic Ouster bags, both storages)."""
-    require("rosbags", "bench bag (ROS bags)", bag or "the synthetic bag")
+    require("rosbags", "ROS bags (bench bag)", bag or "bench bag")
     from diffssc_runtime.runs.dataset import open_model
 
     if bag is not None and not (bags.is_bag(Path(bag)) and Path(bag).exists()):

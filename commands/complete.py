@@ -78,6 +78,10 @@ def _out_bag(args: argparse.Namespace, src: Path, shard: Shard) -> Path | None:
         raise InputError(f"--out-bag {args.out_bag}: the input {src} is not a bag (.bag, .mcap, .db3 or a ROS 2 bag "
                          "folder); --out-bag writes one completed PointCloud2 per input message (for scan files, "
                          "--format pcd writes each completion as a PCD)")
+    if getattr(args, "output_frame", "input") != "input":
+        raise InputError(f"--out-bag with --output-frame {args.output_frame}: the output bag's completions carry the input "
+                         "messages' frame id, so they are written in the input's frame; leave --output-frame out (the "
+                         "PCD / PLY / NPZ outputs of a run without --out-bag can be in the model's frame)")
     if shard.count > 1:
         raise InputError("--out-bag with --shard: a shard holds only some of the messages; complete the shards without "
                          "--out-bag, then rerun once without --shard and with --out-bag (the messages are done: it "

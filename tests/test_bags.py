@@ -263,6 +263,10 @@ def test_bag_flags_are_refused_where_they_do_not_apply(tmp_path, capsys):
     refused(_complete(bag, out, "--out-bag", str(bag)), capsys, f"--out-bag {bag}: that is the input bag")
     refused(_complete(bag, out, "--out-bag", str(tmp_path / "o.mcap"), "--shard", "0/2"), capsys,
             "--out-bag with --shard", "rerun once without --shard")
+    from diffssc_commands.complete import _out_bag  # --output-frame model: the completions would lie about their frame
+
+    with pytest.raises(InputError, match="--out-bag with --output-frame model: .* the input messages' frame id"):
+        _out_bag(SimpleNamespace(out_bag=str(tmp_path / "o.mcap"), output_frame="model"), bag, Shard())
     (tmp_path / "keep").mkdir()
     (tmp_path / "keep" / "notes.txt").write_text("mine")
     refused(_complete(bag, out, "--out-bag", str(tmp_path / "keep")), capsys, "a folder that is not a ROS 2 bag")
@@ -438,3 +442,13 @@ def test_bench_bag_measures_listing_reading_and_the_completion_per_message(tmp_p
 def test_bench_bag_refuses_a_path_that_is_not_a_bag_before_loading_a_model(tmp_path, capsys):
     refused(["bench", "bag", "--bag", str(tmp_path / "scan.pcd"), "--model", str(tmp_path / "none")], capsys,
             f"--bag {tmp_path / 'scan.pcd'}: not a bag")
+
+
+def test_the_base_install_refuses_an_out_bag_with_the_pip_hint_before_any_work(tmp_path, capsys, monkeypatch):
+    from diffssc_runtime.io.bag_writer import check_out_bag
+
+    bag, _ = simple_bag(tmp_path)
+    monkeypatch.setitem(sys.modules, "rosbags", None)
+    with pytest.raises(InputError, match=r"o.mcap: bag writers \(--out-bag\) need the 'formats' extra \(rosbags is not "
+                                         r"installed\): pip install 'diffssc\[formats\]'"):
+        check_out_bag(tmp_path / "o.mcap", bag)

@@ -68,7 +68,7 @@ def check_out_bag(path: Path, inputs: Path, flag: str = "--out-bag") -> BagLayou
     not the input bag nor inside it, its folder writable (made if needed), an existing folder
     only when it is a ROS 2 bag (it is replaced whole)."""
     layout = bag_layout(path, flag)
-    require("rosbags", f"{flag} (writing a bag)", path)
+    require("rosbags", f"bag writers ({flag})", path)
     target, src = Path(path).resolve(), Path(inputs).resolve()
     if target == src or src in target.parents:
         raise InputError(f"{flag} {path}: that is the input bag {inputs} (or inside it); name a new file or folder")
@@ -153,7 +153,7 @@ def write_bag(path: Path, topics: Sequence[str], messages: Iterable[OutMessage])
     suffix, atomically; returns the count written."""
     path = Path(path)
     layout = bag_layout(path)
-    require("rosbags", "writing a bag", path)
+    require("rosbags", "bag writers", path)
     remove_stale_temporaries([path])
     scratch = temporary_path(path)
     scratch.mkdir()
