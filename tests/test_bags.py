@@ -452,3 +452,22 @@ def test_the_base_install_refuses_an_out_bag_with_the_pip_hint_before_any_work(t
     with pytest.raises(InputError, match=r"o.mcap: bag writers \(--out-bag\) need the 'formats' extra \(rosbags is not "
                                          r"installed\): pip install 'diffssc\[formats\]'"):
         check_out_bag(tmp_path / "o.mcap", bag)
+
+
+def test_format_pcd_writes_the_pcd_of_a_scan_file_and_a_rerun_that_asks_for_it_redoes_the_scans_without_it(
+        tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(dataset, "load_pipeline", lambda spec: StandInPipeline())
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for i, s in enumerate(scans(2)):
+        np.save(folder / f"{i:06d}.npy", s)
+    out = tmp_path / "out"
+    pcds = [out / "sequences" / "00" / "predictions" / f"{i:06d}.pcd" for i in range(2)]
+    assert main(_complete(folder, out)) == 0 and not any(p.exists() for p in pcds)
+    assert main(_complete(folder, out, "--format", "pcd")) == 0
+    assert "completed 2 scan(s), skipped 0" in capsys.readouterr().out  # done before, but without the PCD
+    want = stand_in_completion(scans(2)[1])
+    cols = completion_cloud.completion_columns(want.points, want.labels, want.probs, want.generated())
+    assert same_columns(pcd.read_pcd_array(pcds[1]), cols)
+    assert main(_complete(folder, out, "--format", "pcd")) == 0
+    assert "completed 0 scan(s), skipped 2" in capsys.readouterr().out
