@@ -155,7 +155,8 @@ def test_every_bag_layout_reads_back_bit_exact_one_scan_per_message(tmp_path, la
 
 def test_messages_of_one_stamp_get_their_own_names_and_shards_split_them_like_files(tmp_path):
     store, data = store_of("mcap-file"), scans(5)
-    msgs = [(TOPIC, 100 + i // 2, cloud_message(store, ouster_points(s, 2), STAMP0 + (i // 2))) for i, s in enumerate(data)]
+    msgs = [(TOPIC, 100 + i // 2, cloud_message(store, ouster_points(s, 2), STAMP0 + (i // 2)))
+            for i, s in enumerate(data)]
     items = find_scans(write_input_bag(tmp_path / "in", "mcap-file", msgs))
     assert [it.frame for it in items] == ["1700000000.000000000", "1700000000.000000000-1", "1700000000.000000001",
                                           "1700000000.000000001-1", "1700000000.000000002"]
@@ -194,12 +195,12 @@ def test_a_bag_without_a_pointcloud2_topic_is_refused_listing_its_topics(tmp_pat
 
 
 @pytest.mark.parametrize("topic, needles", [
-    ("/points", ("--topic /points: is not in the bag", f"its PointCloud2 topics: {TOPIC} (3 messages)")),
-    ("/imu/status", ("--topic /imu/status: is a std_msgs/msg/String topic, not sensor_msgs/msg/PointCloud2",)),
+    ("/points", ("--topic /points: is not in {bag}", f"pass one of its PointCloud2 topics: {TOPIC} (3 messages)")),
+    ("/imu/status", ("--topic /imu/status: is a std_msgs/msg/String topic of {bag}, not sensor_msgs/msg/PointCloud2",)),
 ])
 def test_an_unknown_or_wrong_topic_is_refused_with_the_choices(tmp_path, capsys, topic, needles):
     bag, _ = simple_bag(tmp_path)
-    refused(_complete(bag, tmp_path / "out", "--topic", topic), capsys, *needles)
+    refused(_complete(bag, tmp_path / "out", "--topic", topic), capsys, *(n.format(bag=bag) for n in needles))
     assert not (tmp_path / "out").exists()
 
 
@@ -270,7 +271,8 @@ def test_bag_flags_are_refused_where_they_do_not_apply(tmp_path, capsys):
     (tmp_path / "keep").mkdir()
     (tmp_path / "keep" / "notes.txt").write_text("mine")
     refused(_complete(bag, out, "--out-bag", str(tmp_path / "keep")), capsys, "a folder that is not a ROS 2 bag")
-    refused(_complete(bag, out, "--out-bag", str(tmp_path / "keep" / "notes.txt" / "o.mcap")), capsys, "is not writable")
+    refused(_complete(bag, out, "--out-bag", str(tmp_path / "keep" / "notes.txt" / "o.mcap")), capsys,
+            "is not writable")
     assert (tmp_path / "keep" / "notes.txt").read_text() == "mine" and not out.exists()
 
 
@@ -398,7 +400,8 @@ def test_complete_a_bag_with_a_corrupt_message_into_an_out_bag_and_rerun(tmp_pat
     store, data = store_of("ros2-sqlite3-folder"), scans(4)
     inputs = [cloud_message(store, ouster_points(s, 4), STAMP0 + i * 100_000_000, point_step=20 if i == 2 else None)
               for i, s in enumerate(data)]
-    bag = write_input_bag(tmp_path / "drive", "ros2-sqlite3-folder", [(TOPIC, 9_000 + i, m) for i, m in enumerate(inputs)])
+    bag = write_input_bag(tmp_path / "drive", "ros2-sqlite3-folder",
+                          [(TOPIC, 9_000 + i, m) for i, m in enumerate(inputs)])
     out, out_bag = tmp_path / "out", tmp_path / "completed.mcap"
     argv = _complete(bag, out, "--topic", TOPIC, "--out-bag", str(out_bag))
     assert main(argv) == 1
@@ -412,7 +415,8 @@ def test_complete_a_bag_with_a_corrupt_message_into_an_out_bag_and_rerun(tmp_pat
                                                   (f"{TOPIC}/completed", 9001), (TOPIC, 9002), (TOPIC, 9003),
                                                   (f"{TOPIC}/completed", 9003)]
     recorded = [m for t, _, m, _ in got if t == TOPIC]
-    assert [bytes(m.data) == bytes(i.data) and m.point_step == i.point_step for m, i in zip(recorded, inputs)] == [True] * 4
+    assert [bytes(m.data) == bytes(i.data) and m.point_step == i.point_step
+            for m, i in zip(recorded, inputs)] == [True] * 4
     completed = [m for t, _, m, _ in got if t != TOPIC]
     for msg, i in zip(completed, (0, 1, 3)):
         assert pointcloud2._stamp_ns(msg) == STAMP0 + i * 100_000_000 and msg.header.frame_id == "os_sensor"
@@ -435,7 +439,8 @@ def test_bench_bag_measures_listing_reading_and_the_completion_per_message(tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ouster.mcap", "ouster_sqlite3"]
     for path in found.values():
         r = measure_bag(path, None, StandInPipeline(), repeats=2)
-        assert (r["messages"], r["points"]) == (3, 5000) and r["message_mb"] == round(64 * 79 * 48 / 2**20, 2)  # 64 rows
+        assert (r["messages"], r["points"]) == (3, 5000)
+        assert r["message_mb"] == round(64 * 79 * 48 / 2**20, 2)  # 64 rows of 79 points, 48 bytes each
         assert 0 < r["list_ms"] and 0 < r["read_ms"] and 0 < r["complete_ms"] and r["share"] > 0
 
 

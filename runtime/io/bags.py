@@ -110,9 +110,9 @@ def choose_topic(path: Path, reader: Any, topic: str | None) -> str:
         if topic in clouds:
             return topic
         other = reader.topics.get(topic)
-        what = f"is a {other.msgtype} topic, not {POINTCLOUD2}" if other is not None else "is not in the bag"
-        raise InputError(f"--topic {topic}: {what}; "
-                         + (f"its PointCloud2 topics: {listed}" if clouds else f"{path} has no PointCloud2 topic"))
+        what = f"is a {other.msgtype} topic of {path}, not {POINTCLOUD2}" if other is not None else f"is not in {path}"
+        fix = f"pass one of its PointCloud2 topics: {listed}" if clouds else "the bag has no PointCloud2 topic"
+        raise InputError(f"--topic {topic}: {what}; {fix}")
     if not clouds:
         others = ", ".join(f"{t} ({i.msgtype})" for t, i in sorted(reader.topics.items())) or "none"
         raise InputError(f"{path}: the bag has no {POINTCLOUD2} topic (topics: {others}); record the LiDAR's "
