@@ -13,7 +13,8 @@ from types import ModuleType
 from ..errors import InputError
 
 #: module -> (PyPI package, diffssc extra)
-EXTRAS = {"laspy": ("laspy", "formats"), "lazrs": ("lazrs", "formats"), "rerun": ("rerun-sdk", "viewer")}
+EXTRAS = {"laspy": ("laspy", "formats"), "lazrs": ("lazrs", "formats"), "rosbags": ("rosbags", "formats"),
+          "rerun": ("rerun-sdk", "viewer")}
 
 
 #: modules that come with a system install, not from PyPI -> how to get them
