@@ -90,16 +90,19 @@ def provider_names() -> tuple[str, ...]:
     return tuple(PROVIDERS)
 
 
-def _add_session_flags(parser: argparse.ArgumentParser) -> None:
-    """``--provider``, ``--precision`` and ``--cpu-arena``: how a command's onnxruntime sessions run."""
+def _add_session_flags(parser: argparse.ArgumentParser, precisions: bool = False) -> None:
+    """``--provider``, ``--precision`` and ``--cpu-arena``: how a command's onnxruntime sessions run
+    (``precisions``: ``--precision`` takes one or more, a list)."""
     from diffssc_runtime.model.manifest import PRECISIONS
     from diffssc_runtime.model.sessions import CPU_ARENAS
 
     parser.add_argument("--provider", choices=list(provider_names()), default="cpu",
                         help="onnxruntime execution provider (refused when this onnxruntime lacks it)")
-    parser.add_argument("--precision", choices=list(PRECISIONS), default="fp32",
+    parser.add_argument("--precision", choices=list(PRECISIONS), default=["fp32"] if precisions else "fp32",
+                        nargs="+" if precisions else None,
                         help="graph files: fp32, or a variant written by `diffssc export --precision` "
-                             "(int8: the CPU one; fp16: for GPU providers)")
+                             "(int8: the CPU one; fp16: for GPU providers)"
+                             + ("; several are verified in one run, sharing the torch reference" if precisions else ""))
     parser.add_argument("--cpu-arena", choices=list(CPU_ARENAS), default="shared",
                         help="onnxruntime's CPU memory arena: shared (one for all sessions, default), session "
                              "(one per session) or off (least memory, slower; docs/benchmarks.md)")
@@ -230,7 +233,7 @@ def _add_verify(sub: argparse._SubParsersAction) -> None:
     v.add_argument("model_dir")
     v.add_argument("--checkpoints", required=True)
     v.add_argument("--json", action="store_true")
-    _add_session_flags(v)
+    _add_session_flags(v, precisions=True)
     v.set_defaults(target="verify")
 
 

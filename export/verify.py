@@ -148,16 +148,27 @@ def verify_graphs(pipe, graphs: dict, scan: np.ndarray, report: Report,  # noqa:
 
 @dataclass
 class _LoopInputs:
-    """What every loop on one scan shares: anchor, condition (ORT and torch), noise seed."""
+    """What every loop on one scan shares: anchor, condition (ORT and torch), noise seed, and the
+    torch reference's free-running results by ``(sampler, steps)`` (they depend on neither the
+    graphs' precision nor the runtime, so the precisions verified in one run compute them once)."""
 
     anchor: np.ndarray  # [N*, 3 + C] float64
+    cond_x: np.ndarray  # [M_c, 3 + C] the condition points
     ort_rows: np.ndarray  # [S, M_c + 1, H]
     cond: Any  # ConditionIndex
     adapter: Any  # DenoiserAdapter of the torch model
     seed: int
+    references: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
+
+    def for_pipeline(self, pipe) -> "_LoopInputs":  # noqa: ANN001
+        """The same inputs with ``pipe``'s condition rows (another precision's condition graph)."""
+        ort_rows, _ = pipe.encode_condition(self.cond_x)
+        return replace(self, ort_rows=ort_rows)
 
 
 def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInputs:  # noqa: ANN001
+    """The loops' inputs from the fp32 pipeline ``pipe``: its segmenter labels the anchor and the
+    condition points of every precision's loops (a variant's segmenter is held per graph)."""
     from diffssc.models.denoiser import DenoiserAdapter, maps_to_torch
 
     diff_model, _ = trained["diffusion"]
@@ -168,7 +179,7 @@ def _loop_inputs(pipe, trained: dict, scan: np.ndarray, seed: int) -> _LoopInput
         t_rows = diff_model.encode(torch.from_numpy(cond_x), maps_to_torch(cond.pyramid.tensors))
     layout = replace(pipe.layouts["denoiser"], parts=1)  # the torch reference evaluates each plan in one part
     adapter = DenoiserAdapter(diff_model.denoiser, t_rows, cond, layout, 1.0)
-    return _LoopInputs(anchor.astype(np.float64), ort_rows, cond, adapter, seed)
+    return _LoopInputs(anchor.astype(np.float64), cond_x, ort_rows, cond, adapter, seed)
 
 
 def _teacher_forced(pipe, inp: _LoopInputs, name: str, steps: int) -> tuple[np.ndarray, float, float, float]:  # noqa: ANN001
@@ -204,7 +215,10 @@ def _check_loop(pipe, inp: _LoopInputs, name: str, steps: int, final: bool, repo
     from diffssc.diffusion import seeded_reference_sample
 
     y_ort, step_max, step_outliers, step_rms = _teacher_forced(pipe, inp, name, steps)
-    y_ref = seeded_reference_sample(inp.adapter, inp.anchor, pipe.sampler(name, steps), pipe.w_diag, inp.seed)
+    if (name, steps) not in inp.references:
+        inp.references[(name, steps)] = seeded_reference_sample(inp.adapter, inp.anchor, pipe.sampler(name, steps),
+                                                                pipe.w_diag, inp.seed)
+    y_ref = inp.references[(name, steps)]
     dist = np.linalg.norm(y_ort[:, :3] - y_ref[:, :3], axis=1)
     tol = POINT_TOL_M if bars is None else bars.point_voxels * pipe.layouts["denoiser"].voxel_size
     within = float((dist <= tol).mean())
@@ -243,10 +257,10 @@ def _check_variant_loop(row: dict[str, Any], bars: VariantBars, precision: str, 
                                f"{bars.agree_fraction:.0%})")
 
 
-def verify_loops(pipe, trained: dict, scan: np.ndarray, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
-                 samplers: tuple[str, ...] = SAMPLER_NAMES, seed: int = 0, bars: VariantBars | None = None) -> None:
-    """Step 2 of the module docstring, for every sampler and step count."""
-    inp = _loop_inputs(pipe, trained, scan, seed)
+def verify_loops(pipe, inp: _LoopInputs, report: Report, steps: tuple[int, ...] = LOOP_STEPS,  # noqa: ANN001
+                 samplers: tuple[str, ...] = SAMPLER_NAMES, bars: VariantBars | None = None) -> None:
+    """Step 2 of the module docstring, for every sampler and step count (``inp``: ``_loop_inputs``)."""
+    inp = inp.for_pipeline(pipe)
     for name in samplers:
         for s in steps:
             _check_loop(pipe, inp, name, s, s == max(steps), report, bars)
@@ -266,6 +280,16 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
                  precision: str = "fp32", cpu_arena: str = "shared") -> Report:
     """Run every check on the ``precision`` graphs (fp32 or a variant, with its ``VARIANT_BARS``);
     raises ``VerifyError`` listing all failures, else returns the report."""
+    return verify_precisions(model_dir, checkpoints, (precision,), scan, steps, threads, provider, cpu_arena)[precision]
+
+
+def verify_precisions(model_dir: str | Path, checkpoints: str | Path, precisions: tuple[str, ...] = ("fp32",),
+                      scan: np.ndarray | None = None, steps: tuple[int, ...] = LOOP_STEPS, threads: int = 2,
+                      provider: str = "cpu", cpu_arena: str = "shared") -> dict[str, Report]:
+    """:func:`verify_model` for each of ``precisions`` in one run: the torch weights, their graphs,
+    the loops' inputs (on the fp32 pipeline) and the torch reference's free-running loops are made
+    once and held against every precision's graphs. Raises ``VerifyError`` listing the failures of
+    every precision, else returns the reports by precision."""
     from diffssc.config import NETS
     from diffssc_runtime.benchmarks import reference_scan
     from diffssc_runtime.pipeline import Pipeline
@@ -276,26 +300,32 @@ def verify_model(model_dir: str | Path, checkpoints: str | Path, scan: np.ndarra
 
     torch.set_num_threads(threads)
     model_folder(model_dir, DIFFSSC_KINDS, needs=VERIFY_NEEDS)
-    pipe = Pipeline.from_dir(model_dir, threads, provider, precision=precision, cpu_arena=cpu_arena)
-    bars = VARIANT_BARS.get(precision)
+    pipes = {p: Pipeline.from_dir(model_dir, threads, provider, precision=p, cpu_arena=cpu_arena)
+             for p in dict.fromkeys(("fp32", *precisions))}
+    manifest = pipes["fp32"].manifest
     trained = load_trained(checkpoints, borrowed_checkpoints(model_dir))
-    check_export_configs(pipe.manifest, {net: cfg for net, (_, cfg) in trained.items()}, checkpoints)
-    mismatch = source_mismatch(pipe.manifest, weights_sha256([trained[n][0] for n in NETS]), checkpoints)
-    distilled = pipe.manifest.get("distilled")
+    check_export_configs(manifest, {net: cfg for net, (_, cfg) in trained.items()}, checkpoints)
+    mismatch = source_mismatch(manifest, weights_sha256([trained[n][0] for n in NETS]), checkpoints)
+    distilled = manifest.get("distilled")
     if distilled is not None:  # a student: its loops at the step count it was distilled for
         steps = (int(distilled["steps"]),)
     graphs = build_graphs(trained)
     if scan is None:
         scan = reference_scan()[0]
-    report = Report()
-    verify_graphs(pipe, graphs, scan, report, bars)
-    if mismatch is not None:
-        report.failures.append(mismatch)
-    else:
-        verify_loops(pipe, trained, scan, report, steps, bars=bars)
-    if report.failures:
-        raise VerifyError(f"{model_dir}: {len(report.failures)} parity check(s) failed:\n  " + "\n  ".join(report.failures))
-    return report
+    inp = None if mismatch is not None else _loop_inputs(pipes["fp32"], trained, scan, 0)
+    reports, failures = {}, []
+    for precision in precisions:
+        report = reports[precision] = Report()
+        bars = VARIANT_BARS.get(precision)
+        verify_graphs(pipes[precision], graphs, scan, report, bars)
+        if inp is None:
+            report.failures.append(str(mismatch))
+        else:
+            verify_loops(pipes[precision], inp, report, steps, bars=bars)
+        failures += [f"{f} [{precision}]" if len(precisions) > 1 else f for f in report.failures]
+    if failures:
+        raise VerifyError(f"{model_dir}: {len(failures)} parity check(s) failed:\n  " + "\n  ".join(failures))
+    return reports
 
 
 def format_report(report: Report) -> str:
@@ -313,11 +343,16 @@ def format_report(report: Report) -> str:
 
 
 def verify_main(args: argparse.Namespace) -> int:
-    report = verify_model(args.model_dir, args.checkpoints, provider=args.provider, precision=args.precision,
-                          cpu_arena=args.cpu_arena)
+    precisions = tuple(dict.fromkeys(args.precision))  # one or more; repeats dropped
+    reports = verify_precisions(args.model_dir, args.checkpoints, precisions, provider=args.provider,
+                                cpu_arena=args.cpu_arena)
     if args.json:
-        print(json.dumps(report.to_dict()))
-    else:
+        out = {p: r.to_dict() for p, r in reports.items()}
+        print(json.dumps(out[precisions[0]] if len(precisions) == 1 else out))
+        return 0
+    for p, report in reports.items():
+        if len(reports) > 1:
+            print(f"== {p}")
         print(format_report(report))
-        print("verify: all parity checks passed")
+    print(f"verify: all parity checks passed ({', '.join(precisions)})")
     return 0

@@ -154,6 +154,27 @@ def test_verify_holds_the_int8_variant_to_its_bars(variant_model_dir, tiny_model
 
 
 @pytest.mark.slow
+def test_verify_of_several_precisions_runs_each_free_running_torch_loop_once(variant_model_dir, tiny_model,
+                                                                              monkeypatch, capsys):
+    import diffssc.diffusion as diffusion
+
+    from diffssc_export.verify import verify_precisions
+
+    calls = []
+    real = diffusion.seeded_reference_sample
+    monkeypatch.setattr(diffusion, "seeded_reference_sample", lambda *a, **k: calls.append(1) or real(*a, **k))
+    reports = verify_precisions(variant_model_dir, tiny_model["checkpoints"], ("fp32", "int8", "fp16"),
+                                scan=small_scan(), steps=(1, 2))
+    assert list(reports) == ["fp32", "int8", "fp16"] and not any(r.failures for r in reports.values())
+    assert len(calls) == 3 * 2  # samplers x step counts, shared by the three precisions
+    assert all(len(r.loops) == 6 for r in reports.values())
+    assert main(["verify", str(variant_model_dir), "--checkpoints", str(tiny_model["checkpoints"]), "--precision",
+                 "int8", "fp16", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"int8", "fp16"} and all(r["passed"] for r in out.values())
+
+
+@pytest.mark.slow
 def test_missing_variant_is_refused_with_the_command_that_writes_it(tiny_model):
     with pytest.raises(ModelError, match=r"no int8 variant.*diffssc export --model .* --precision int8"):
         Pipeline.from_dir(tiny_model["model"], precision="int8")
