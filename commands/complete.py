@@ -21,11 +21,13 @@ from pathlib import Path
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.bag_writer import check_out_bag
 from diffssc_runtime.io.bags import is_bag
+from diffssc_runtime.io.cloud import parse_intensity_scale
 from diffssc_runtime.io.files import check_writable_dir
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.runs.dataset import RunSpec, RunSummary, run_scans
 from diffssc_runtime.runs.scans import ScanItem, Shard, check_out_not_input, find_scans
+from diffssc_runtime.sensor_frame import SensorFrame
 from diffssc_runtime.viewer import RecordedScan, check_recording_path
 
 from .view import record
@@ -104,11 +106,19 @@ def write_out_bag(out_bag: Path | None, items: list[ScanItem], out: Path) -> Non
           + (f"; {failed} message(s) failed and have no completion" if failed else ""))
 
 
+def sensor_settings(args: argparse.Namespace) -> tuple[SensorFrame, float | None]:
+    """The sensor's frame and intensity scale named by ``--extrinsics`` / ``--sensor-height``,
+    ``--output-frame`` and ``--intensity-scale`` (validated; None: auto)."""
+    frame = SensorFrame.from_flags(args.extrinsics, args.sensor_height, args.output_frame)
+    return frame, parse_intensity_scale(args.intensity_scale)
+
+
 def complete_main(args: argparse.Namespace) -> int:
     if not str(args.out).strip():
         raise InputError("--out is empty; name the folder to write the completions to")
     if args.every < 1:
         raise InputError(f"--every must be >= 1, got {args.every}")
+    frame, intensity_scale = sensor_settings(args)
     src, out = Path(args.scan), Path(args.out)
     check_out_not_input(src, out)
     shard = Shard.parse(args.shard) if args.shard else Shard()
@@ -121,7 +131,8 @@ def complete_main(args: argparse.Namespace) -> int:
                    provider=args.provider, precision=args.precision, cpu_arena=args.cpu_arena, gate=_gate(args),
                    labels=Path(args.labels) if args.labels else None,
                    progress=args.ray is None and sys.stderr.isatty(), png=not args.no_png,
-                   formats=tuple(args.format or ()) + (("pcd",) if out_bag else ()))
+                   formats=tuple(args.format or ()) + (("pcd",) if out_bag else ()), frame=frame,
+                   intensity_scale=intensity_scale)
     check_writable_dir(out, "--out")
     rrd = check_recording_path(args.rrd, "--rrd") if args.rrd else None
     _stop_on_sigterm()

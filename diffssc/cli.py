@@ -108,6 +108,27 @@ def _add_session_flags(parser: argparse.ArgumentParser, precisions: bool = False
                              "(one per session) or off (least memory, slower; docs/benchmarks.md)")
 
 
+def _add_sensor_flags(parser: argparse.ArgumentParser) -> None:
+    """``--extrinsics`` / ``--sensor-height``, ``--output-frame`` and ``--intensity-scale``: how a
+    sensor's scans map into the model's frame and remission (``diffssc_runtime.sensor_frame``)."""
+    from diffssc_runtime.sensor_frame import KITTI_SENSOR_HEIGHT, OUTPUT_FRAMES
+
+    parser.add_argument("--extrinsics", default=None, metavar="M",
+                        help="the sensor's frame -> the model's (KITTI velodyne: x forward, z up, the sensor "
+                             f"{KITTI_SENSOR_HEIGHT} m above the road), p_model = R p + t: 16 numbers (4x4 row by "
+                             "row), 12 ([R|t]), 6 (x,y,z,roll,pitch,yaw; metres, radians, REP 103: R = Rz Ry Rx) or "
+                             "a file holding them; a first number below 0 needs the = form: --extrinsics=-0.1,0,...")
+    parser.add_argument("--sensor-height", default=None, metavar="H",
+                        help=f"instead of --extrinsics: a level sensor H m above the road (z shifted by H - "
+                             f"{KITTI_SENSOR_HEIGHT} into the model's frame)")
+    parser.add_argument("--output-frame", choices=list(OUTPUT_FRAMES), default="input",
+                        help="the frame of the point outputs (NPZ, PLY, PCD, bag): the input's (default) or the "
+                             "model's; the SSC voxels are always the model's grid")
+    parser.add_argument("--intensity-scale", default="auto", metavar="auto|F",
+                        help="remission = intensity x F; auto (default) reads the stored type and range (uint8 / 255, "
+                             "uint16 / 65535, floats in [0, 1] kept, up to 255 / 255) and says what it chose")
+
+
 def volume_names() -> list[str]:
     """The runtime's SSC volume names (``diffssc_runtime.io.ssc.VOLUMES``)."""
     from diffssc_runtime.io.ssc import VOLUMES
@@ -293,6 +314,7 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--actors", type=int, default=None, help="--ray: actor count (default: CPUs / --threads)")
     c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
     c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
+    _add_sensor_flags(c)
     c.add_argument("--out", required=True)
     c.add_argument("--rrd", default=None, metavar="FILE",
                    help="also write a Rerun recording of the run's completed scans (done before included) at the end "

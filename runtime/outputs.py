@@ -85,6 +85,9 @@ class OutputKind:
     write: Callable[[Path, Completion], None]
     optional: bool = False
     default: bool = True
+    #: made from the model-frame completion whatever ``--output-frame`` says (the SSC volumes:
+    #: grids of KITTI's frame, ahead of its sensor; ``sensor_frame``)
+    model_frame: bool = False
 
     def path(self, out: Path, seq: str, frame: str) -> Path:
         return Path(out) / "sequences" / seq / self.folder / f"{frame}{self.suffix}"
@@ -95,8 +98,8 @@ OUTPUTS: dict[str, OutputKind] = {
     "npz": OutputKind("predictions", ".npz", _write_npz),
     "ply": OutputKind("predictions", ".ply", _write_ply),
     "pcd": OutputKind("predictions", ".pcd", _write_pcd, default=False),
-    "kitti": OutputKind("predictions", ".label", _voxel_writer("kitti")),
-    "pano": OutputKind("predictions_pano", ".label", _voxel_writer("pano")),
+    "kitti": OutputKind("predictions", ".label", _voxel_writer("kitti"), model_frame=True),
+    "pano": OutputKind("predictions_pano", ".label", _voxel_writer("pano"), model_frame=True),
     "png": OutputKind("predictions", ".png", _write_png, optional=True),
 }
 KINDS = tuple(OUTPUTS)
@@ -119,13 +122,16 @@ def output_paths(out: Path, seq: str, frame: str, kinds: tuple[str, ...] = KINDS
     return {k: OUTPUTS[k].path(out, seq, frame) for k in kinds}
 
 
-def write_outputs(result: Completion, paths: dict[str, Path]) -> list[str]:
+def write_outputs(result: Completion, paths: dict[str, Path], model_result: Completion | None = None) -> list[str]:
     """Write one completion's outputs ``{kind: path}`` (each atomically, in registry order);
-    returns the kinds written (an optional one whose writer failed is left out, with a warning)."""
+    returns the kinds written (an optional one whose writer failed is left out, with a warning).
+    ``result`` is in the output frame; ``model_result``, the same completion in the model's frame
+    (default ``result``), feeds the ``model_frame`` kinds."""
     written = []
     for kind, path in paths.items():
+        source = model_result if model_result is not None and OUTPUTS[kind].model_frame else result
         try:
-            OUTPUTS[kind].write(path, result)
+            OUTPUTS[kind].write(path, source)
         except DiffsscError as exc:
             if not OUTPUTS[kind].optional:
                 raise

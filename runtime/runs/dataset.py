@@ -14,6 +14,7 @@ import json
 import sys
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator
@@ -22,6 +23,7 @@ import numpy as np
 
 from ..errors import DiffsscError, InputError
 from ..io import kitti
+from ..io.cloud import IntensityChoice, no_intensity_warning
 from ..io.disk import DiskFullError, check_free_space
 from ..io.files import remove_stale_temporaries
 from ..lidiff.manifest import FORMAT as LIDIFF_FORMAT
@@ -29,6 +31,7 @@ from ..lidiff.manifest import is_lidiff_model
 from ..options import CompletionOptions
 from ..outputs import OUTPUTS, output_kinds, output_paths, remove_outputs, write_outputs
 from ..pipeline import Pipeline
+from ..sensor_frame import SensorFrame, model_points
 from ..support_gate import read_gate
 from .journal import Journal, file_identity, message_identity
 from .scans import ScanItem, read_item
@@ -50,6 +53,12 @@ class RunSpec:
         png: render the PNG (it is skipped with a warning when matplotlib is missing).
         formats: the output kinds written only when asked for (``--format pcd``).
         progress: draw a progress bar of the denoiser steps on stderr.
+        frame: the sensor's frame (``--extrinsics`` / ``--sensor-height``, ``--output-frame``):
+            scans are moved into the model's frame before the completion, point outputs back.
+        intensity_scale: remission = intensity x this (``--intensity-scale F``); None: auto, from
+            the stored type and range (``io.cloud.intensity_choice``).
+        Both are settings of the run's reading and writing, not of ``Pipeline.complete`` (which
+        takes model-frame points): they live here and the journal header lists them.
     """
 
     model_dir: Path
@@ -64,6 +73,8 @@ class RunSpec:
     png: bool = True
     formats: tuple[str, ...] = ()
     progress: bool = False
+    frame: SensorFrame = SensorFrame()
+    intensity_scale: float | None = None
 
 
 @dataclass
@@ -110,7 +121,9 @@ def run_header(pipe: Pipeline, spec: RunSpec) -> dict[str, Any]:
     model = {"weights_sha256": pipe.manifest.get("weights_sha256"), "support_gate_sha256": gate_sha}
     if pipe.precision != "fp32":  # fp32 runs keep the header of journals written before variants existed
         model["precision"] = pipe.precision
-    return {"model": model, "settings": {**spec.options.to_dict(), "labels_sha256": labels}}
+    sensor = {**spec.frame.settings(), **({} if spec.intensity_scale is None else {"intensity_scale": spec.intensity_scale})}
+    # a run in the model's frame with the auto scale keeps the header of journals before these settings
+    return {"model": model, "settings": {**spec.options.to_dict(), "labels_sha256": labels, **sensor}}
 
 
 def read_external_labels(path: Path) -> np.ndarray:
@@ -161,16 +174,31 @@ class ScanWorker:
         self.spec = spec
         self.pipe = load_pipeline(spec)
         self.external = read_external_labels(spec.labels) if spec.labels is not None else None
+        self.said: set[str] = set()  # the intensity rules this worker announced
+
+    def say(self, item: ScanItem, choice: IntensityChoice) -> None:
+        """Announce the intensity rule the first time a scan of this run takes it: a line, or
+        the warning (with its cost) for a scan without intensity."""
+        if choice.rule in self.said:
+            return
+        self.said.add(choice.rule)
+        if choice.factor is None:
+            warnings.warn(no_intensity_warning(item.where), stacklevel=2)
+            return
+        mode = "auto" if self.spec.intensity_scale is None else f"{self.spec.intensity_scale:g}"
+        print(f"intensity: --intensity-scale {mode} chose {choice.rule} for {item.name} ({choice.why}); each "
+              "scan's line repeats it", flush=True)
 
     def complete(self, item: ScanItem) -> ScanOutcome:
         """Complete ``item`` and write its outputs; a failure is returned, not raised."""
         t0 = time.perf_counter()
         try:
-            points = read_item(item).as_array()
+            points, choice = model_points(read_item(item), self.spec.frame, self.spec.intensity_scale)
+            self.say(item, choice)
             input_id = input_identity(item)
             progress = _progress_bar(item.name) if self.spec.progress else None
             result = self.pipe.complete(points, self.spec.options, labels=self.external, progress=progress)
-            written = write_outputs(result, _paths(self.spec, item))
+            written = write_outputs(self.spec.frame.completion_in_output_frame(result), _paths(self.spec, item), result)
         except DiskFullError as exc:
             return ScanOutcome(item, error=str(exc), seconds=time.perf_counter() - t0, fatal=True)
         except Exception as exc:  # noqa: BLE001 - recorded per scan; KeyboardInterrupt still stops the run
@@ -179,7 +207,7 @@ class ScanWorker:
             return ScanOutcome(item, error=_message(item, exc), seconds=time.perf_counter() - t0)
         t = result.timings["total_s"]
         return ScanOutcome(item, input_id, written, time.perf_counter() - t0,
-                           summary=f"{result.input_points.shape[0]} points in -> {result.points.shape[0]} out "
+                           summary=f"{result.input_points.shape[0]} points in ({choice}) -> {result.points.shape[0]} out "
                                    f"in {t:.2f} s")
 
     def ready(self) -> bool:
