@@ -96,7 +96,7 @@ def _matrix(values: list[float], where: str) -> np.ndarray:
         big = next((a for a in angles if abs(a) > 2 * math.pi), None)
         if big is not None:
             raise InputError(f"{where}: roll, pitch and yaw are radians; {big:g} is more than a turn (in degrees? "
-                             f"{big:g} deg = {math.radians(big):.4f}; 90 deg = 1.5708)")
+                             f"{big:g} deg = {math.radians(big):.4f} rad)")
         m[:3, :3] = rotation_rpy(*angles)
         m[:3, 3] = values[:3]
         return m
