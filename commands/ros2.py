@@ -29,10 +29,10 @@ from diffssc_runtime.io.optional import require
 from diffssc_runtime.io.pointcloud2 import PointCloud2
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.options import CompletionOptions
-from diffssc_runtime.ros2_node import CompletedMessage, LatestOnlyWorker, MessageCompleter
+from diffssc_runtime.ros2_node import CompletedMessage, FrameHooks, LatestOnlyWorker, MessageCompleter
 from diffssc_runtime.runs.dataset import open_model
 
-from .complete import completion_options
+from .complete import completion_options, sensor_settings
 
 WHERE = "diffssc ros2"
 #: A ROS 2 topic name without substitutions: tokens of letters, digits and underscores, not
@@ -155,12 +155,16 @@ def ros2_main(args: argparse.Namespace) -> int:
     inp, out = check_topics(args.input_topic, args.output_topic)
     name = check_node_name(args.node_name)
     options = completion_options(args)
+    frame, intensity_scale = sensor_settings(args)
+    if frame.output == "model" and not frame.is_identity:
+        raise InputError("--output-frame model: the node republishes each completion with its input's header, whose "
+                         "frame id names the sensor's frame; drop --output-frame (the points go back to that frame)")
     SessionOptions(args.threads, args.provider)  # refuse bad --threads / --provider before any work
     ros = import_ros()
     pipe = open_model(args.model, args.threads, args.provider, load_gate=not args.no_gate, precision=args.precision,
                       cpu_arena=args.cpu_arena)
     pipe.check_options(options)
-    completer = MessageCompleter(pipe, options, inp)
+    completer = MessageCompleter(pipe, options, inp, FrameHooks(frame.to_model, frame.to_output), intensity_scale)
     ros.rclpy.init()
     node = None
     try:

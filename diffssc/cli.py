@@ -436,6 +436,7 @@ def _add_ros2(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-carve", action="store_true", help="keep generated points in space the scan saw as free")
     r.add_argument("--semantics", choices=list(SEMANTICS), default="diffusion", help="as for `diffssc complete`")
     r.add_argument("--no-gate", action="store_true", help="no per-class support gate")
+    _add_sensor_flags(r)
     r.set_defaults(target="ros2")
 
 

@@ -289,6 +289,10 @@ def test_without_rclpy_the_node_is_refused_with_the_ros_install_to_source(monkey
     (["--node-name", "my-node"], ["--node-name 'my-node' is not a ROS 2 node name"]),
     (["--steps", "0"], ["--steps"]),
     (["--threads", "999"], ["--threads must be an integer between 1 and"]),
+    (["--sensor-height", "-3"], ["--sensor-height"]),
+    (["--extrinsics", "1,2,3"], ["--extrinsics"]),
+    (["--intensity-scale", "0"], ["--intensity-scale"]),
+    (["--sensor-height", "1.0", "--output-frame", "model"], ["--output-frame model: the node republishes"]),
 ])
 def test_bad_flags_are_refused_before_ros_starts(ros, capsys, flags, needles):
     refused(["ros2", "--model", str(STUDENT), *flags], capsys, *needles)
@@ -409,3 +413,19 @@ def test_a_truncated_rclpy_message_is_refused_by_the_codec(ros):
     msg.data.pop()  # rclpy's uint8[] is an array.array: its length is checked like bytes
     with pytest.raises(InputError, match="m: the data holds 19199 bytes, but row_step x height"):
         pointcloud2.decode(msg, "m")
+
+
+def test_the_sensor_flags_reach_the_nodes_completer(ros, student, monkeypatch):
+    monkeypatch.setattr("diffssc_commands.ros2.open_model", lambda *a, **k: student)
+    import diffssc_commands.ros2 as command
+
+    made = []
+    real = command.MessageCompleter
+    monkeypatch.setattr(command, "MessageCompleter", lambda *a, **k: made.append((a, k)) or real(*a, **k))
+    _spin_sending(ros, [], lambda node, i: None)
+    assert main(_node_args("--sensor-height", "1.0", "--intensity-scale", "0.5")) == 0
+    (args, _), = made
+    frame, scale = args[3], args[4]
+    road = np.array([[5.0, 0.0, -1.0, 0.2]], np.float32)  # the road under a sensor mounted 1 m high
+    assert np.allclose(frame.to_model(road)[0, :3], [5.0, 0.0, -1.73], atol=1e-6) and scale == 0.5
+    assert np.allclose(frame.to_input(frame.to_model(road)[:, :3]), road[:, :3], atol=1e-6)
