@@ -314,29 +314,48 @@ def test_scan_item_frame_and_folder_suffixes(tmp_path):
 # -- through `diffssc complete` ----------------------------------------------------------------
 
 
-@pytest.mark.slow  # two completions of the real scan with the shipped student (about 6 s)
+def _by_kind(out: Path) -> dict[tuple[str, str], bytes]:
+    """A run's output files keyed by (folder, suffix): one scan's outputs, whatever its name."""
+    return {(p.parent.name, p.suffix): p.read_bytes() for p in (out / "sequences").rglob("*") if p.is_file()}
+
+
+@pytest.mark.slow  # five completions of the real scan with the shipped student (about 20 s)
 def test_completion_of_every_float32_format_equals_the_bin_completion(real, kitti_full, tmp_path, capsys):
-    from helpers import journal_records, output_bytes
+    from helpers import journal_records
+    from test_bags import TOPIC, cloud_message, ouster_points, store_of, write_input_bag
 
     from diffssc.cli import main
 
     model = Path(__file__).resolve().parents[1] / "models" / "diffssc-synth-cpu" / "students" / "s2"
     flags = ["--model", str(model), "--points", "20000", "--no-png", "--threads", "2"]
     assert main(["complete", str(kitti_full.joinpath(*REAL)), *flags, "--out", str(tmp_path / "bin")]) == 0
-    want = output_bytes(tmp_path / "bin")
-    folder = tmp_path / "scans"
-    folder.mkdir()
-    pypcd4.PointCloud.from_xyzi_points(real).save(folder / "000000.pcd", encoding=pypcd4.Encoding.BINARY_COMPRESSED)
-    for case in ("truncated_binary", "points_against_width", "all_nan"):  # the folder's other scans are bad
-        (folder / f"{case}.pcd").write_bytes(BAD_PCD[case][0])
-    assert main(["complete", str(folder), *flags, "--out", str(tmp_path / "pcd")]) == 1  # a scan failed
+    want = _by_kind(tmp_path / "bin")
+    root = tmp_path / "root" / "sequences"
+    for seq in ("00", "01", "02"):
+        (root / seq / "velodyne").mkdir(parents=True)
+    pypcd4.PointCloud.from_xyzi_points(real).save(root / "00" / "velodyne" / "000000.pcd",
+                                                  encoding=pypcd4.Encoding.BINARY_COMPRESSED)
+    head = f"ply\nformat ascii 1.0\nelement vertex {real.shape[0]}\nproperty float x\nproperty float y\n"
+    rows = "\n".join(" ".join(f"{v:.9g}" for v in row) for row in real.tolist())
+    (root / "01" / "velodyne" / "000000.ply").write_text(head + "property float z\nproperty float intensity\n"
+                                                         "end_header\n" + rows + "\n")
+    np.save(root / "02" / "velodyne" / "000000.npy", real)
+    for case in ("truncated_binary", "points_against_width", "all_nan"):  # bad scans beside the good one
+        (root / "00" / "velodyne" / f"{case}.pcd").write_bytes(BAD_PCD[case][0])
+    assert main(["complete", str(root.parent), *flags, "--out", str(tmp_path / "files")]) == 1  # 3 scans failed
     err = capsys.readouterr().err
     assert "Traceback" not in err and all(f"{case}.pcd" in err for case in ("truncated_binary", "all_nan"))
-    got = output_bytes(tmp_path / "pcd")
-    assert {k: v for k, v in got.items() if "/000000." in k} == want
-    failed = {r["scan"] for r in journal_records(tmp_path / "pcd")[1:] if r.get("kind") == "failed"}
+    for seq in ("00", "01", "02"):
+        got = {(p.parent.name, p.suffix): p.read_bytes()
+               for p in (tmp_path / "files" / "sequences" / seq).rglob("000000.*")}
+        assert got == want, seq  # PCD, PLY (ascii), NPY: the .bin completion byte for byte
+    failed = {r["scan"] for r in journal_records(tmp_path / "files")[1:] if r.get("kind") == "failed"}
     assert failed == {f"00/{case}" for case in ("truncated_binary", "points_against_width", "all_nan")}
-    assert not any(k for k in got if "truncated" in k or "all_nan" in k)  # nothing written for a refused scan
+    arr = ouster_points(real, 64)  # an organised Ouster cloud, the cells past the scan NaN
+    arr["intensity"].reshape(-1)[: real.shape[0]] = real[:, 3]  # float remission as stored (scale 1)
+    bag = write_input_bag(tmp_path / "drive", "mcap-file", [(TOPIC, 1, cloud_message(store_of("mcap-file"), arr, 7))])
+    assert main(["complete", str(bag), *flags, "--out", str(tmp_path / "bag")]) == 0
+    assert _by_kind(tmp_path / "bag") == want  # the PointCloud2 message: the same bytes
 
 
 def test_completion_columns_pack_rgb_as_pcl_and_name_raw_ids():
