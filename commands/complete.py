@@ -23,6 +23,7 @@ from diffssc_runtime.io.bag_writer import check_out_bag
 from diffssc_runtime.io.bags import is_bag
 from diffssc_runtime.io.cloud import parse_intensity_scale
 from diffssc_runtime.io.files import check_writable_dir
+from diffssc_runtime.io.readers import check_libraries
 from diffssc_runtime.model.sessions import SessionOptions
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.runs.dataset import RunSpec, RunSummary, run_scans
@@ -126,6 +127,7 @@ def complete_main(args: argparse.Namespace) -> int:
     items = shard.select(find_scans(src, tuple(args.sequences or ()), args.topic)[::args.every])
     if args.labels is not None and (not src.is_file() or is_bag(src)):
         raise InputError("--labels works with a single scan file, not a folder or a bag")
+    check_libraries([it.path for it in items if it.message is None])  # a missing extra, once, before the model
     SessionOptions(args.threads, args.provider)  # refuse bad --threads / --provider before any work
     spec = RunSpec(model_dir=Path(args.model), out=out, options=completion_options(args), threads=args.threads,
                    provider=args.provider, precision=args.precision, cpu_arena=args.cpu_arena, gate=_gate(args),

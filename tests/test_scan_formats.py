@@ -373,3 +373,14 @@ def test_completion_columns_pack_rgb_as_pcl_and_name_raw_ids():
     assert np.array_equal(cols["prob"], np.full(4, 0.5, np.float32)) and cols["generated"].tolist() == [0, 1, 1, 0]
     back = pointcloud2.decode_array(pointcloud2.encode(cols))
     assert all(np.array_equal(back[k], cols[k]) for k in COLUMNS)
+
+
+def test_a_missing_format_library_is_refused_before_the_model_loads(tmp_path, monkeypatch, capsys):
+    from helpers import refused
+
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "scans" / "000000.las").write_bytes(b"LASF" + b"\x00" * 400)
+    monkeypatch.setitem(sys.modules, "laspy", None)  # the base install
+    err = refused(["complete", str(tmp_path / "scans"), "--model", str(tmp_path / "no-model"), "--out",
+                   str(tmp_path / "out")], capsys, "000000.las", "pip install 'diffssc[formats]'")
+    assert "no-model" not in err and not (tmp_path / "out").exists()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 
@@ -19,6 +19,7 @@ from ..errors import InputError
 from . import kitti, las, npz, pcd, ply
 from .cloud import INTENSITY_FIELDS, REMISSION, Scan
 from .files import check_finite, read_bytes
+from .optional import require
 
 
 def _array_scan(pts: np.ndarray, path: Path, key: str) -> Scan:
@@ -112,6 +113,15 @@ def format_of(path: Path) -> ScanFormat:
     return next(f for f in FORMATS if suffix in f.suffixes)
 
 
+def check_libraries(paths: Iterable[Path]) -> None:
+    """Import the extra library of every format among ``paths`` (LAS / LAZ: laspy) before a run
+    starts, so a missing extra is refused once, with its ``pip install`` line, not per scan
+    after the model has loaded."""
+    for fmt in {format_of(Path(p)) for p in paths if scan_suffix(Path(p)) is not None}:
+        if fmt.extra is not None:
+            require(fmt.library.split()[0], f"{fmt.name} scans", next(p for p in paths if format_of(Path(p)) == fmt))
+
+
 def _sniff(head: bytes) -> str | None:
     return next((f.name for f in FORMATS if f.starts is not None and f.starts(head)), None)
 
@@ -135,4 +145,4 @@ def read_scan(path: str | Path) -> Scan:
     return scan
 
 
-__all__ = ["FORMATS", "SCAN_SUFFIXES", "ScanFormat", "format_of", "read_scan", "scan_suffix"]
+__all__ = ["FORMATS", "SCAN_SUFFIXES", "ScanFormat", "check_libraries", "format_of", "read_scan", "scan_suffix"]
