@@ -258,6 +258,41 @@ def _add_verify(sub: argparse._SubParsersAction) -> None:
     v.set_defaults(target="verify")
 
 
+def _add_completion_flags(parser: argparse.ArgumentParser, support_gate: bool) -> None:
+    """The settings of one completion, shared by ``complete`` and ``ros2``: sampler, steps,
+    guidance, seed, threads, stages, what is kept (generated only, carving, gate), semantics, the
+    anchor size, and the sensor's frame and intensity (``support_gate``: also ``--support-gate``)."""
+    parser.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
+    parser.add_argument("--sampler", choices=list(sampler_names()), default=None)
+    parser.add_argument("--guidance", type=float, default=None,
+                        help="classifier-free guidance weight in [0, 100] (1 = off)")
+    parser.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="onnxruntime intra-op threads (per Ray actor with complete --ray)")
+    parser.add_argument("--stages", choices=list(STAGES), default="full",
+                        help="ablations: no-diffusion = segmentation + refinement (paper B), no-refine = "
+                             "diffusion without refinement (C), input = the segmented input scan only")
+    parser.add_argument("--generated-only", action="store_true",
+                        help="output the generated points only (default: the completed scene = observed "
+                             "scan points with segmenter labels + generated points)")
+    parser.add_argument("--no-carve", action="store_true",
+                        help="keep generated points that lie in space the scan saw as free "
+                             "(default: visibility carving drops them)")
+    parser.add_argument("--semantics", choices=list(SEMANTICS), default="diffusion",
+                        help="class of a generated point: its sampled semantic channels (default) or the "
+                             "segmenter class of the closest observed point")
+    gate_group = parser.add_mutually_exclusive_group()
+    gate_group.add_argument("--no-gate", action="store_true",
+                            help="keep generated points however far from the observation (default: the model's "
+                                 "calibrated per-class support gate, support_gate.json, drops them)")
+    if support_gate:
+        gate_group.add_argument("--support-gate", default=None, metavar="JSON",
+                                help="use this support gate (from `diffssc calibrate --out`) instead of the model's")
+    parser.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
+    parser.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
+    _add_sensor_flags(parser)
+
+
 def _add_complete(sub: argparse._SubParsersAction) -> None:
     """`diffssc complete SCAN`."""
     c = sub.add_parser("complete", help="scan completion: PLY, NPZ, SSC voxels, PNG (a scan, folder or dataset)")
@@ -266,33 +301,11 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
                                 "PointCloud2 messages (.bag, .mcap, .db3, a ROS 2 bag folder)")
     c.add_argument("--model", required=True, help="exported model folder")
     _add_session_flags(c)
-    c.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
-    c.add_argument("--sampler", choices=list(sampler_names()), default=None)
-    c.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
-    c.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
-    c.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (per Ray actor with --ray)")
+    _add_completion_flags(c, support_gate=True)
     c.add_argument("--labels", default=None, help="external per-point labels/logits instead of the segmenter")
-    c.add_argument("--stages", choices=list(STAGES), default="full",
-                   help="ablations: no-diffusion = segmentation + refinement (paper B), no-refine = "
-                        "diffusion without refinement (C), input = the segmented input scan only")
-    c.add_argument("--generated-only", action="store_true",
-                   help="output the generated points only (default: the completed scene = observed "
-                        "scan points with segmenter labels + generated points)")
-    c.add_argument("--no-carve", action="store_true",
-                   help="keep generated points that lie in space the scan saw as free "
-                        "(default: visibility carving drops them)")
-    c.add_argument("--semantics", choices=list(SEMANTICS), default="diffusion",
-                   help="class of a generated point: its sampled semantic channels (default) or the "
-                        "segmenter class of the closest observed point")
     c.add_argument("--no-png", action="store_true",
                    help="write no PNG (the slowest output: rendering 300k points takes seconds; the PLY, NPZ and "
                         "SSC voxels are written as always)")
-    gate_group = c.add_mutually_exclusive_group()
-    gate_group.add_argument("--no-gate", action="store_true",
-                   help="keep generated points however far from the observation (default: the model's "
-                        "calibrated per-class support gate, support_gate.json, drops them)")
-    gate_group.add_argument("--support-gate", default=None, metavar="JSON",
-                   help="use this support gate (from `diffssc calibrate --out`) instead of the model's")
     c.add_argument("--every", type=int, default=1, help="folder input: complete every Nth scan (GT frames: 5)")
     c.add_argument("--sequences", nargs="+", default=None, help="dataset root: only these sequences, e.g. 11 12")
     c.add_argument("--topic", default=None, help="bag input: its PointCloud2 topic (default: the only one)")
@@ -312,9 +325,6 @@ def _add_complete(sub: argparse._SubParsersAction) -> None:
                    help="complete on Ray actors: a local instance, or the cluster at ADDRESS ('auto', "
                         "'ray://head:10001'); needs the 'cluster' extra")
     c.add_argument("--actors", type=int, default=None, help="--ray: actor count (default: CPUs / --threads)")
-    c.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
-    c.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
-    _add_sensor_flags(c)
     c.add_argument("--out", required=True)
     c.add_argument("--rrd", default=None, metavar="FILE",
                    help="also write a Rerun recording of the run's completed scans (done before included) at the end "
@@ -424,19 +434,7 @@ def _add_ros2(sub: argparse._SubParsersAction) -> None:
                    help="topic of the completions, published with the input's header (default /points_completed)")
     r.add_argument("--node-name", default="diffssc_completion", help="the node's name (default diffssc_completion)")
     _add_session_flags(r)
-    r.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
-    r.add_argument("--steps", type=int, default=None, help="sampler steps S (1..T); default from manifest")
-    r.add_argument("--sampler", choices=list(sampler_names()), default=None)
-    r.add_argument("--guidance", type=float, default=None, help="classifier-free guidance weight in [0, 100] (1 = off)")
-    r.add_argument("--seed", type=int, default=0, help="noise seed (an integer >= 0)")
-    r.add_argument("--stages", choices=list(STAGES), default="full", help="as for `diffssc complete`")
-    r.add_argument("--points", type=int, default=None, help="points kept before upsampling (default: manifest)")
-    r.add_argument("--repeats", type=int, default=None, help="upsampling repeats (default: manifest)")
-    r.add_argument("--generated-only", action="store_true", help="publish the generated points only")
-    r.add_argument("--no-carve", action="store_true", help="keep generated points in space the scan saw as free")
-    r.add_argument("--semantics", choices=list(SEMANTICS), default="diffusion", help="as for `diffssc complete`")
-    r.add_argument("--no-gate", action="store_true", help="no per-class support gate")
-    _add_sensor_flags(r)
+    _add_completion_flags(r, support_gate=False)
     r.set_defaults(target="ros2")
 
 
