@@ -59,7 +59,7 @@ def _ssc_scores(points: np.ndarray, labels: np.ndarray, item: dict[str, Any], ro
     if lab.is_file() and inv.is_file():
         target = classes.ssc_map(ssc.read_voxel_label(lab, ssc.V_KITTI))
         invalid = ssc.read_voxel_bits(inv, ssc.V_KITTI)
-        pred = metrics.voxelize_prediction(points[:, :3], labels, ssc.V_KITTI)
+        pred = ssc.voxelize_prediction(points[:, :3], labels, ssc.V_KITTI)
         s = metrics.ssc_scores(metrics.confusion_matrix(pred, target, invalid, num_classes=len(classes.CLASS_NAMES)))
         out.update({"iou": s.iou, "miou": s.miou})
     return out

@@ -35,7 +35,6 @@ import numpy as np
 from .errors import DiffsscError
 from .io import classes, npz, pcd, ply, ssc
 from .io.completion_cloud import completion_columns
-from .scoring.metrics import voxelize_prediction
 
 if TYPE_CHECKING:
     from .pipeline import Completion
@@ -59,7 +58,7 @@ def _write_pcd(path: Path, result: Completion) -> None:
 
 def _voxel_writer(volume: str) -> Callable[[Path, Completion], None]:
     def write(path: Path, result: Completion) -> None:
-        grid = voxelize_prediction(result.points, result.labels, ssc.get_volume(volume))  # [X, Y, Z]
+        grid = ssc.voxelize_prediction(result.points, result.labels, ssc.get_volume(volume))  # [X, Y, Z]
         ssc.write_voxel_label(path, classes.to_raw(grid))
 
     return write

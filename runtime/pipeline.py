@@ -36,7 +36,7 @@ from .logits import labels_to_logits, softmax
 from .model.bundle import ModelBundle
 from .options import CompletionOptions
 from .refinement import propagate
-from .runs.scans import check_distinct, check_scan_array
+from .io.cloud import check_distinct, check_scan_array
 from .sampling.distillation import off_distillation
 from .sampling.guided import GuidedDenoiser
 from .sampling.loop import residual_sample, seeded_noise

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from diffssc_runtime.io import ssc
 from diffssc_runtime.io.ssc import Volume
 from diffssc_runtime.scoring import metrics
 
@@ -63,10 +64,10 @@ def test_perfect_prediction() -> None:
 def test_voxelize_prediction() -> None:
     vol = Volume("t", (0.0, 0.0, 0.0), (2, 2, 2), 1.0)
     pts = np.array([[0.5, 0.5, 0.5], [0.6, 0.5, 0.5], [0.7, 0.5, 0.5], [1.5, 1.5, 1.5], [5, 5, 5]])
-    grid = metrics.voxelize_prediction(pts, np.array([9, 9, 1, 0, 3]), vol)
+    grid = ssc.voxelize_prediction(pts, np.array([9, 9, 1, 0, 3]), vol)
     assert grid[0, 0, 0] == 9 and grid[1, 1, 1] == 0 and grid.sum() == 9
     with pytest.raises(ValueError):
-        metrics.voxelize_prediction(pts, np.array([9, 9, 1, 0, 20]), vol)
+        ssc.voxelize_prediction(pts, np.array([9, 9, 1, 0, 20]), vol)
 
 
 def test_chamfer_exact_against_brute_force() -> None:

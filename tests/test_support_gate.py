@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from diffssc_runtime.calibrate import RADIUS_GRID, fit_radii, frame_confusion, gate_frame, gated_scores
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.classes import CLASS_NAMES, NUM_CLASSES
+from diffssc_runtime.io import ssc
 from diffssc_runtime.io.ssc import Volume
 from diffssc_runtime.options import CompletionOptions
 from diffssc_runtime.scoring import metrics
@@ -97,7 +98,7 @@ def test_sparse_confusion_equals_dense_evaluation(seed: int, radius: list[float]
     frame = gate_frame(obs, obs_l, gen, gen_l, target, invalid, SMALL)
     dist = cKDTree(obs).query(gen)[0] if len(gen) and len(obs) else np.full(len(gen), np.inf)
     keep = dist <= r[gen_l]
-    pred = metrics.voxelize_prediction(np.concatenate([obs, gen[keep]]), np.concatenate([obs_l, gen_l[keep]]), SMALL)
+    pred = ssc.voxelize_prediction(np.concatenate([obs, gen[keep]]), np.concatenate([obs_l, gen_l[keep]]), SMALL)
     np.testing.assert_array_equal(frame_confusion(frame, r), metrics.confusion_matrix(pred, target, invalid))
 
 

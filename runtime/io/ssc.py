@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..sparse.voxelize import grid_cells
+from .classes import NUM_CLASSES
 from .files import PathLike, atomic_write_bytes, read_bytes
 
 V_SPHERE_RADIUS: float = 60.0
@@ -189,3 +190,17 @@ def voxelize_labels(points: np.ndarray, labels: np.ndarray, volume: Volume,
     vox, winner = majority_vote(flat, labels[inside], unlabeled)
     grid[vox] = winner
     return grid.reshape(volume.shape), occupied.reshape(volume.shape)
+
+
+def voxelize_prediction(points: np.ndarray, labels: np.ndarray, volume: Volume) -> np.ndarray:
+    """Voxelize predicted points [N, 3] with learning classes [N] into `volume`.
+
+    Majority class per voxel (ties -> smallest class); points of class 0 only occupy a voxel
+    nobody else does, and such a voxel stays empty (0). Returns [X, Y, Z] uint8 SSC classes.
+    """
+    labels = np.asarray(labels).reshape(-1)
+    if labels.size and (labels.min() < 0 or labels.max() >= NUM_CLASSES):
+        raise InputError(f"point labels must be learning classes 0..{NUM_CLASSES - 1}, got "
+                         f"range [{labels.min()}, {labels.max()}]")
+    grid, _ = voxelize_labels(points, labels, volume, unlabeled=0)
+    return grid.astype(np.uint8)

@@ -32,7 +32,7 @@ from ..model.manifest import graph_files
 from ..model.sessions import GraphSession, SessionOptions
 from ..options import CompletionOptions
 from ..pipeline import Completion
-from ..runs.scans import check_distinct, check_scan_array
+from ..io.cloud import check_distinct, check_scan_array
 from ..sampling.loop import seeded_noise
 from ..sparse.pyramid import PyramidLayout, pyramid_plans
 from .inputs import EncoderIndex, denoiser_inputs, encoder_inputs, lidiff_levels

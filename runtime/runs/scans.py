@@ -39,44 +39,6 @@ def read_points(path: Path, scale: float | None = None) -> np.ndarray:
     return _read_file(path).as_array(scale)
 
 
-#: A scan with fewer distinct point positions than this is refused: it is not a LiDAR sweep (all
-#: points at the sensor origin, or one return repeated), and the reverse process would invent a
-#: full scene around nothing.
-MIN_DISTINCT_POINTS = 100
-
-
-def check_scan_array(scan: np.ndarray) -> np.ndarray:
-    """``scan`` as float32 ``[N, >=3]`` with finite values; ``InputError`` naming the defect."""
-    scan = np.asarray(scan, dtype=np.float32)
-    if scan.ndim != 2 or scan.shape[1] < 3:
-        raise InputError(f"scan must have shape [N, 3] or [N, 4], got {scan.shape}")
-    if scan.shape[0] == 0:
-        raise InputError("empty scan (0 points): nothing to complete")
-    for cols, what in ((slice(0, 3), "x, y, z coordinates"), (slice(3, 4), "remission (4th column)")):
-        bad = int((~np.isfinite(scan[:, cols])).any(axis=1).sum())
-        if bad:
-            raise InputError(f"{bad} of {scan.shape[0]} points have NaN/Inf {what}; drop or fix them first")
-    return scan
-
-
-def check_distinct(xyz: np.ndarray) -> None:
-    """Refuse points ``[N, 3]`` with fewer than ``MIN_DISTINCT_POINTS`` distinct positions (1 cm)."""
-    def distinct(rows: np.ndarray) -> int:
-        q = np.clip(np.round(rows.astype(np.float64) * 100.0) + 2**20, 0, 2**21 - 1).astype(np.int64)  # [n, 3]
-        return int(np.unique((q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]).size)
-
-    xyz = np.asarray(xyz)
-    if distinct(xyz[: 8 * MIN_DISTINCT_POINTS]) >= MIN_DISTINCT_POINTS:
-        return  # a real sweep passes on its first rows
-    count = distinct(xyz)
-    if count < MIN_DISTINCT_POINTS:
-        raise InputError(
-            f"the scan has {xyz.shape[0]} points in range but only {count} distinct positions (1 cm "
-            f"cells; at least {MIN_DISTINCT_POINTS} needed): it is not a LiDAR sweep (points at the sensor "
-            "origin, or one return repeated); check how the file was written"
-        )
-
-
 @dataclass(frozen=True)
 class ScanItem:
     """One scan of a run: its input file and the sequence / frame its outputs are named by; for

@@ -133,7 +133,7 @@ def evaluate(pred_root: str | Path, gt_root: str | Path, volume_name: str = "kit
             pred = metrics.raw_to_ssc_prediction(ssc.read_voxel_label(ppath, volume))
         else:
             pts, lab = load_point_prediction(ppath)
-            pred = metrics.voxelize_prediction(pts, lab, volume)
+            pred = ssc.voxelize_prediction(pts, lab, volume)
             gt_pts_path = gt_root / "sequences" / f.sequence / "gt_points" / f"{f.frame}.npz"
             if gt_pts_path.is_file():
                 gt_pts = _crop(npz.read_npz(gt_pts_path, ("points",))["points"], volume)

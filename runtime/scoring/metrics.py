@@ -29,7 +29,6 @@ import numpy as np
 
 from ..errors import InputError
 from ..io.classes import CLASS_NAMES, NUM_CLASSES, SSC_IGNORE, UNLABELED, learning_map
-from ..io.ssc import Volume, voxelize_labels
 from ..sparse.neighbours import NearestIndex
 
 _EPS = float(np.finfo(np.float32).eps)
@@ -140,20 +139,6 @@ def ssc_scores(conf: np.ndarray) -> SSCScores:
         miou=float(per_class[1:].mean()),
         per_class_iou=per_class,
     )
-
-
-def voxelize_prediction(points: np.ndarray, labels: np.ndarray, volume: Volume) -> np.ndarray:
-    """Voxelize predicted points [N, 3] with learning classes [N] into `volume`.
-
-    Majority class per voxel (ties -> smallest class); points of class 0 only occupy a voxel
-    nobody else does, and such a voxel stays empty (0). Returns [X, Y, Z] uint8 SSC classes.
-    """
-    labels = np.asarray(labels).reshape(-1)
-    if labels.size and (labels.min() < 0 or labels.max() >= NUM_CLASSES):
-        raise InputError(f"point labels must be learning classes 0..{NUM_CLASSES - 1}, got "
-                         f"range [{labels.min()}, {labels.max()}]")
-    grid, _ = voxelize_labels(points, labels, volume, unlabeled=0)
-    return grid.astype(np.uint8)
 
 
 def raw_to_ssc_prediction(raw: np.ndarray) -> np.ndarray:
