@@ -19,16 +19,15 @@ one former value, in :data:`RETIRED_KEYS`.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from diffssc_runtime.config_base import ConfigSection, is_integer, is_number, merge_config, to_plain
+from diffssc_runtime.config_base import ConfigSection, is_integer, merge_config, to_plain
 from diffssc_runtime.errors import InputError
 from diffssc_runtime.io.ssc import V_SPHERE_RADIUS
 from diffssc_runtime.model.manifest import GRAPH_SECTIONS
-from diffssc_runtime.options import MAX_GUIDANCE
+from diffssc_runtime.options import check_guidance
 from diffssc_runtime.sampling.distillation import CHANNEL_WEIGHTS, STEP_WEIGHTS
 from diffssc_runtime.sampling.samplers import SamplerConfig
 from diffssc_runtime.sparse.plan import MAX_PARTS
@@ -332,10 +331,7 @@ class DistillConfig(_Section):
     all_scans: bool = False
 
     def __post_init__(self) -> None:
-        g = self.teacher_guidance
-        if not is_number(g) or not math.isfinite(g) or not 0.0 <= g <= MAX_GUIDANCE:  # the range of --guidance
-            raise InputError(f"distill.teacher_guidance must be a finite number in [0, {MAX_GUIDANCE:g}] "
-                             f"(1 = no guidance), got {g!r}")
+        check_guidance(self.teacher_guidance, "distill.teacher_guidance")  # the range of --guidance
         if not isinstance(self.all_scans, bool):
             raise InputError(f"distill.all_scans must be true or false, got {self.all_scans!r}")
         for name, choices in (("step_weight", STEP_WEIGHTS), ("channel_weight", CHANNEL_WEIGHTS)):

@@ -31,6 +31,13 @@ def _check_int(value: Any, flag: str, low: int, allow_none: bool = True) -> None
         raise InputError(f"{flag} must be an integer >= {low}, got {value!r}")
 
 
+def check_guidance(value: Any, name: str) -> None:
+    """Refuse a classifier-free guidance weight outside ``[0, MAX_GUIDANCE]`` (or not finite),
+    naming ``name`` (``--guidance``, ``distill.teacher_guidance``)."""
+    if not is_number(value) or not math.isfinite(value) or not 0.0 <= value <= MAX_GUIDANCE:
+        raise InputError(f"{name} must be a finite number in [0, {MAX_GUIDANCE:g}] (1 = no guidance), got {value!r}")
+
+
 def _check_choice(value: Any, flag: str, choices: tuple[str, ...], allow_none: bool = False) -> None:
     if value is None and allow_none:
         return
@@ -74,10 +81,7 @@ class CompletionOptions(ConfigSection):
         _check_int(self.steps, "--steps", 1)
         _check_choice(self.sampler, "--sampler", SAMPLER_NAMES, allow_none=True)
         if self.guidance is not None:
-            g = self.guidance
-            if not is_number(g) or not math.isfinite(g) or not 0.0 <= g <= MAX_GUIDANCE:
-                raise InputError(f"--guidance must be a finite number in [0, {MAX_GUIDANCE:g}] "
-                                 f"(1 = no guidance), got {g!r}")
+            check_guidance(self.guidance, "--guidance")
         _check_int(self.seed, "--seed", 0, allow_none=False)
         _check_choice(self.stages, "--stages", STAGES)
         _check_int(self.num_points, "--points", 1)
