@@ -55,9 +55,9 @@ def read_points(path: str | Path, intensity_scale: float | None = None) -> np.nd
     ``.npz``, ``.ply``, ``.pcd``, ``.las``, ``.laz``) as ``[N, 4]`` float32 x, y, z, remission
     (``[N, 3]`` without intensity); the intensity times ``intensity_scale``, or scaled to [0, 1]
     by its stored type when None (``io.cloud.remission_scale``)."""
-    from .io.readers import read_scan
+    from .runs.scans import read_points as read_scan_points
 
-    return read_scan(path).as_array(intensity_scale)
+    return read_scan_points(Path(path), intensity_scale)
 
 
 def write_completion(result: Completion, path: str | Path, kind: str | None = None) -> Path:
