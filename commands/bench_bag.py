@@ -60,7 +60,7 @@ def ouster_cloud(scan: np.ndarray, stamp_ns: int) -> PointCloud2:
         arr[c][: scan.shape[0]] = scan[:, i]
     arr["intensity"][: scan.shape[0]] = scan[:, 3] * 255.0
     arr["ring"] = np.repeat(np.arange(ROWS), width)
-    fields = tuple(PointField(n, OUSTER.fields[n][1], DATATYPE_OF[OUSTER.fields[n][0].name.lstrip("<")])
+    fields = tuple(PointField(n, OUSTER.fields[n][1], DATATYPE_OF[OUSTER.fields[n][0].name])
                    for n in OUSTER.names)
     return PointCloud2(ROWS, width, fields, False, OUSTER.itemsize, OUSTER.itemsize * width, arr.tobytes(),
                        stamp_ns=stamp_ns, frame_id="os_sensor")

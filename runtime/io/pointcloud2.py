@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ..errors import InputError
-from .cloud import INTENSITY_FIELDS, Scan, scan_from_records
+from .cloud import Scan, scan_from_records
 
 #: ROS ``sensor_msgs/PointField`` datatypes -> numpy type names.
 DATATYPES = {1: "int8", 2: "uint8", 3: "int16", 4: "uint16", 5: "int32", 6: "uint32", 7: "float32", 8: "float64"}
@@ -157,5 +157,5 @@ def encode(columns: dict[str, np.ndarray], stamp_ns: int = 0, frame_id: str = ""
                        is_dense=True, stamp_ns=stamp_ns, frame_id=frame_id)
 
 
-__all__ = ["DATATYPES", "INTENSITY_FIELDS", "PointCloud2", "PointField", "decode", "decode_array", "encode",
+__all__ = ["DATATYPES", "PointCloud2", "PointField", "decode", "decode_array", "encode",
            "point_dtype"]

@@ -74,14 +74,13 @@ def _pcd_magic(head: bytes) -> bool:
 @dataclass(frozen=True)
 class ScanFormat:
     """One readable format: its name, suffixes, reader, the check of its first bytes, and the
-    library (and extra) it needs beyond the base install."""
+    module it needs beyond the base install (its extra: ``optional.EXTRAS``)."""
 
     name: str
     suffixes: tuple[str, ...]
     read: Callable[[Path], Scan]
     starts: Callable[[bytes], bool] | None = None
-    library: str = "numpy"
-    extra: str | None = None
+    module: str | None = None
 
 
 FORMATS: tuple[ScanFormat, ...] = (
@@ -91,8 +90,7 @@ FORMATS: tuple[ScanFormat, ...] = (
     ScanFormat("NPZ", (".npz",), _npz, lambda h: h.startswith(b"PK")),
     ScanFormat("PLY", (".ply",), _ply, lambda h: h.startswith(b"ply")),
     ScanFormat("PCD", (".pcd",), pcd.read_pcd, _pcd_magic),
-    ScanFormat("LAS / LAZ", (".las", ".laz"), las.read_las, lambda h: h.startswith(b"LASF"), "laspy (+ lazrs)",
-               "formats"),
+    ScanFormat("LAS / LAZ", (".las", ".laz"), las.read_las, lambda h: h.startswith(b"LASF"), "laspy"),
 )
 SCAN_SUFFIXES: tuple[str, ...] = tuple(s for f in FORMATS for s in f.suffixes)
 
@@ -118,8 +116,8 @@ def check_libraries(paths: Iterable[Path]) -> None:
     starts, so a missing extra is refused once, with its ``pip install`` line, not per scan
     after the model has loaded."""
     for fmt in {format_of(Path(p)) for p in paths if scan_suffix(Path(p)) is not None}:
-        if fmt.extra is not None:
-            require(fmt.library.split()[0], f"{fmt.name} scans", next(p for p in paths if format_of(Path(p)) == fmt))
+        if fmt.module is not None:
+            require(fmt.module, f"{fmt.name} scans", next(p for p in paths if format_of(Path(p)) == fmt))
 
 
 def _sniff(head: bytes) -> str | None:
