@@ -161,7 +161,10 @@ class _LoopInputs:
     references: dict[tuple[str, int], np.ndarray] = field(default_factory=dict)
 
     def for_pipeline(self, pipe) -> "_LoopInputs":  # noqa: ANN001
-        """The same inputs with ``pipe``'s condition rows (another precision's condition graph)."""
+        """The same inputs with ``pipe``'s condition rows (another precision's condition graph;
+        the fp32 pipeline's are the ones these inputs were made with)."""
+        if pipe.precision == "fp32":
+            return self
         ort_rows, _ = pipe.encode_condition(self.cond_x)
         return replace(self, ort_rows=ort_rows)
 
