@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -126,7 +127,9 @@ def bench_bag(bag: str | None, topic: str | None, model: str | None, messages: i
     with tempfile.TemporaryDirectory() as tmp:
         found = {"given": Path(bag)} if bag else synthetic_bags(Path(tmp), scan, messages)
         runs = {name: measure_bag(path, topic, pipe, repeats) for name, path in found.items()}
-    return {"model": str(folder), "threads": BENCH_THREADS, "source": "the bag" if bag else source, "bags": runs}
+    peak = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)  # the process: model, bags, completions
+    return {"model": str(folder), "threads": BENCH_THREADS, "source": "the bag" if bag else source, "bags": runs,
+            "peak_rss_mb": peak}
 
 
 def bench_bag_main(args: argparse.Namespace) -> int:
@@ -135,7 +138,8 @@ def bench_bag_main(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result))
         return 0
-    print(f"model {result['model']} ({result['threads']} threads), scan: {result['source']}")
+    print(f"model {result['model']} ({result['threads']} threads), scan: {result['source']}; peak RSS "
+          f"{result['peak_rss_mb']} MB")
     for name, r in result["bags"].items():
         print(f"  {name}: {r['messages']} messages of {r['points']} points ({r['message_mb']} MB): list "
               f"{r['list_ms']} ms + read {r['read_ms']} ms per message against a completion of {r['complete_ms']} ms "

@@ -14,6 +14,7 @@ the message (bag, topic and stamp), so the run records it and goes on.
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import struct
 from collections.abc import Iterator
@@ -182,10 +183,46 @@ def fetch(reader: Any, path: Path, msg: BagMessage) -> Any:
                          f"{exc}); it is corrupt") from None
 
 
+#: The bag a worker reads messages from, kept open between its messages: ``(identity, reader,
+#: its context)``. Opening a bag and compiling rosbags' deserializer for its type store cost more
+#: than reading and decoding the message itself (about 13 and 15 of 40 ms a message, profiled on
+#: an MCAP of Ouster-layout scans), so they are done once per bag, not per message.
+_OPEN: list[tuple[tuple, Any, Any]] = []
+
+
+def _identity(path: Path) -> tuple:
+    """What a changed bag changes: the path, and the size and mtime of each of its files."""
+    files = sorted(p for p in Path(path).rglob("*") if p.is_file()) if Path(path).is_dir() else [Path(path)]
+    return (str(Path(path).resolve()), *((str(f), f.stat().st_size, f.stat().st_mtime_ns) for f in files))
+
+
+def close_kept() -> None:
+    """Close the bag kept open by :func:`read_cloud` (also run at exit, before the interpreter
+    tears down the modules rosbags' close needs)."""
+    while _OPEN:
+        _OPEN.pop()[2].__exit__(None, None, None)
+
+
+atexit.register(close_kept)
+
+
+def _reader(path: Path) -> Any:
+    """The open reader of ``path`` (the one kept open when the bag is unchanged; else the kept
+    one is closed and ``path`` opened)."""
+    key = _identity(path)
+    if _OPEN and _OPEN[0][0] == key:
+        return _OPEN[0][1]
+    close_kept()
+    ctx = open_bag(path)
+    reader = ctx.__enter__()
+    _OPEN.append((key, reader, ctx))
+    return reader
+
+
 def read_cloud(path: Path, msg: BagMessage) -> Any:
-    """The PointCloud2 message ``msg`` of the bag ``path``, deserialized (rosbags' object)."""
-    with open_bag(path) as reader:
-        return fetch(reader, path, msg)
+    """The PointCloud2 message ``msg`` of the bag ``path``, deserialized (rosbags' object); the
+    bag stays open for the next message read from it."""
+    return fetch(_reader(path), path, msg)
 
 
 def read_message(path: Path, msg: BagMessage) -> Scan:
@@ -195,4 +232,4 @@ def read_message(path: Path, msg: BagMessage) -> Scan:
 
 
 __all__ = ["BAG_SUFFIXES", "POINTCLOUD2", "BagMessage", "choose_topic", "cloud_topics", "fetch", "is_bag",
-           "list_messages", "open_bag", "read_cloud", "read_message"]
+           "close_kept", "list_messages", "open_bag", "read_cloud", "read_message"]
