@@ -384,3 +384,26 @@ def test_a_missing_format_library_is_refused_before_the_model_loads(tmp_path, mo
     err = refused(["complete", str(tmp_path / "scans"), "--model", str(tmp_path / "no-model"), "--out",
                    str(tmp_path / "out")], capsys, "000000.las", "pip install 'diffssc[formats]'")
     assert "no-model" not in err and not (tmp_path / "out").exists()
+
+
+def test_our_pcd_output_reads_back_with_pypcd4(tmp_path):
+    from diffssc_runtime.io import pcd
+    from diffssc_runtime.io.completion_cloud import COLUMNS, completion_columns
+
+    rng = np.random.default_rng(3)
+    lab = rng.integers(0, 20, 500)
+    cols = completion_columns(rng.normal(0, 20, (500, 3)).astype(np.float32), lab,
+                              rng.dirichlet(np.ones(20), 500).astype(np.float32), rng.random(500) < 0.6)
+    for binary in (True, False):
+        path = tmp_path / f"out_{binary}.pcd"
+        pcd.write_pcd(path, cols, binary=binary)
+        back = pypcd4.PointCloud.from_path(path)  # the independent reader
+        assert tuple(back.fields) == COLUMNS and back.points == 500
+        arr = back.numpy()
+        for i, name in enumerate(COLUMNS):
+            got = arr[:, i].astype(cols[name].dtype)
+            if name == "rgb":  # packed bits: compare as the uint32 PCL packs
+                got = arr[:, i].astype(np.float32)
+                assert np.array_equal(got.view(np.uint32), cols[name].view(np.uint32)), name
+            else:
+                assert np.array_equal(got, cols[name]), name
